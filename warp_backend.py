@@ -1,0 +1,247 @@
+"""MuJoCo Warp physics for StackEnv: the same surface as stack_env.CpuPhysics, on a GPU (or Warp's CPU).
+
+Every world is one environment. The state lives in mujoco_warp's Data arrays; `qpos`, `qvel`, `site_xpos`
+and `site_xquat` are torch views of them (wp.to_torch shares the memory), so observation and reward code
+reads them on the device with no copy and no host round trip. One control step (write ctrl, `substeps`
+physics steps, kinematics at the new state, site quaternions, divergence flags) is recorded once as a
+Warp graph and replayed: a CUDA graph on a GPU, a Warp CPU graph on the CPU (Warp >= 1.19 records CPU
+graphs too, which removes the Python launch overhead there: ~10 ms -> ~0.1 ms per step for a toy model).
+
+Warp computes in float32 where C MuJoCo uses float64, and its solver is a batched re-implementation
+(same formulation, its own tolerances), so trajectories agree closely for a control step or so and then
+drift apart like two float rounding orders do on a contact-rich scene: see tests/test_warp_backend.py.
+"""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+import torch
+import warp as wp
+
+import mujoco_warp as mjw
+
+# A joint or object moving faster than this (rad/s or m/s) has blown up: the Panda's joints top out
+# near 2.6 rad/s and nothing in the scene is thrown. C MuJoCo's own auto-reset only fires at 1e10.
+MAX_QVEL = 1e3
+
+
+@wp.kernel
+def _site_xquat_kernel(
+    xquat: wp.array2d(dtype=wp.quat),
+    site_bodyid: wp.array(dtype=int),
+    site_quat: wp.array2d(dtype=wp.quat),
+    site_xquat: wp.array3d(dtype=float),
+):
+    # C MuJoCo's d.site_xquat = xquat[body] * site_quat (mju_mulQuat); mujoco_warp has no such field.
+    # Both quaternions are stored in MuJoCo's (w, x, y, z) order, whatever Warp's quat names them.
+    w, s = wp.tid()
+    a = xquat[w, site_bodyid[s]]
+    b = site_quat[w % site_quat.shape[0], s]
+    site_xquat[w, s, 0] = a[0] * b[0] - a[1] * b[1] - a[2] * b[2] - a[3] * b[3]
+    site_xquat[w, s, 1] = a[0] * b[1] + a[1] * b[0] + a[2] * b[3] - a[3] * b[2]
+    site_xquat[w, s, 2] = a[0] * b[2] - a[1] * b[3] + a[2] * b[0] + a[3] * b[1]
+    site_xquat[w, s, 3] = a[0] * b[3] + a[1] * b[2] - a[2] * b[1] + a[3] * b[0]
+
+
+@wp.kernel
+def _unstable_kernel(
+    qpos: wp.array2d(dtype=float),
+    qvel: wp.array2d(dtype=float),
+    overflow: wp.array(dtype=int),
+    max_qvel: float,
+    unstable: wp.array(dtype=wp.bool),
+):
+    w = wp.tid()
+    bad = overflow[w] != 0  # contacts or constraint rows dropped: the step is not trustworthy
+    for i in range(qpos.shape[1]):
+        if not wp.isfinite(qpos[w, i]):
+            bad = True
+    for i in range(qvel.shape[1]):
+        v = qvel[w, i]
+        if not wp.isfinite(v) or wp.abs(v) > max_qvel:
+            bad = True
+    unstable[w] = bad
+
+
+def default_sizes(model: mujoco.MjModel) -> tuple[int, int]:
+    """(nconmax, njmax) for a tabletop scene: contacts per world and constraint rows per world.
+
+    A resting or stacked box makes 4 contacts with what it lies on, a pinched one 4 per finger pad;
+    the 3-cube scene peaked at 21 contacts and 84 rows under random arm motion (C MuJoCo, 20 x 300 steps).
+    Rows per contact: condim for elliptic cones, 2 (condim - 1) for pyramidal ones.
+    """
+    nfree = int(np.sum(model.jnt_type == int(mujoco.mjtJoint.mjJNT_FREE)))
+    nconmax = 16 + 12 * nfree
+    condim = int(model.geom_condim.max()) if model.ngeom else 1
+    elliptic = model.opt.cone == int(mujoco.mjtCone.mjCONE_ELLIPTIC)
+    rows = condim if elliptic else max(1, 2 * (condim - 1))
+    njmax = rows * nconmax + int(model.jnt_limited.sum()) + model.neq * 6
+    return nconmax, njmax
+
+
+def _resolve_device(device) -> tuple[torch.device, str]:
+    dev = torch.device(device)
+    if dev.type == "cpu":
+        return dev, "cpu"
+    if dev.type == "cuda":
+        if not torch.cuda.is_available() or wp.get_cuda_device_count() == 0:
+            raise ValueError(f"device={device!r}: no CUDA device is visible to torch and Warp; use device='cpu'")
+        index = torch.cuda.current_device() if dev.index is None else dev.index
+        return torch.device("cuda", index), f"cuda:{index}"
+    raise ValueError(f"device={device!r} is not allowed: use 'cuda' (or 'cuda:N') or 'cpu'")
+
+
+class WarpPhysics:
+    """MuJoCo Warp batch of `num_envs` worlds of one model, stepped `substeps` times per control step.
+
+    Same surface as stack_env.CpuPhysics. The tensors qpos [N, nq], qvel [N, nv], site_xpos [N, nsite, 3],
+    site_xquat [N, nsite, 4] (w, x, y, z) are float32 views of Warp memory, updated in place.
+    Keyword-only extras: nconmax/njmax (per-world contact / constraint-row capacity, default
+    default_sizes(model); running out marks the world unstable rather than silently dropping contacts),
+    max_qvel (divergence threshold), deterministic (mujoco_warp's stable contact/constraint ordering and
+    atomics on GPU; Warp's CPU device is sequential and deterministic anyway).
+    """
+
+    def __init__(self, model: mujoco.MjModel, num_envs: int, substeps: int, device="cuda", *,
+                 nconmax: int | None = None, njmax: int | None = None, max_qvel: float = MAX_QVEL,
+                 deterministic: bool = False):
+        if not isinstance(model, mujoco.MjModel):
+            raise ValueError(f"model must be a mujoco.MjModel, got {type(model).__name__}")
+        for name, value in (("num_envs", num_envs), ("substeps", substeps)):
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+                raise ValueError(f"{name}={value!r}: must be a positive integer")
+        if not max_qvel > 0:
+            raise ValueError(f"max_qvel={max_qvel!r}: must be > 0")
+        default_nconmax, default_njmax = default_sizes(model)
+        nconmax = default_nconmax if nconmax is None else nconmax
+        njmax = default_njmax if njmax is None else njmax
+        for name, value in (("nconmax", nconmax), ("njmax", njmax)):
+            if not isinstance(value, (int, np.integer)) or value < 1:
+                raise ValueError(f"{name}={value!r}: must be a positive integer")
+
+        self.device, self._wp_device = _resolve_device(device)
+        self.model = model
+        self.num_envs, self.substeps = int(num_envs), int(substeps)
+        self.nq, self.nv, self.nu, self.nsite = model.nq, model.nv, model.nu, model.nsite
+        self.nconmax, self.njmax, self.max_qvel = int(nconmax), int(njmax), float(max_qvel)
+
+        mjd = mujoco.MjData(model)
+        mujoco.mj_forward(model, mjd)
+        with wp.ScopedDevice(self._wp_device):
+            self.m = mjw.put_model(model)
+            if deterministic:
+                self.m.opt.deterministic = int(mjw.DeterminismType.ALL)
+            self.d = mjw.put_data(model, mjd, nworld=self.num_envs, nconmax=self.nconmax, njmax=self.njmax)
+            self._site_xquat_wp = wp.zeros((self.num_envs, max(self.nsite, 1), 4), dtype=float)
+            self._unstable_wp = wp.zeros(self.num_envs, dtype=wp.bool)
+
+        d = self.d
+        self.qpos = wp.to_torch(d.qpos)
+        self.qvel = wp.to_torch(d.qvel)
+        self.site_xpos = wp.to_torch(d.site_xpos)
+        self.site_xquat = wp.to_torch(self._site_xquat_wp)[:, : self.nsite]
+        self._ctrl = wp.to_torch(d.ctrl)
+        self._unstable = wp.to_torch(self._unstable_wp)
+        # Everything a reset must clear so no history of the previous episode leaks into the next one
+        # (mj_resetData's effect on the fields this scene uses).
+        self._cleared_on_reset = [wp.to_torch(a) for a in (d.qacc_warmstart, d.qacc, d.act, d.act_dot,
+                                                           d.qfrc_applied, d.xfrc_applied, d.time, d.overflow)]
+
+        self._streams: dict[int, wp.Stream] = {}
+        self._step_graph = self._capture(self._record_step)
+        self._refresh_graph = self._capture(self._record_refresh)
+        self._raw_graph = None
+
+    # Recorded sequences (captured once, replayed every call).
+    def _record_refresh(self):
+        mjw.kinematics(self.m, self.d)
+        if self.nsite:
+            wp.launch(_site_xquat_kernel, dim=(self.num_envs, self.nsite),
+                      inputs=[self.d.xquat, self.m.site_bodyid, self.m.site_quat], outputs=[self._site_xquat_wp])
+
+    def _record_step(self):
+        self.d.overflow.zero_()
+        for _ in range(self.substeps):
+            mjw.step(self.m, self.d)
+        # mj_step leaves positions/contacts at the start of its last step; refresh them at the new state.
+        self._record_refresh()
+        wp.launch(_unstable_kernel, dim=self.num_envs,
+                  inputs=[self.d.qpos, self.d.qvel, self.d.overflow, self.max_qvel], outputs=[self._unstable_wp])
+
+    def _capture(self, record):
+        with wp.ScopedDevice(self._wp_device):
+            with wp.ScopedCapture(force_module_load=True) as capture:
+                record()
+        return capture.graph
+
+    def _launch(self, graph):
+        if self.device.type == "cpu":
+            wp.capture_launch(graph)
+            return
+        # Run on torch's current stream so the graph is ordered after the torch writes that precede it
+        # (ctrl, reset rows) and before the torch reads that follow, with no host synchronisation.
+        torch_stream = torch.cuda.current_stream(self.device)
+        stream = self._streams.get(torch_stream.cuda_stream)
+        if stream is None:
+            stream = self._streams[torch_stream.cuda_stream] = wp.stream_from_torch(torch_stream)
+        wp.capture_launch(graph, stream=stream)
+
+    def _as_rows(self, name: str, value, rows: int, cols: int) -> torch.Tensor:
+        value = torch.as_tensor(value)
+        if value.shape != (rows, cols):
+            raise ValueError(f"{name} has shape {tuple(value.shape)}; expected ({rows}, {cols})")
+        if not (value.is_floating_point() or value.dtype in (torch.int32, torch.int64)):
+            raise ValueError(f"{name} has dtype {value.dtype}; expected a floating-point tensor")
+        return value.to(self.device, torch.float32)
+
+    def reset(self, env_ids, qpos, qvel, ctrl) -> None:
+        """Set the state of envs `env_ids` (warm start and applied forces cleared), then their kinematics."""
+        ids = torch.as_tensor(env_ids)
+        if ids.dim() != 1 or ids.dtype not in (torch.int32, torch.int64):
+            raise ValueError(f"env_ids must be a 1-D integer tensor, got shape {tuple(ids.shape)} dtype {ids.dtype}")
+        ids = ids.to(self.device, torch.long)
+        k = ids.numel()
+        qpos = self._as_rows("qpos", qpos, k, self.nq)
+        qvel = self._as_rows("qvel", qvel, k, self.nv)
+        ctrl = self._as_rows("ctrl", ctrl, k, self.nu)
+        if k == 0:
+            return
+        if bool(((ids < 0) | (ids >= self.num_envs)).any()):
+            bad = ids[(ids < 0) | (ids >= self.num_envs)].tolist()
+            raise ValueError(f"env_ids {bad} out of range: allowed 0 <= id < {self.num_envs}")
+        self.qpos[ids] = qpos
+        self.qvel[ids] = qvel
+        self._ctrl[ids] = ctrl
+        for field in self._cleared_on_reset:
+            field[ids] = 0
+        # Kinematics of every world is a pure function of qpos, so refreshing all of them is harmless.
+        self._launch(self._refresh_graph)
+
+    def step(self, ctrl) -> torch.Tensor:
+        """Hold `ctrl` [N, nu] for `substeps` physics steps; returns unstable: BoolTensor[N] on self.device."""
+        self._ctrl.copy_(self._as_rows("ctrl", ctrl, self.num_envs, self.nu))
+        self._launch(self._step_graph)
+        return self._unstable.clone()
+
+    def raw_step(self, nstep: int) -> None:
+        """Bare physics stepping (`nstep` mjw.step calls, the last ctrl held), for the benchmark."""
+        if self._raw_graph is None:
+            self._raw_graph = self._capture(lambda: mjw.step(self.m, self.d))
+        for _ in range(nstep):
+            self._launch(self._raw_graph)
+
+    def synchronize(self) -> None:
+        """Wait for queued device work (a GPU runs ahead of Python): call before reading a timer."""
+        if self.device.type == "cuda":
+            torch.cuda.synchronize(self.device)
+
+    def mjdata(self, env_id: int) -> mujoco.MjData:
+        """One environment's MjData (positions current), for rendering; copies to the host."""
+        if not 0 <= env_id < self.num_envs:
+            raise ValueError(f"env_id={env_id} is not allowed; use 0 to {self.num_envs - 1}")
+        d = mujoco.MjData(self.model)
+        d.qpos[:] = self.qpos[env_id].cpu().double().numpy()
+        d.qvel[:] = self.qvel[env_id].cpu().double().numpy()
+        mujoco.mj_forward(self.model, d)
+        return d
