@@ -1,0 +1,1072 @@
+"""PPO for multi-object stacking with a curriculum of active objects (Anca et al., "Achieving Goals
+using Reward Shaping and Curriculum Learning").
+
+One file, read top to bottom, in the style of CleanRL's ppo_continuous_action.py. The PPO is the
+authors' release configuration (rl_games a2c_continuous, ../shared/REFERENCE.md "PPO"); the
+curricula and baselines are the rows of the paper's Table 3 (Types of curriculum, Input remapping)
+and the horizon curriculum of Table 4 (Horizon length).
+
+    python ppo_stack.py --curriculum permute --horizon 150          # Curriculum 1c, the paper's best
+    python ppo_stack.py --preset paper --curriculum permute         # 16384 envs on a GPU (Warp backend)
+    torchrun --nproc-per-node 2 ppo_stack.py ...                     # data-parallel over processes
+    python ppo_stack.py --resume runs/<run>/last.pt                  # continue exactly where it stopped
+    python ppo_stack.py --eval runs/<run>/best.pt --episodes 100 [--video eval.mp4]
+    python ppo_stack.py --bench                                      # where the time goes
+
+Importing this module has no side effects: maze_toy.py reuses Agent, compute_gae and ppo_update.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import contextlib
+import dataclasses
+import math
+import os
+import random
+import signal
+import sys
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Callable, Literal, Optional
+
+import gymnasium as gym
+import numpy as np
+import torch
+import torch.distributed as dist
+import torch.nn as nn
+from torch.distributions import Categorical, Normal
+
+
+@dataclass
+class Args:
+    # --- run -----------------------------------------------------------------------------------
+    exp_name: str = "ppo_stack"
+    """the name of this experiment (first part of the run name)"""
+    run_name: Optional[str] = None
+    """run directory name under --runs-dir (default: <exp_name>__<curriculum>__<seed>__<unix time>)"""
+    runs_dir: str = "runs"
+    """where runs/<run name>/ (TensorBoard events and checkpoints) are written"""
+    seed: int = 1
+    """seed of the experiment (rank r of a distributed run seeds its environments with seed + 10000 r)"""
+    preset: Literal["cpu", "paper"] = "cpu"
+    """cpu: the defaults below (2 CPU cores); paper: 16384 envs, minibatch 32768, Warp backend (see PRESETS)"""
+    total_timesteps: int = 50_000_000
+    """total environment steps over all environments and ranks"""
+    torch_threads: int = 0
+    """torch CPU threads per process (0: the machine's cores divided by the processes on this node)"""
+    save_interval: int = 20
+    """write runs/<run>/last.pt every this many updates (also best.pt on improvement, final.pt at the end)"""
+    resume: Optional[str] = None
+    """continue from this checkpoint: model, optimiser, normalisers, curriculum, counters, RNG, envs"""
+    # --- evaluation and benchmark --------------------------------------------------------------
+    eval: Optional[str] = None
+    """evaluate this checkpoint (deterministic actions) instead of training"""
+    episodes: int = 100
+    """episodes per number of active objects in --eval"""
+    video: Optional[str] = None
+    """with --eval: write an mp4 of env 0 (front camera), one episode per number of active objects"""
+    bench: bool = False
+    """train 1 + --bench-updates updates without logging and print where the time goes"""
+    bench_updates: int = 3
+    """timed updates in --bench (after one warm-up update)"""
+    # --- environment (stack_env.StackEnv) ------------------------------------------------------
+    num_envs: int = 256
+    """parallel environments in total (split evenly over ranks); 256 keeps 2 CPU cores busy with physics"""
+    num_objects: int = 3
+    """objects in the scene, 1 to 6 (the paper uses 3); the last stage has all of them active"""
+    shapes: Literal["cubes", "tetrominoes"] = "cubes"
+    """object shapes (paper, Increasing complexity: L, T and I tetrominoes)"""
+    random_orientation: bool = False
+    """random initial yaw of the objects; adds the hand quaternion to the observation (Table A? RandOr row)"""
+    grasp_scale: Optional[float] = None
+    """lambda of the grasp reward term (None: the env's default, 0 for cubes, 2 for tetrominoes)"""
+    distance: Literal["l1", "l2sq"] = "l1"
+    """distance in the dense terms: l1 (the release) or l2sq (the paper's text)"""
+    start_noise: Literal["release", "paper"] = "release"
+    """robot start noise: the release's +-0.125 rad, or the paper's 8 % of the joint range"""
+    backend: Literal["cpu", "warp"] = "cpu"
+    """physics backend of StackEnv: C MuJoCo on the CPU, or MuJoCo Warp on a GPU"""
+    device: str = "auto"
+    """torch device for the env and the network (auto: cpu for backend cpu, cuda:<local rank> for warp)"""
+    env_threads: int = 0
+    """physics threads per process (0: the machine's cores divided by the processes on this node)"""
+    # --- curricula (paper Table 3 rows and Table 4) --------------------------------------------
+    curriculum: Literal["absolute", "fixed", "padded", "staggered", "permute"] = "permute"
+    """absolute | padded (1a) | fixed (1b) | staggered | permute (1c); see CURRICULA"""
+    start_stage: Optional[int] = None
+    """first stage S (active objects) of the staged curricula (default 1); absolute and staggered use all"""
+    stage_threshold: float = 0.9
+    """advance S when the success over the last num_envs episodes of stage S reaches this (paper: 90 %)"""
+    horizon: int = 150
+    """horizon length H: rollout steps per env per update (paper Table A2: 150)"""
+    episode_length: int = 150
+    """maximum episode length in steps (must be >= H)"""
+    horizon_curriculum: int = 0
+    """second curriculum (paper, Horizon length): if > 0, H = this * S and the episode length with it"""
+    fixed_episode_length: bool = False
+    """with --horizon-curriculum: keep --episode-length fixed and scale only H (Table 4, row 100 / 50-100)"""
+    # --- PPO (REFERENCE.md "PPO": the release's rl_games configuration) ------------------------
+    hidden: Optional[tuple[int, ...]] = None
+    """MLP widths (default 256 256 256; one more 256 layer for tetrominoes, paper Increasing complexity)"""
+    learning_rate: float = 5e-4
+    """Adam learning rate (paper Table A2)"""
+    lr_schedule: Literal["fixed", "adaptive"] = "fixed"
+    """fixed (paper Table A2) or rl_games' adaptive-KL schedule (x/÷ 1.5 per epoch around --kl-threshold)"""
+    kl_threshold: float = 0.008
+    """KL target of the adaptive schedule (paper Table A2)"""
+    minibatch_size: int = 3200
+    """samples per gradient step over all ranks; a rollout of H * num_envs samples is cut into
+    round(H * num_envs / minibatch_size) near-equal minibatches (256 x 150 / 3200 = 12)"""
+    update_epochs: int = 8
+    """mini-epochs over each rollout"""
+    gamma: float = 0.99
+    gae_lambda: float = 0.95
+    reward_scale: float = 0.01
+    """the env's reward is multiplied by this before GAE (rl_games reward_shaper scale_value)"""
+    clip_coef: float = 0.2
+    clip_vloss: bool = True
+    vf_coef: float = 4.0
+    """critic coefficient (rl_games critic_coef)"""
+    ent_coef: float = 0.0
+    bounds_loss_coef: float = 1e-4
+    max_grad_norm: float = 1.0
+    norm_adv: bool = True
+    normalize_obs: bool = True
+    normalize_value: bool = True
+
+
+# One source of truth for defaults: a preset is the Args above with a few fields replaced.
+PRESETS: dict[str, Args] = {
+    "cpu": Args(),
+    # Paper scale (Table A2): 16384 envs, minibatch 32768, on a GPU physics backend.
+    "paper": dataclasses.replace(Args(), preset="paper", num_envs=16384, minibatch_size=32768,
+                                 backend="warp", total_timesteps=30_000_000_000),
+}
+
+# Paper Table 3 rows -> StackEnv keyword arguments (CONTRACTS.md).
+CURRICULA: dict[str, dict] = {
+    "absolute": dict(reward_mode="absolute", stop_on="all", pad_inactive=False, order="fixed"),
+    "padded": dict(reward_mode="gated", stop_on="active", pad_inactive=True, order="fixed"),  # 1a
+    "fixed": dict(reward_mode="gated", stop_on="active", pad_inactive=False, order="fixed"),  # 1b
+    "staggered": dict(reward_mode="gated", stop_on="all", pad_inactive=False, order="fixed"),
+    "permute": dict(reward_mode="gated", stop_on="active", pad_inactive=False, order="permute"),  # 1c
+}
+# The baselines absolute and staggered have no stage curriculum: every object is active from the start.
+STAGED_CURRICULA = ("padded", "fixed", "permute")
+
+
+def _choices(name: str, value, allowed) -> None:
+    if value not in allowed:
+        raise ValueError(f"--{name} {value!r}: must be one of {', '.join(map(str, allowed))}")
+
+
+def validate(args: Args) -> None:
+    """Raise ValueError naming the bad value and what is allowed."""
+    _choices("curriculum", args.curriculum, tuple(CURRICULA))
+    _choices("shapes", args.shapes, ("cubes", "tetrominoes"))
+    _choices("backend", args.backend, ("cpu", "warp"))
+    _choices("lr-schedule", args.lr_schedule, ("fixed", "adaptive"))
+    _choices("preset", args.preset, tuple(PRESETS))
+    _choices("distance", args.distance, ("l1", "l2sq"))
+    _choices("start-noise", args.start_noise, ("release", "paper"))
+    if not 1 <= args.num_objects <= 6:
+        raise ValueError(f"--num-objects {args.num_objects}: must be 1 to 6")
+    if args.start_stage is not None:
+        if args.curriculum not in STAGED_CURRICULA:
+            raise ValueError(f"--start-stage {args.start_stage} with --curriculum {args.curriculum}: only the staged "
+                             f"curricula ({', '.join(STAGED_CURRICULA)}) have stages; {args.curriculum} trains with "
+                             f"all objects active")
+        if not 1 <= args.start_stage <= args.num_objects:
+            raise ValueError(f"--start-stage {args.start_stage}: must be 1 to --num-objects ({args.num_objects})")
+    for name in ("num_envs", "horizon", "episode_length", "minibatch_size", "update_epochs", "total_timesteps",
+                 "episodes", "bench_updates", "save_interval"):
+        if getattr(args, name) < 1:
+            raise ValueError(f"--{name.replace('_', '-')} {getattr(args, name)}: must be >= 1")
+    for name in ("horizon_curriculum", "torch_threads", "env_threads"):
+        if getattr(args, name) < 0:
+            raise ValueError(f"--{name.replace('_', '-')} {getattr(args, name)}: must be >= 0")
+    if not 0.0 < args.stage_threshold <= 1.0:
+        raise ValueError(f"--stage-threshold {args.stage_threshold}: must be in (0, 1]")
+    if args.hidden is not None and (len(args.hidden) == 0 or min(args.hidden) < 1):
+        raise ValueError(f"--hidden {args.hidden}: must be one or more positive layer widths")
+    if args.fixed_episode_length and args.horizon_curriculum == 0:
+        raise ValueError("--fixed-episode-length needs --horizon-curriculum > 0")
+    for stage in range(1, args.num_objects + 1):
+        h, e = horizon_for(args, stage), episode_length_for(args, stage)
+        if h > e:  # paper, Types of curriculum: "H must be smaller than the episode length"
+            what = f"--horizon-curriculum {args.horizon_curriculum} gives H = {h} at stage {stage}" \
+                if args.horizon_curriculum else f"--horizon {h}"
+            raise ValueError(f"{what}, which exceeds the episode length {e}: the rollout length H must not exceed "
+                             f"the episode length; pass --episode-length >= {h} or a smaller horizon")
+        if args.minibatch_size > h * args.num_envs:
+            raise ValueError(f"--minibatch-size {args.minibatch_size} exceeds the rollout of H * num_envs = "
+                             f"{h} * {args.num_envs} = {h * args.num_envs} samples (stage {stage})")
+    if args.eval is not None and args.resume is not None:
+        raise ValueError("--eval and --resume exclude each other")
+    if args.video is not None and args.eval is None:
+        raise ValueError(f"--video {args.video} needs --eval PATH")
+    if args.bench and (args.eval is not None or args.resume is not None):
+        raise ValueError("--bench runs a fresh training; it excludes --eval and --resume")
+
+
+def horizon_for(args: Args, stage: int) -> int:
+    return args.horizon_curriculum * stage if args.horizon_curriculum else args.horizon
+
+
+def episode_length_for(args: Args, stage: int) -> int:
+    if args.horizon_curriculum and not args.fixed_episode_length:
+        return args.horizon_curriculum * stage  # Table 4: episode length scales with H
+    return args.episode_length
+
+
+def default_hidden(args: Args) -> tuple[int, ...]:
+    if args.hidden is not None:
+        return tuple(args.hidden)
+    return (256,) * (4 if args.shapes == "tetrominoes" else 3)  # paper: one more layer for tetrominoes
+
+
+def first_stage(args: Args) -> int:
+    if args.curriculum not in STAGED_CURRICULA:
+        return args.num_objects
+    return 1 if args.start_stage is None else args.start_stage
+
+
+def parse_args(argv: Optional[list[str]] = None) -> Args:
+    """tyro over Args. The defaults come from --preset, or from the checkpoint's Args with --resume/--eval
+    (so a resumed run keeps its settings unless a flag overrides one)."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    pre = argparse.ArgumentParser(add_help=False, allow_abbrev=False)
+    pre.add_argument("--preset", default=None)
+    pre.add_argument("--resume", default=None)
+    pre.add_argument("--eval", default=None)
+    known, _ = pre.parse_known_args(argv)
+    checkpoint = known.resume or known.eval
+    if checkpoint is not None and known.preset is not None:
+        raise ValueError("--preset cannot be combined with --resume/--eval: the checkpoint's settings are the defaults")
+    if checkpoint is not None:
+        if not os.path.isfile(checkpoint):
+            raise ValueError(f"checkpoint {checkpoint!r} does not exist")
+        saved = torch.load(checkpoint, map_location="cpu", weights_only=False)["args"]
+        saved = {k: v for k, v in saved.items() if k in {f.name for f in dataclasses.fields(Args)}}
+        saved.update(resume=None, eval=None, video=None, bench=False)
+        if saved.get("hidden") is not None:
+            saved["hidden"] = tuple(saved["hidden"])
+        defaults = Args(**saved)
+    else:
+        if known.preset is not None and known.preset not in PRESETS:
+            raise ValueError(f"--preset {known.preset!r}: must be one of {', '.join(PRESETS)}")
+        defaults = PRESETS[known.preset or "cpu"]
+    import tyro
+
+    args = tyro.cli(Args, default=defaults, args=argv, description=__doc__.split("\n\n")[0])
+    validate(args)
+    return args
+
+
+# ----------------------------------------------------------------------------------------------
+# torch.distributed helpers (all are no-ops in a single process)
+# ----------------------------------------------------------------------------------------------
+def dist_on() -> bool:
+    return dist.is_available() and dist.is_initialized()
+
+
+def world_size() -> int:
+    return dist.get_world_size() if dist_on() else 1
+
+
+def all_reduce_(t: torch.Tensor, op=None) -> torch.Tensor:
+    if dist_on():
+        dist.all_reduce(t, op=op or dist.ReduceOp.SUM)
+    return t
+
+
+def all_gather_rows(x: torch.Tensor) -> torch.Tensor:
+    """Concatenate every rank's [k_r, F] rows in rank order (k_r may differ between ranks)."""
+    if not dist_on():
+        return x
+    sizes = [torch.zeros(1, dtype=torch.long, device=x.device) for _ in range(world_size())]
+    dist.all_gather(sizes, torch.tensor([x.shape[0]], device=x.device))
+    k_max = max(int(s) for s in sizes)
+    padded = torch.zeros(k_max, *x.shape[1:], dtype=x.dtype, device=x.device)
+    padded[: x.shape[0]] = x
+    chunks = [torch.empty_like(padded) for _ in range(world_size())]
+    dist.all_gather(chunks, padded)
+    return torch.cat([c[: int(s)] for c, s in zip(chunks, sizes)])
+
+
+def all_reduce_grads(params: list[nn.Parameter]) -> None:
+    """Average gradients over ranks with one flat all-reduce."""
+    if not dist_on():
+        return
+    grads = [p.grad for p in params if p.grad is not None]
+    flat = torch.cat([g.reshape(-1) for g in grads])
+    dist.all_reduce(flat)
+    flat /= world_size()
+    offset = 0
+    for g in grads:
+        g.copy_(flat[offset: offset + g.numel()].view_as(g))
+        offset += g.numel()
+
+
+# ----------------------------------------------------------------------------------------------
+# The agent: shared MLP trunk (ELU), Gaussian head with state-independent log-std, running normalisers
+# ----------------------------------------------------------------------------------------------
+class RunningMeanStd(nn.Module):
+    """Running mean and variance of a stream of batches (parallel-variance update), reduced over ranks."""
+
+    def __init__(self, shape: tuple[int, ...], epsilon: float = 1e-5, clip: Optional[float] = 5.0):
+        super().__init__()
+        self.epsilon, self.clip = epsilon, clip
+        self.register_buffer("mean", torch.zeros(shape, dtype=torch.float64))
+        self.register_buffer("var", torch.ones(shape, dtype=torch.float64))
+        self.register_buffer("count", torch.tensor(1e-4, dtype=torch.float64))
+
+    @torch.no_grad()
+    def update(self, x: torch.Tensor) -> None:
+        k = self.mean.numel()
+        x = x.reshape(-1, k).double()
+        stats = torch.cat([x.new_tensor([x.shape[0]]), x.sum(0), (x * x).sum(0)])
+        all_reduce_(stats)
+        n = stats[0]
+        mean = (stats[1: 1 + k] / n).view_as(self.mean)
+        var = (stats[1 + k:] / n).view_as(self.mean) - mean * mean
+        delta, total = mean - self.mean, self.count + n
+        m2 = self.var * self.count + var.clamp_min(0.0) * n + delta * delta * self.count * n / total
+        self.mean += delta * n / total
+        self.var.copy_(m2 / total)
+        self.count.copy_(total)
+
+    def normalize(self, x: torch.Tensor) -> torch.Tensor:
+        y = (x - self.mean.float()) / torch.sqrt(self.var.float() + self.epsilon)
+        return y if self.clip is None else y.clamp(-self.clip, self.clip)
+
+    def denormalize(self, y: torch.Tensor) -> torch.Tensor:
+        return y * torch.sqrt(self.var.float() + self.epsilon) + self.mean.float()
+
+
+class Agent(nn.Module):
+    """Actor-critic with a shared trunk (rl_games' separate=False). The critic outputs a normalised value;
+    get_value and get_action_and_value return it denormalised. Normalisers are submodules (in state_dict)."""
+
+    def __init__(self, obs_dim: int, action_space: gym.spaces.Space, hidden=(256, 256, 256),
+                 normalize_obs: bool = True, normalize_value: bool = True):
+        super().__init__()
+        layers, width = [], obs_dim
+        for h in hidden:
+            layers += [nn.Linear(width, h), nn.ELU()]
+            width = h
+        self.trunk = nn.Sequential(*layers)
+        self.critic = nn.Linear(width, 1)
+        self.continuous = isinstance(action_space, gym.spaces.Box)
+        if self.continuous:
+            act_dim = int(np.prod(action_space.shape))
+            self.actor_mean = nn.Linear(width, act_dim)
+            self.actor_logstd = nn.Parameter(torch.zeros(act_dim))  # REFERENCE.md: log-std initialised at 0
+        elif isinstance(action_space, gym.spaces.Discrete):
+            self.actor_logits = nn.Linear(width, int(action_space.n))
+        else:
+            raise ValueError(f"action space {action_space}: must be gymnasium Box or Discrete")
+        for m in self.modules():  # rl_games 'default' initialiser: torch's weights, zero biases
+            if isinstance(m, nn.Linear):
+                nn.init.zeros_(m.bias)
+        self.obs_rms = RunningMeanStd((obs_dim,)) if normalize_obs else None
+        self.value_rms = RunningMeanStd((), clip=None) if normalize_value else None
+
+    def _trunk(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.trunk(self.obs_rms.normalize(obs) if self.obs_rms is not None else obs)
+
+    def _dist(self, z: torch.Tensor):
+        if self.continuous:
+            mu = self.actor_mean(z)
+            return Normal(mu, self.actor_logstd.exp().expand_as(mu), validate_args=False), mu
+        return Categorical(logits=self.actor_logits(z), validate_args=False), None
+
+    def _logprob_entropy(self, d, action):
+        if self.continuous:
+            return d.log_prob(action).sum(-1), d.entropy().sum(-1)
+        return d.log_prob(action.long()), d.entropy()
+
+    def denormalize_value(self, v: torch.Tensor) -> torch.Tensor:
+        return self.value_rms.denormalize(v) if self.value_rms is not None else v
+
+    def normalize_value(self, v: torch.Tensor) -> torch.Tensor:
+        return self.value_rms.normalize(v) if self.value_rms is not None else v
+
+    def get_value(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.denormalize_value(self.critic(self._trunk(obs)).squeeze(-1))
+
+    def get_action_and_value(self, obs: torch.Tensor, action: Optional[torch.Tensor] = None,
+                             deterministic: bool = False):
+        z = self._trunk(obs)
+        d, mu = self._dist(z)
+        if action is None:
+            if deterministic:
+                action = mu if self.continuous else d.logits.argmax(-1)
+            else:
+                action = d.sample()
+        logprob, entropy = self._logprob_entropy(d, action)
+        return action, logprob, entropy, self.denormalize_value(self.critic(z).squeeze(-1))
+
+    def evaluate_actions(self, obs: torch.Tensor, action: torch.Tensor):
+        """For the update: (logprob, entropy, normalised value, action mean or None)."""
+        z = self._trunk(obs)
+        d, mu = self._dist(z)
+        logprob, entropy = self._logprob_entropy(d, action)
+        return logprob, entropy, self.critic(z).squeeze(-1), mu
+
+
+# ----------------------------------------------------------------------------------------------
+# GAE and the PPO update (the project's only PPO update; maze_toy.py uses it with a Discrete head)
+# ----------------------------------------------------------------------------------------------
+def compute_gae(rewards: torch.Tensor, values: torch.Tensor, dones: torch.Tensor, next_value: torch.Tensor,
+                gamma: float, gae_lambda: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """GAE over [T, N]. dones[t]: the episode ended at step t, so V of the next row (a new episode after the
+    env's same-step autoreset) is not bootstrapped. Time-limit bootstrapping is the caller's: it adds
+    gamma * V(final_obs) to rewards at truncated steps."""
+    nonterminal = 1.0 - dones.float()
+    advantages = torch.zeros_like(rewards)
+    last = torch.zeros_like(next_value)
+    for t in reversed(range(rewards.shape[0])):
+        next_v = next_value if t == rewards.shape[0] - 1 else values[t + 1]
+        delta = rewards[t] + gamma * next_v * nonterminal[t] - values[t]
+        last = delta + gamma * gae_lambda * nonterminal[t] * last
+        advantages[t] = last
+    return advantages, advantages + values
+
+
+def _global_mean_std(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    s = all_reduce_(torch.stack([x.new_tensor(float(x.numel())), x.sum(), (x * x).sum()]).double())
+    mean = s[1] / s[0]
+    std = torch.sqrt((s[2] / s[0] - mean * mean).clamp_min(0.0) * s[0] / (s[0] - 1).clamp_min(1.0))
+    return mean.float(), std.float()
+
+
+def bounds_loss(mu: Optional[torch.Tensor], soft_bound: float = 1.1) -> torch.Tensor:
+    """rl_games' penalty on action means outside [-1.1, 1.1] (the env clips actions to [-1, 1])."""
+    if mu is None:
+        return torch.zeros(())
+    return ((mu - soft_bound).clamp_min(0.0) ** 2 + (mu + soft_bound).clamp_max(0.0) ** 2).sum(-1).mean()
+
+
+def ppo_update(agent: Agent, optimizer: torch.optim.Optimizer, batch: dict[str, torch.Tensor], *,
+               update_epochs: int, minibatch_size: int, clip_coef: float = 0.2, vf_coef: float = 4.0,
+               ent_coef: float = 0.0, bounds_loss_coef: float = 1e-4, max_grad_norm: float = 1.0,
+               clip_vloss: bool = True, norm_adv: bool = True, kl_threshold: Optional[float] = None
+               ) -> dict[str, float]:
+    """update_epochs passes over the flat batch (this rank's samples) in minibatches, gradients averaged over
+    ranks. Value normaliser: updated with the batch's returns first, and the value loss is taken in normalised
+    units. Observation normaliser: updated with the batch's observations last, so that the log-probs stored
+    during the rollout and the first epoch see the same normalisation. kl_threshold: rl_games' adaptive
+    learning rate (divide by 1.5 when the epoch's KL > 2 * threshold, multiply by 1.5 when < threshold / 2)."""
+    obs, actions, old_logprobs = batch["obs"], batch["actions"], batch["logprobs"]
+    advantages, returns, old_values = batch["advantages"], batch["returns"], batch["values"]
+    n = obs.shape[0]
+    if norm_adv:
+        mean, std = _global_mean_std(advantages)
+        advantages = (advantages - mean) / (std + 1e-8)
+    if agent.value_rms is not None:
+        agent.value_rms.update(returns)
+    old_v, ret = agent.normalize_value(old_values), agent.normalize_value(returns)
+    params = [p for p in agent.parameters() if p.requires_grad]
+    num_minibatches = max(1, round(n / minibatch_size))
+    sums = collections.defaultdict(lambda: torch.zeros((), device=obs.device))
+    for _ in range(update_epochs):
+        epoch_kl = torch.zeros((), device=obs.device)
+        for idx in torch.randperm(n, device=obs.device).tensor_split(num_minibatches):
+            logprob, entropy, v, mu = agent.evaluate_actions(obs[idx], actions[idx])
+            logratio = logprob - old_logprobs[idx]
+            ratio = logratio.exp()
+            mb_adv = advantages[idx]
+            pg_loss = torch.max(-mb_adv * ratio, -mb_adv * ratio.clamp(1 - clip_coef, 1 + clip_coef)).mean()
+            v_err = (v - ret[idx]) ** 2
+            if clip_vloss:
+                v_clipped = old_v[idx] + (v - old_v[idx]).clamp(-clip_coef, clip_coef)
+                v_err = torch.max(v_err, (v_clipped - ret[idx]) ** 2)
+            v_loss = 0.5 * v_err.mean()
+            b_loss = bounds_loss(mu).to(v_loss.device)
+            loss = pg_loss + vf_coef * v_loss - ent_coef * entropy.mean() + bounds_loss_coef * b_loss
+            optimizer.zero_grad(set_to_none=False)
+            loss.backward()
+            all_reduce_grads(params)
+            nn.utils.clip_grad_norm_(params, max_grad_norm)
+            optimizer.step()
+            with torch.no_grad():
+                kl = ((ratio - 1) - logratio).mean()
+                epoch_kl += kl / num_minibatches
+                for k, val in (("policy_loss", pg_loss), ("value_loss", v_loss), ("entropy", entropy.mean()),
+                               ("bounds_loss", b_loss), ("approx_kl", kl),
+                               ("clipfrac", ((ratio - 1).abs() > clip_coef).float().mean())):
+                    sums[k] += val.detach()
+        if kl_threshold is not None:
+            kl_all = float(all_reduce_(epoch_kl.clone())) / world_size()
+            for group in optimizer.param_groups:
+                if kl_all > 2.0 * kl_threshold:
+                    group["lr"] = max(group["lr"] / 1.5, 1e-6)
+                elif kl_all < 0.5 * kl_threshold:
+                    group["lr"] = min(group["lr"] * 1.5, 1e-2)
+    if agent.obs_rms is not None:
+        agent.obs_rms.update(obs)
+    steps = update_epochs * num_minibatches
+    stats = {k: float(v) / steps for k, v in sums.items()}
+    var_y = returns.var()
+    stats["explained_variance"] = float("nan") if var_y == 0 else float(1 - (returns - old_values).var() / var_y)
+    stats["learning_rate"] = optimizer.param_groups[0]["lr"]
+    stats["num_minibatches"] = num_minibatches
+    return stats
+
+
+# ----------------------------------------------------------------------------------------------
+# The stage curriculum (paper, Types of curriculum)
+# ----------------------------------------------------------------------------------------------
+class StageCurriculum:
+    """Stage S = number of active objects. The success of each finished episode of stage S enters a window
+    of the last `window` (= num_envs) such episodes; S advances when the window is full and its mean reaches
+    `threshold` (paper: 90 %). Episodes of an older stage still finishing after an advance are ignored.
+    Checked once per update on statistics gathered from every rank, so all ranks advance together."""
+
+    def __init__(self, stage: int, max_stage: int, window: int, threshold: float, enabled: bool = True):
+        self.stage, self.max_stage, self.threshold, self.enabled = stage, max_stage, threshold, enabled
+        self.successes: collections.deque[float] = collections.deque(maxlen=window)
+
+    def record(self, stages: torch.Tensor, successes: torch.Tensor) -> None:
+        mine = stages.round().long() == self.stage
+        self.successes.extend(successes[mine].float().tolist())
+
+    @property
+    def full(self) -> bool:
+        return len(self.successes) == self.successes.maxlen
+
+    @property
+    def success_rate(self) -> float:
+        return sum(self.successes) / len(self.successes) if self.successes else float("nan")
+
+    def maybe_advance(self) -> bool:
+        if self.enabled and self.stage < self.max_stage and self.full and self.success_rate >= self.threshold:
+            self.stage += 1
+            self.successes.clear()
+            return True
+        return False
+
+    def state_dict(self) -> dict:
+        return {"stage": self.stage, "successes": list(self.successes)}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.stage = int(state["stage"])
+        self.successes.clear()
+        self.successes.extend(state["successes"])
+
+
+# ----------------------------------------------------------------------------------------------
+# Environment, devices, checkpoints
+# ----------------------------------------------------------------------------------------------
+def make_env(args: Args, num_envs: int, seed: int, device: str, nthread: int):
+    """StackEnv with the keyword arguments of the chosen curriculum (CURRICULA)."""
+    from stack_env import StackEnv
+
+    return StackEnv(num_envs, num_objects=args.num_objects, seed=seed, shape=args.shapes,
+                    random_orientation=args.random_orientation, episode_length=episode_length_for(args, 1),
+                    grasp_scale=args.grasp_scale, distance=args.distance, start_noise=args.start_noise,
+                    backend=args.backend, device=device, nthread=nthread, **CURRICULA[args.curriculum])
+
+
+EnvFn = Callable[..., object]
+
+
+def setup_distributed(args: Args) -> tuple[int, int, int]:
+    """(rank, world size, local rank) under torchrun; (0, 1, 0) otherwise."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    rank, local_rank = int(os.environ.get("RANK", "0")), int(os.environ.get("LOCAL_RANK", "0"))
+    if world > 1 and not dist_on():
+        use_cuda = resolve_device(args, local_rank).startswith("cuda")
+        if use_cuda:
+            torch.cuda.set_device(local_rank)
+        dist.init_process_group(backend="nccl" if use_cuda else "gloo")
+    return rank, world, local_rank
+
+
+def resolve_device(args: Args, local_rank: int) -> str:
+    if args.device != "auto":
+        return args.device
+    return f"cuda:{local_rank}" if args.backend == "warp" else "cpu"
+
+
+def cpu_share(requested: int) -> int:
+    per_node = int(os.environ.get("LOCAL_WORLD_SIZE", "1"))
+    return requested or max(1, (os.cpu_count() or 1) // per_node)
+
+
+def rng_state(device: torch.device) -> dict:
+    state = {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate()}
+    if device.type == "cuda":
+        state["cuda"] = torch.cuda.get_rng_state(device)
+    return state
+
+
+def set_rng_state(state: dict, device: torch.device) -> None:
+    torch.set_rng_state(state["torch"])
+    np.random.set_state(state["numpy"])
+    random.setstate(state["python"])
+    if "cuda" in state and device.type == "cuda":
+        torch.cuda.set_rng_state(state["cuda"], device)
+
+
+def save_atomic(obj: dict, path: Path) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(obj, tmp)
+    os.replace(tmp, path)  # a reader never sees a half-written checkpoint
+
+
+def _to_cpu(x):
+    if isinstance(x, torch.Tensor):
+        return x.detach().cpu()
+    if isinstance(x, dict):
+        return {k: _to_cpu(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return type(x)(_to_cpu(v) for v in x)
+    return x
+
+
+class GracefulStop:
+    """First Ctrl-C (or SIGTERM): finish the current update, save last.pt and exit. Second: abort."""
+
+    def __init__(self):
+        self.requested, self._old = False, {}
+        if threading_main():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                self._old[sig] = signal.signal(sig, self._handler)
+
+    def _handler(self, signum, frame):
+        if self.requested:
+            raise KeyboardInterrupt
+        self.requested = True
+        print("\n[ppo] stop requested: finishing this update, saving last.pt (Ctrl-C again aborts)", flush=True)
+
+    def restore(self):
+        for sig, old in self._old.items():
+            signal.signal(sig, old)
+
+
+def threading_main() -> bool:
+    import threading
+
+    return threading.current_thread() is threading.main_thread()
+
+
+class Timer:
+    """Accumulated wall time per phase; synchronises CUDA so GPU work is charged to the right phase."""
+
+    def __init__(self, device: torch.device):
+        self.device, self.totals = device, collections.defaultdict(float)
+
+    @contextlib.contextmanager
+    def __call__(self, name: str):
+        self._sync()
+        t0 = time.perf_counter()
+        yield
+        self._sync()
+        self.totals[name] += time.perf_counter() - t0
+
+    def _sync(self):
+        if self.device.type == "cuda":
+            torch.cuda.synchronize(self.device)
+
+
+def fmt_time(seconds: float) -> str:
+    if not math.isfinite(seconds):
+        return "?"
+    s = int(seconds)
+    return f"{s // 3600}:{s % 3600 // 60:02d}:{s % 60:02d}"
+
+
+# ----------------------------------------------------------------------------------------------
+# Rollout
+# ----------------------------------------------------------------------------------------------
+def collect_rollout(agent: Agent, env, obs: torch.Tensor, horizon: int, args: Args, timer: Timer) -> dict:
+    """H steps of every env. Returns the flat PPO batch, the next observation and the finished episodes
+    as a [k, F] tensor with columns `episode_keys` (infos["episode"] of CONTRACTS.md)."""
+    n, dev = env.num_envs, obs.device
+    buf = {"obs": torch.zeros(horizon, n, obs.shape[1], device=dev),
+           "actions": torch.zeros(horizon, n, *env.single_action_space.shape, device=dev)}
+    for k in ("logprobs", "values", "rewards", "dones"):
+        buf[k] = torch.zeros(horizon, n, device=dev)
+    ep_mask = torch.zeros(horizon, n, dtype=torch.bool, device=dev)
+    ep_buf: dict[str, torch.Tensor] = {}
+    sim_resets = 0
+    for t in range(horizon):
+        with timer("inference"), torch.no_grad():
+            action, logprob, _, value = agent.get_action_and_value(obs)
+        buf["obs"][t], buf["actions"][t], buf["logprobs"][t], buf["values"][t] = obs, action, logprob, value
+        with timer("env"):
+            obs, reward, terminated, truncated, infos = env.step(action)
+        reward = reward.to(dev).float() * args.reward_scale
+        bootstrap = (truncated & ~terminated).nonzero().squeeze(1)
+        if bootstrap.numel():  # time limit: bootstrap through truncation, not through termination
+            with timer("inference"), torch.no_grad():
+                reward[bootstrap] += args.gamma * agent.get_value(infos["final_obs"][bootstrap])
+        buf["rewards"][t], buf["dones"][t] = reward, (terminated | truncated).float()
+        if "episode" in infos:
+            for k, v in infos["episode"].items():
+                if k not in ep_buf:
+                    ep_buf[k] = torch.zeros(horizon, n, device=dev)
+                ep_buf[k][t] = v
+            ep_buf.setdefault("_t", torch.zeros(horizon, n, device=dev))[t] = t  # for time order across ranks
+            ep_mask[t] = infos["_episode"]
+        sim_resets += int(infos.get("sim_resets", 0))
+    keys = sorted(ep_buf)
+    episodes = torch.stack([ep_buf[k][ep_mask] for k in keys], 1) if keys else torch.zeros(0, 0, device=dev)
+    return {"buf": buf, "next_obs": obs, "episodes": episodes, "episode_keys": keys, "sim_resets": sim_resets}
+
+
+def episode_summary(episodes: torch.Tensor, keys: list[str]) -> dict[str, float]:
+    """Means over finished episodes, plus success per stage ('success_stage_<S>')."""
+    out: dict[str, float] = {"episodes": float(episodes.shape[0])}
+    if episodes.shape[0] == 0 or not keys:
+        return out
+    cols = dict(zip(keys, episodes.T))
+    for k, v in cols.items():
+        if not k.startswith("_") and k != "stage":
+            out[k] = float(v.mean())
+    if "stage" in cols and "success" in cols:
+        for s in cols["stage"].round().long().unique().tolist():
+            out[f"success_stage_{s}"] = float(cols["success"][cols["stage"].round().long() == s].mean())
+    return out
+
+
+# ----------------------------------------------------------------------------------------------
+# Training
+# ----------------------------------------------------------------------------------------------
+def train(args: Args, env_fn: EnvFn = make_env) -> dict:
+    """Train (or benchmark with args.bench). Returns {"agent", "curriculum", "history", "run_dir", "bench"}."""
+    validate(args)
+    rank, world, local_rank = setup_distributed(args)
+    if args.num_envs % world or args.minibatch_size % world:
+        raise ValueError(f"--num-envs {args.num_envs} and --minibatch-size {args.minibatch_size} must be "
+                         f"divisible by the number of processes ({world})")
+    torch.set_num_threads(cpu_share(args.torch_threads))
+    device_name = resolve_device(args, local_rank)
+    local_envs = args.num_envs // world
+    random.seed(args.seed + rank)
+    np.random.seed(args.seed + rank)
+    torch.manual_seed(args.seed)  # the same initial network on every rank
+    env_seed = args.seed + 10_000 * rank
+    env = env_fn(args, num_envs=local_envs, seed=env_seed, device=device_name, nthread=cpu_share(args.env_threads))
+    device = torch.device(env.device)
+    agent = Agent(env.obs_dim, env.single_action_space, hidden=default_hidden(args),
+                  normalize_obs=args.normalize_obs, normalize_value=args.normalize_value).to(device)
+    optimizer = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-8)
+    torch.manual_seed(args.seed + rank)  # per-rank sampling from here on
+    curriculum = StageCurriculum(first_stage(args), args.num_objects, window=args.num_envs,
+                                 threshold=args.stage_threshold, enabled=args.curriculum in STAGED_CURRICULA)
+    global_step, update, elapsed_before, best_score = 0, 0, 0.0, (-1, -1.0)
+    obs = None
+    ckpt = torch.load(args.resume, map_location="cpu", weights_only=False) if args.resume else None
+    if ckpt is not None:
+        agent.load_state_dict(ckpt["agent"])
+        optimizer.load_state_dict(ckpt["optimizer"])
+        curriculum.load_state_dict(ckpt["curriculum"])
+        global_step, update, elapsed_before = ckpt["global_step"], ckpt["update"], ckpt["elapsed"]
+        best_score = tuple(ckpt["best_score"])
+    if dist_on():  # guard: every rank starts from rank 0's parameters and buffers
+        for t in list(agent.parameters()) + list(agent.buffers()):
+            dist.broadcast(t.data, src=0)
+    env.set_active_objects(curriculum.stage)
+    env.episode_length = episode_length_for(args, curriculum.stage)
+    if ckpt is not None:
+        obs = restore_rank_state(ckpt, rank, world, env, device)
+    if obs is None:
+        obs, _ = env.reset(seed=env_seed if ckpt is None else env_seed + global_step)
+
+    run_dir, writer = None, None
+    if rank == 0 and not args.bench:
+        run_dir = Path(args.resume).parent if args.resume else Path(args.runs_dir) / (
+            args.run_name or f"{args.exp_name}__{args.curriculum}__{args.seed}__{int(time.time())}")
+        run_dir.mkdir(parents=True, exist_ok=True)
+        from torch.utils.tensorboard import SummaryWriter
+
+        writer = SummaryWriter(str(run_dir), purge_step=global_step if ckpt is not None else None)
+        writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" +
+                        "\n".join(f"|{k}|{v}|" for k, v in asdict(args).items()) + f"\n|world_size|{world}|")
+
+    def checkpoint(name: str) -> None:
+        ranks = [None] * world if rank == 0 else None
+        mine = _to_cpu({"rng": rng_state(device), "next_obs": obs,
+                        "env": env.state_dict() if hasattr(env, "state_dict") else None})
+        if dist_on():
+            dist.gather_object(mine, ranks, dst=0)
+        else:
+            ranks = [mine]
+        if rank == 0 and run_dir is not None:
+            save_atomic({"args": asdict(args), "agent": agent.state_dict(), "optimizer": optimizer.state_dict(),
+                         "curriculum": curriculum.state_dict(), "global_step": global_step, "update": update,
+                         "elapsed": elapsed_before + time.time() - start, "best_score": list(best_score),
+                         "world_size": world, "ranks": ranks}, run_dir / name)
+
+    timer = Timer(device)
+    total_timesteps = args.total_timesteps
+    if args.bench:
+        total_timesteps = (1 + args.bench_updates) * horizon_for(args, curriculum.stage) * args.num_envs
+    stopper = GracefulStop()
+    history: list[dict] = []
+    start, step0, env_time0 = time.time(), global_step, 0.0
+    bench_start, bench_step0 = None, 0
+    try:
+        while global_step < total_timesteps:
+            if args.bench and update == 1:  # the first update is warm-up
+                timer.totals.clear()
+                bench_start, bench_step0 = time.perf_counter(), global_step
+            horizon = horizon_for(args, curriculum.stage)
+            agent.eval()
+            roll = collect_rollout(agent, env, obs, horizon, args, timer)
+            obs, b = roll["next_obs"], roll["buf"]
+            with timer("update"):
+                with torch.no_grad():
+                    next_value = agent.get_value(obs)
+                advantages, returns = compute_gae(b["rewards"], b["values"], b["dones"], next_value,
+                                                  args.gamma, args.gae_lambda)
+                batch = {k: b[k].reshape(horizon * local_envs, *b[k].shape[2:])
+                         for k in ("obs", "actions", "logprobs", "values")}
+                batch["advantages"], batch["returns"] = advantages.reshape(-1), returns.reshape(-1)
+                agent.train()
+                stats = ppo_update(agent, optimizer, batch, update_epochs=args.update_epochs,
+                                   minibatch_size=args.minibatch_size // world, clip_coef=args.clip_coef,
+                                   vf_coef=args.vf_coef, ent_coef=args.ent_coef,
+                                   bounds_loss_coef=args.bounds_loss_coef, max_grad_norm=args.max_grad_norm,
+                                   clip_vloss=args.clip_vloss, norm_adv=args.norm_adv,
+                                   kl_threshold=args.kl_threshold if args.lr_schedule == "adaptive" else None)
+            global_step += horizon * args.num_envs
+            update += 1
+            keys = roll["episode_keys"]
+            episodes = all_gather_rows(roll["episodes"])
+            if "_t" in keys:  # every rank's episodes in the order they finished (stable: rank order on ties)
+                episodes = episodes[torch.sort(episodes[:, keys.index("_t")], stable=True).indices]
+            sim_resets = int(all_reduce_(torch.tensor([roll["sim_resets"]], device=device))[0])
+            if "stage" in keys and "success" in keys:
+                curriculum.record(episodes[:, keys.index("stage")], episodes[:, keys.index("success")])
+            stage, window_rate, window_n = curriculum.stage, curriculum.success_rate, len(curriculum.successes)
+            window_full = curriculum.full
+            if curriculum.maybe_advance():  # takes effect at each env's next reset (CONTRACTS.md)
+                env.set_active_objects(curriculum.stage)
+                env.episode_length = episode_length_for(args, curriculum.stage)
+            now = time.time()
+            elapsed = elapsed_before + now - start
+            sps = (global_step - step0) / max(now - start, 1e-9)
+            env_time = timer.totals["env"] - env_time0
+            env_time0 = timer.totals["env"]
+            record = {"update": update, "global_step": global_step, "stage": stage, "next_stage": curriculum.stage,
+                      "horizon": horizon, "success_window": window_rate, "sps": sps,
+                      "env_sps": horizon * args.num_envs / max(env_time, 1e-9) / world, "sim_resets": sim_resets,
+                      "episode_length_limit": episode_length_for(args, stage), **stats,
+                      **episode_summary(episodes, keys)}
+            history.append(record)
+            if writer is not None:
+                log_update(writer, record, global_step)
+            if rank == 0 and not args.bench:
+                print(f"[ppo] step {global_step:,}/{total_timesteps:,} | SPS {sps:,.0f} | stage {stage}/"
+                      f"{args.num_objects} | success {window_rate:.2f} ({window_n} ep) | ep_len "
+                      f"{record.get('l', float('nan')):.1f} | H {horizon} | elapsed {fmt_time(elapsed)} | ETA "
+                      f"{fmt_time((total_timesteps - global_step) / max(sps, 1e-9))}"
+                      + (f" | -> stage {curriculum.stage}" if curriculum.stage != stage else ""), flush=True)
+            if args.bench:
+                continue
+            if window_full and (stage, window_rate) > best_score:  # best by success at the highest stage
+                best_score = (stage, window_rate)
+                checkpoint("best.pt")
+            stop = all_reduce_(torch.tensor([float(stopper.requested)], device=device), dist.ReduceOp.MAX
+                               if dist_on() else None)
+            if bool(stop[0]):
+                checkpoint("last.pt")
+                if rank == 0:
+                    print(f"[ppo] saved {run_dir / 'last.pt'}; resume with --resume {run_dir / 'last.pt'}")
+                break
+            if update % args.save_interval == 0:
+                checkpoint("last.pt")
+        else:
+            if not args.bench:
+                checkpoint("final.pt")
+                checkpoint("last.pt")
+    finally:
+        stopper.restore()
+        if writer is not None:
+            writer.close()
+    bench = None
+    if args.bench:
+        bench = bench_report(args, agent, timer, time.perf_counter() - bench_start, global_step - bench_step0,
+                             local_envs, device, world, rank)
+    if dist_on():
+        dist.barrier()
+    return {"agent": agent, "curriculum": curriculum, "history": history, "run_dir": run_dir, "bench": bench}
+
+
+def restore_rank_state(ckpt: dict, rank: int, world: int, env, device: torch.device) -> Optional[torch.Tensor]:
+    """This rank's RNG and env state from the checkpoint; None (fresh episodes) if that is impossible."""
+    ranks = ckpt.get("ranks") or []
+    if ckpt.get("world_size") != world or rank >= len(ranks):
+        print(f"[ppo] warning: checkpoint written by {ckpt.get('world_size')} processes, resuming with {world}: "
+              f"environments restart with fresh episodes and new RNG streams", flush=True)
+        return None
+    state = ranks[rank]
+    set_rng_state(state["rng"], device)
+    if state["env"] is None or not hasattr(env, "load_state_dict"):
+        print("[ppo] warning: the environment has no state_dict()/load_state_dict(): environments restart with "
+              "fresh episodes, so the resumed run will not match an uninterrupted one exactly", flush=True)
+        return None
+    env.load_state_dict(state["env"])
+    return state["next_obs"].to(device)
+
+
+# TensorBoard tag of each per-update record entry; reward/<term> and success_stage_<S> are added as they come.
+TB_TAGS = {"stage": "curriculum/stage", "success_window": "curriculum/success_window", "horizon": "charts/horizon",
+           "episode_length_limit": "charts/episode_length_limit", "sps": "charts/SPS", "env_sps": "charts/env_SPS",
+           "sim_resets": "charts/sim_resets", "episodes": "charts/episodes", "learning_rate": "charts/learning_rate",
+           "r": "charts/episodic_return", "l": "charts/episodic_length", "success": "charts/success",
+           "ee_to_object": "charts/ee_to_object", "policy_loss": "losses/policy_loss",
+           "value_loss": "losses/value_loss", "entropy": "losses/entropy", "approx_kl": "losses/approx_kl",
+           "clipfrac": "losses/clipfrac", "explained_variance": "losses/explained_variance",
+           "bounds_loss": "losses/bounds_loss"}
+
+
+def log_update(writer, record: dict, step: int) -> None:
+    for k, v in record.items():
+        tag = TB_TAGS.get(k) or (k if k.startswith("reward/") else f"charts/{k}" if k.startswith("success_stage_")
+                                 else None)
+        if tag is not None and isinstance(v, (int, float)) and math.isfinite(v):
+            writer.add_scalar(tag, v, step)
+
+
+# ----------------------------------------------------------------------------------------------
+# Benchmark report
+# ----------------------------------------------------------------------------------------------
+def mlp_flops_per_sample(agent: Agent) -> tuple[int, int]:
+    """(forward, backward) multiply-add FLOPs of the Linear layers per sample: forward 2*in*out per layer,
+    backward 4*in*out (input and weight gradients), except no input gradient for the first layer."""
+    fwd = bwd = 0
+    for i, m in enumerate(x for x in agent.modules() if isinstance(x, nn.Linear)):
+        fwd += 2 * m.in_features * m.out_features
+        bwd += (2 if i == 0 else 4) * m.in_features * m.out_features
+    return fwd, bwd
+
+
+def matmul_gflops(m: int, k: int, n: int, device: torch.device, seconds: float = 0.5) -> float:
+    a, w = torch.randn(m, k, device=device), torch.randn(k, n, device=device)
+    timer, reps = Timer(device), 0
+    for _ in range(3):
+        a @ w
+    with timer("mm"):
+        t0 = time.perf_counter()
+        while time.perf_counter() - t0 < seconds:
+            a @ w
+            reps += 1
+    return 2.0 * m * k * n * reps / timer.totals["mm"] / 1e9
+
+
+def bench_report(args: Args, agent: Agent, timer: Timer, wall: float, steps: int, local_envs: int,
+                 device: torch.device, world: int, rank: int) -> dict:
+    t = dict(timer.totals)
+    t["other"] = max(wall - t.get("env", 0) - t.get("inference", 0) - t.get("update", 0), 0.0)
+    local_samples = steps // world
+    fwd, bwd = mlp_flops_per_sample(agent)
+    update_flops = args.update_epochs * local_samples * (fwd + bwd)
+    update_gflops = update_flops / max(t.get("update", 0), 1e-9) / 1e9
+    width = default_hidden(args)[0]
+    mb = max(1, args.minibatch_size // world)
+    ref = matmul_gflops(mb, width, width, device)
+    out = {"sps": steps / wall, "wall": wall, "steps": steps, "times": t, "update_gflops": update_gflops,
+           "matmul_gflops": ref}
+    if rank == 0:
+        print(f"\nbench: {args.num_envs} envs x H {horizon_for(args, first_stage(args))}, {args.bench_updates} "
+              f"timed updates ({steps:,} samples), {world} process(es), device {device}, "
+              f"torch threads {torch.get_num_threads()}, network {default_hidden(args)}")
+        print(f"{'phase':<12}{'seconds':>10}{'share':>9}{'us/sample':>12}")
+        for name in ("env", "inference", "update", "other"):
+            print(f"{name:<12}{t.get(name, 0):>10.2f}{t.get(name, 0) / wall:>9.1%}"
+                  f"{t.get(name, 0) / steps * 1e6 * world:>12.2f}")
+        print(f"{'total':<12}{wall:>10.2f}{1:>9.0%}{wall / steps * 1e6 * world:>12.2f}")
+        print(f"end-to-end SPS: {steps / wall:,.0f}   env-only SPS: {steps / max(t.get('env', 0), 1e-9):,.0f}")
+        print(f"update: {update_flops / 1e9:,.1f} GFLOP ({(fwd + bwd) / 1e6:.2f} MFLOP/sample/epoch x "
+              f"{args.update_epochs} epochs) in {t.get('update', 0):.2f} s = {update_gflops:.1f} GFLOP/s; "
+              f"float32 matmul [{mb}x{width}]@[{width}x{width}]: {ref:.1f} GFLOP/s; ratio {update_gflops / ref:.2f}")
+    return out
+
+
+# ----------------------------------------------------------------------------------------------
+# Evaluation (paper Table 3 columns Acc. and Ep. L.)
+# ----------------------------------------------------------------------------------------------
+def evaluate(args: Args, env_fn: EnvFn = make_env) -> dict[int, tuple[int, int, float]]:
+    """Success and mean episode length of the deterministic policy at every number of active objects.
+    Returns {S: (successes, episodes, mean_length)}; the last printed line is for the checkpoint's stage."""
+    validate(args)
+    torch.set_num_threads(cpu_share(args.torch_threads))
+    ckpt = torch.load(args.eval, map_location="cpu", weights_only=False)
+    trained_stage = int(ckpt["curriculum"]["stage"])
+    env = env_fn(args, num_envs=args.episodes, seed=args.seed, device=resolve_device(args, 0),
+                 nthread=cpu_share(args.env_threads))
+    device = torch.device(env.device)
+    agent = Agent(env.obs_dim, env.single_action_space, hidden=default_hidden(args),
+                  normalize_obs=args.normalize_obs, normalize_value=args.normalize_value).to(device)
+    agent.load_state_dict(ckpt["agent"])
+    agent.eval()
+    stages = range(1, args.num_objects + 1) if args.curriculum in STAGED_CURRICULA else [args.num_objects]
+    frames: list[np.ndarray] = []
+    if args.video is not None and not hasattr(env, "render"):
+        raise ValueError(f"--video {args.video}: this StackEnv has no render(env_ids, camera)")
+    results = {}
+    print(f"[eval] {args.eval}: {args.episodes} episodes per stage, trained up to stage {trained_stage}")
+    print(f"{'objects':>8}  {'success':>16}  {'mean_length':>11}")
+    for stage in stages:
+        results[stage] = run_episodes(agent, env, stage, episode_length_for(args, stage), args.seed + stage,
+                                      frames if args.video else None)
+        s, n, length = results[stage]
+        print(f"{stage:>8}  {s / n:>6.2f} ({s:>3}/{n:<3})  {length:>11.1f}")
+    if args.video is not None:
+        import imageio
+
+        imageio.mimwrite(args.video, frames, fps=30)
+        print(f"[eval] wrote {args.video} ({len(frames)} frames)")
+    s, n, length = results[trained_stage if trained_stage in results else stages[-1]]
+    print(f"success_rate: {s / n:.2f} ({s}/{n}) mean_length: {length:.1f}")
+    return results
+
+
+@torch.no_grad()
+def run_episodes(agent: Agent, env, stage: int, episode_length: int, seed: int,
+                 frames: Optional[list]) -> tuple[int, int, float]:
+    """One episode per env at `stage` active objects; (successes, episodes, mean length)."""
+    env.set_active_objects(stage)
+    env.episode_length = episode_length
+    obs, _ = env.reset(seed=seed)
+    n = env.num_envs
+    done = torch.zeros(n, dtype=torch.bool, device=obs.device)
+    success, length = torch.zeros(n, device=obs.device), torch.zeros(n, device=obs.device)
+    for _ in range(episode_length + 1):
+        if frames is not None and not bool(done[0]):
+            frame = np.asarray(env.render(env_ids=[0], camera="front"))
+            frames.append(frame[0] if frame.ndim == 4 else frame)
+        action = agent.get_action_and_value(obs, deterministic=True)[0]
+        obs, _, terminated, truncated, infos = env.step(action)
+        new = (terminated | truncated) & ~done
+        success = torch.where(new, infos["episode"]["success"].float(), success)
+        length = torch.where(new, infos["episode"]["l"].float(), length)
+        done |= new
+        if bool(done.all()):
+            return int(success.sum()), n, float(length.mean())
+    raise RuntimeError(f"episodes did not end within the episode length {episode_length}")
+
+
+def main(argv: Optional[list[str]] = None) -> None:
+    try:
+        args = parse_args(argv)
+    except ValueError as e:
+        raise SystemExit(f"ppo_stack.py: error: {e}")
+    if args.eval is not None:
+        evaluate(args)
+    else:
+        train(args)
+    if dist_on():
+        dist.destroy_process_group()
+
+
+if __name__ == "__main__":
+    main()

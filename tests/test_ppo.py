@@ -1,0 +1,435 @@
+"""Tests of ppo_stack.py: GAE, the stage curriculum, a tiny training run, resume, bad arguments, torchrun.
+
+FakeStackEnv follows the StackEnv interface of CONTRACTS.md with a success rate per stage that the test
+controls; it also has state_dict()/load_state_dict(), so resume can be checked bit for bit.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import glob
+import math
+import os
+import socket
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+import ppo_stack  # noqa: E402
+from ppo_stack import Agent, Args, StageCurriculum, compute_gae, ppo_update, train  # noqa: E402
+
+HAVE_STACK_ENV = (REPO / "stack_env.py").exists()
+torch.set_num_threads(1)
+
+
+class FakeStackEnv:
+    """StackEnv's interface (CONTRACTS.md) without physics. Each episode succeeds (terminated) after
+    `success_length` steps with probability success_prob[stage], otherwise it is truncated at the episode
+    length. Observations are a random walk pushed by the actions, so the policy matters for the reward."""
+
+    def __init__(self, num_envs, num_objects=3, seed=0, *, episode_length=150, success_prob=None,
+                 success_length=3, obs_dim=10, **unused):
+        self.num_envs, self.num_objects, self.episode_length = num_envs, num_objects, episode_length
+        self.device, self.obs_dim = torch.device("cpu"), obs_dim
+        self.single_observation_space = gym.spaces.Box(-np.inf, np.inf, (obs_dim,), np.float32)
+        self.single_action_space = gym.spaces.Box(-1.0, 1.0, (9,), np.float32)
+        self.reward_scales = {"dist": 5.0, "bonus": 150.0}
+        self.success_prob = success_prob or {s: 0.5 for s in range(1, num_objects + 1)}
+        self.success_length = success_length
+        self.gen = torch.Generator().manual_seed(seed)
+        self.active_objects = torch.ones(num_envs, dtype=torch.long)
+        self._pending = self.active_objects.clone()
+        self.state = torch.zeros(num_envs, obs_dim)
+        self.t = torch.zeros(num_envs, dtype=torch.long)
+        self.will_succeed = torch.zeros(num_envs, dtype=torch.bool)
+        self.ep = {k: torch.zeros(num_envs) for k in ("r", "reward/dist", "reward/bonus")}
+
+    def set_active_objects(self, s):
+        self._pending = torch.as_tensor(s).long().expand(self.num_envs).clone()
+
+    def _reset(self, mask):
+        n = int(mask.sum())
+        self.active_objects[mask] = self._pending[mask]
+        p = torch.tensor([self.success_prob[int(s)] for s in self.active_objects[mask]])
+        self.will_succeed[mask] = torch.rand(n, generator=self.gen) < p
+        self.state[mask] = torch.randn(n, self.obs_dim, generator=self.gen)
+        self.t[mask] = 0
+        for v in self.ep.values():
+            v[mask] = 0
+
+    def reset(self, seed=None):
+        if seed is not None:
+            self.gen.manual_seed(seed)
+        self._reset(torch.ones(self.num_envs, dtype=torch.bool))
+        return self.state.clone(), {}
+
+    def step(self, actions):
+        a = torch.as_tensor(actions, dtype=torch.float32).clamp(-1, 1)
+        self.state[:, :9] += 0.1 * a
+        self.state += 0.05 * torch.randn(self.state.shape, generator=self.gen)
+        self.t += 1
+        terminated = self.will_succeed & (self.t >= self.success_length)
+        truncated = ~terminated & (self.t >= self.episode_length)
+        terms = {"dist": -5.0 * self.state.abs().mean(1), "bonus": 150.0 * terminated.float()}
+        reward = terms["dist"] + terms["bonus"]
+        self.ep["r"] += reward
+        for k, v in terms.items():
+            self.ep[f"reward/{k}"] += v
+        done = terminated | truncated
+        episode = {"l": self.t.float(), "success": terminated.float(), "stage": self.active_objects.float(),
+                   "ee_to_object": self.state[:, 0].abs(), **{k: v.clone() for k, v in self.ep.items()}}
+        infos = {"final_obs": self.state.clone(), "_final_obs": done, "episode": episode, "_episode": done,
+                 "reward_terms": terms, "sim_resets": 0}
+        self._reset(done)
+        return self.state.clone(), reward, terminated, truncated, infos
+
+    def state_dict(self):
+        return {"gen": self.gen.get_state(), "active": self.active_objects.clone(), "pending": self._pending.clone(),
+                "state": self.state.clone(), "t": self.t.clone(), "will": self.will_succeed.clone(),
+                "ep": {k: v.clone() for k, v in self.ep.items()}, "episode_length": self.episode_length}
+
+    def load_state_dict(self, s):
+        self.gen.set_state(s["gen"])
+        self.active_objects, self._pending = s["active"].clone(), s["pending"].clone()
+        self.state, self.t, self.will_succeed = s["state"].clone(), s["t"].clone(), s["will"].clone()
+        self.ep = {k: v.clone() for k, v in s["ep"].items()}
+        self.episode_length = s["episode_length"]
+
+
+def fake_env_fn(success_prob=None, success_length=3):
+    def env_fn(args, num_envs, seed, device, nthread):
+        return FakeStackEnv(num_envs, args.num_objects, seed, episode_length=ppo_stack.episode_length_for(args, 1),
+                            success_prob=success_prob, success_length=success_length)
+    return env_fn
+
+
+def tiny_args(tmp_path, **kw) -> Args:
+    base = dict(num_envs=4, horizon=8, episode_length=8, minibatch_size=16, update_epochs=2, hidden=(32, 32),
+                total_timesteps=2 * 8 * 4, runs_dir=str(tmp_path / "runs"), run_name="tiny", torch_threads=1,
+                env_threads=1, seed=3)
+    base.update(kw)
+    return Args(**base)
+
+
+# ----------------------------------------------------------------------------------------------
+# GAE
+# ----------------------------------------------------------------------------------------------
+def reference_advantages(rewards, values, terminated, truncated, final_values, next_value, gamma, lam):
+    """Direct sum A_t = sum_l (gamma lam)^l delta_{t+l} within each episode; the TD error at an episode's
+    last step bootstraps from V(final_obs) when truncated and from nothing when terminated."""
+    T, N = rewards.shape
+    adv = np.zeros((T, N))
+    for n in range(N):
+        for t in range(T):
+            total, k = 0.0, t
+            while True:
+                if terminated[k, n]:
+                    delta, stop = rewards[k, n] - values[k, n], True
+                elif truncated[k, n]:
+                    delta, stop = rewards[k, n] + gamma * final_values[k, n] - values[k, n], True
+                elif k == T - 1:
+                    delta, stop = rewards[k, n] + gamma * next_value[n] - values[k, n], True
+                else:
+                    delta, stop = rewards[k, n] + gamma * values[k + 1, n] - values[k, n], False
+                total += (gamma * lam) ** (k - t) * delta
+                if stop:
+                    break
+                k += 1
+            adv[t, n] = total
+    return adv
+
+
+def test_gae_matches_reference_with_terminations_and_truncations():
+    rng = np.random.default_rng(0)
+    T, N, gamma, lam = 9, 3, 0.99, 0.95
+    rewards, values = rng.normal(size=(T, N)), rng.normal(size=(T, N))
+    final_values, next_value = rng.normal(size=(T, N)) * 10, rng.normal(size=N)
+    terminated = np.zeros((T, N), bool)
+    truncated = np.zeros((T, N), bool)
+    terminated[2, 0] = terminated[8, 2] = True  # env 2 terminates at the rollout's last step
+    truncated[5, 0] = truncated[3, 1] = truncated[4, 2] = True
+    ref = reference_advantages(rewards, values, terminated, truncated, final_values, next_value, gamma, lam)
+    boot = rewards + gamma * final_values * truncated  # the caller's time-limit bootstrapping
+    t = lambda x: torch.tensor(x, dtype=torch.float32)  # noqa: E731
+    adv, ret = compute_gae(t(boot), t(values), t(terminated | truncated), t(next_value), gamma, lam)
+    np.testing.assert_allclose(adv.numpy(), ref, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(ret.numpy(), ref + values, rtol=1e-5, atol=1e-5)
+    # termination: nothing after step 8 of env 2 leaks in (next_value is ignored there)
+    assert adv[8, 2].item() == pytest.approx(rewards[8, 2] - values[8, 2], abs=1e-5)
+
+
+def test_gae_single_step_by_hand():
+    adv, ret = compute_gae(torch.tensor([[1.0]]), torch.tensor([[0.5]]), torch.tensor([[0.0]]),
+                           torch.tensor([2.0]), 0.9, 0.8)
+    assert adv.item() == pytest.approx(1.0 + 0.9 * 2.0 - 0.5)
+    assert ret.item() == pytest.approx(1.0 + 0.9 * 2.0)
+
+
+# ----------------------------------------------------------------------------------------------
+# Agent and update
+# ----------------------------------------------------------------------------------------------
+def test_agent_heads_and_normalisers_in_state_dict():
+    box = Agent(10, gym.spaces.Box(-1, 1, (9,)), hidden=(16, 16))
+    a, logp, ent, v = box.get_action_and_value(torch.randn(5, 10))
+    assert a.shape == (5, 9) and logp.shape == ent.shape == v.shape == (5,)
+    assert torch.allclose(box.actor_logstd, torch.zeros(9))
+    assert {"obs_rms.mean", "obs_rms.var", "value_rms.mean", "value_rms.var"} <= set(box.state_dict())
+    disc = Agent(4, gym.spaces.Discrete(4), hidden=(8,), normalize_obs=False)
+    a, logp, ent, v = disc.get_action_and_value(torch.randn(6, 4))
+    assert a.dtype == torch.long and logp.shape == (6,)
+    same = disc.get_action_and_value(torch.randn(6, 4), action=a.float())[0]  # maze stores actions as floats
+    assert torch.equal(same, a.float())
+
+
+def test_running_mean_std_matches_numpy():
+    rms = ppo_stack.RunningMeanStd((3,))
+    data = torch.randn(1000, 3) * torch.tensor([1.0, 5.0, 0.1]) + torch.tensor([2.0, -1.0, 0.0])
+    for chunk in data.split(100):
+        rms.update(chunk)
+    np.testing.assert_allclose(rms.mean.numpy(), data.double().mean(0).numpy(), rtol=1e-4, atol=1e-6)
+    np.testing.assert_allclose(rms.var.numpy(), data.double().var(0, unbiased=False).numpy(), rtol=1e-3)
+
+
+def test_ppo_update_improves_the_surrogate_and_value():
+    torch.manual_seed(0)
+    agent = Agent(6, gym.spaces.Box(-1, 1, (2,)), hidden=(32, 32))
+    opt = torch.optim.Adam(agent.parameters(), lr=3e-3)
+    obs = torch.randn(512, 6)
+    with torch.no_grad():
+        actions, logprobs, _, values = agent.get_action_and_value(obs)
+    advantages = actions[:, 0] - actions[:, 0].mean()  # reward larger first action components
+    returns = obs[:, 0] * 3.0
+    batch = dict(obs=obs, actions=actions, logprobs=logprobs, values=values, advantages=advantages, returns=returns)
+    stats = ppo_update(agent, opt, batch, update_epochs=8, minibatch_size=128)
+    assert stats["num_minibatches"] == 4 and math.isfinite(stats["approx_kl"]) and stats["approx_kl"] > 0
+    with torch.no_grad():
+        _, new_logp, _, new_values = agent.get_action_and_value(obs, action=actions)
+    # the policy moved toward actions with positive advantage, and the value toward the returns
+    assert ((new_logp - logprobs) * advantages).mean() > 0
+    assert ((new_values - returns) ** 2).mean() < ((values - returns) ** 2).mean()
+
+
+# ----------------------------------------------------------------------------------------------
+# Curriculum
+# ----------------------------------------------------------------------------------------------
+def test_stage_curriculum_window_and_threshold():
+    c = StageCurriculum(stage=1, max_stage=2, window=4, threshold=0.75)
+    c.record(torch.tensor([1.0, 1.0, 1.0]), torch.tensor([1.0, 1.0, 1.0]))
+    assert not c.maybe_advance()  # window not full yet
+    c.record(torch.tensor([2.0, 1.0, 1.0]), torch.tensor([1.0, 0.0, 0.0]))  # stage-2 episode ignored
+    assert c.success_rate == pytest.approx(0.5) and not c.maybe_advance()  # last 4: 1, 1, 0, 0
+    c.record(torch.tensor([1.0, 1.0]), torch.tensor([1.0, 1.0]))
+    assert c.success_rate == pytest.approx(0.5)  # 0, 0, 1, 1
+    c.record(torch.tensor([1.0]), torch.tensor([1.0]))  # 0, 1, 1, 1
+    assert c.maybe_advance() and c.stage == 2 and len(c.successes) == 0
+    c.record(torch.tensor([1.0] * 4 + [2.0] * 4), torch.ones(8))  # late stage-1 episodes do not count
+    assert c.maybe_advance() is False and c.stage == 2  # the last stage is final
+
+
+def test_stage_advance_driven_by_stub_env(tmp_path):
+    # stage 1 always succeeds after 3 steps, stage 2 never: one advance, as soon as num_envs stage-1
+    # episodes have finished, and none after
+    args = tiny_args(tmp_path, num_envs=8, minibatch_size=32, total_timesteps=5 * 8 * 8, num_objects=3)
+    out = train(args, env_fn=fake_env_fn({1: 1.0, 2: 0.0, 3: 0.0}))
+    stages = [r["stage"] for r in out["history"]]
+    assert stages == [1, 2, 2, 2, 2]
+    assert out["history"][0]["success_window"] == 1.0
+    assert out["history"][-1]["success_stage_2"] == 0.0  # the env really switched to stage 2
+    # a success rate below the threshold never advances
+    args = dataclasses.replace(args, run_name="below")
+    out = train(args, env_fn=fake_env_fn({1: 0.5, 2: 0.0, 3: 0.0}))
+    assert {r["stage"] for r in out["history"]} == {1}
+    assert 0.2 < out["history"][-1]["success_window"] < 0.8
+
+
+def test_horizon_curriculum_scales_h_and_episode_length(tmp_path):
+    args = tiny_args(tmp_path, num_envs=8, minibatch_size=32, horizon_curriculum=4, num_objects=2,
+                     total_timesteps=4 * 8 + 3 * 8 * 8)
+    out = train(args, env_fn=fake_env_fn({1: 1.0, 2: 0.0}))
+    assert [(r["stage"], r["horizon"], r["episode_length_limit"]) for r in out["history"]][:2] == [(1, 4, 4), (2, 8, 8)]
+
+
+def test_baselines_have_no_stage_curriculum(tmp_path):
+    args = tiny_args(tmp_path, curriculum="staggered", num_objects=3)
+    out = train(args, env_fn=fake_env_fn({1: 1.0, 2: 1.0, 3: 1.0}))
+    assert [r["stage"] for r in out["history"]] == [3, 3]
+
+
+# ----------------------------------------------------------------------------------------------
+# Training run, checkpoints, resume
+# ----------------------------------------------------------------------------------------------
+def read_scalars(run_dir: Path) -> dict[str, list[float]]:
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    acc = EventAccumulator(str(run_dir))
+    acc.Reload()
+    return {tag: [e.value for e in acc.Scalars(tag)] for tag in acc.Tags()["scalars"]}
+
+
+@pytest.mark.skipif(not HAVE_STACK_ENV, reason="stack_env.py not written yet")
+def test_tiny_run_with_stack_env_writes_events_and_checkpoint(tmp_path):
+    args = tiny_args(tmp_path, hidden=(64, 64), minibatch_size=16, update_epochs=2)
+    out = train(args)  # the real StackEnv, 4 envs, H 8, 2 updates
+    run_dir = out["run_dir"]
+    assert glob.glob(str(run_dir / "events.out.tfevents.*"))
+    scalars = read_scalars(run_dir)
+    from stack_env import StackEnv
+
+    terms = StackEnv(1).reward_scales
+    expected = {"charts/SPS", "charts/env_SPS", "charts/horizon", "curriculum/stage", "losses/policy_loss",
+                "losses/value_loss", "losses/approx_kl", "losses/clipfrac", "losses/explained_variance",
+                "charts/learning_rate", "charts/sim_resets", "charts/episodic_return", "charts/episodic_length",
+                "charts/ee_to_object", "charts/success_stage_1"} | {f"reward/{k}" for k in terms}
+    assert expected <= set(scalars), expected - set(scalars)
+    assert len(scalars["losses/value_loss"]) == 2 and all(map(math.isfinite, scalars["losses/value_loss"]))
+    assert scalars["charts/episodic_length"][0] == 8.0  # nothing succeeds in 8 random steps: truncation
+    ckpt = torch.load(run_dir / "final.pt", weights_only=False)
+    assert ckpt["global_step"] == 64 and ckpt["update"] == 2 and ckpt["curriculum"]["stage"] == 1
+    agent = Agent(64, gym.spaces.Box(-1, 1, (9,)), hidden=(64, 64))
+    agent.load_state_dict(ckpt["agent"])
+    assert agent.obs_rms.count > 60  # the normaliser saw the 64 observations
+    assert torch.equal(agent.actor_logstd, out["agent"].actor_logstd)
+
+
+def test_tiny_run_with_stub_env_logs_reward_terms(tmp_path):
+    out = train(tiny_args(tmp_path), env_fn=fake_env_fn({1: 1.0, 2: 0.0, 3: 0.0}))
+    scalars = read_scalars(out["run_dir"])
+    assert {"reward/dist", "reward/bonus", "charts/success_stage_1", "curriculum/success_window"} <= set(scalars)
+    assert (out["run_dir"] / "final.pt").exists() and (out["run_dir"] / "last.pt").exists()
+    assert (out["run_dir"] / "best.pt").exists()
+
+
+def flat_state(agent) -> torch.Tensor:
+    return torch.cat([v.reshape(-1).double() for v in agent.state_dict().values()])
+
+
+def test_resume_matches_uninterrupted_run(tmp_path):
+    env_fn = fake_env_fn({1: 0.9, 2: 0.5, 3: 0.5})
+    common = dict(num_envs=8, minibatch_size=16, total_timesteps=6 * 8 * 8, stage_threshold=0.8)
+    full = train(tiny_args(tmp_path, run_name="full", **common), env_fn=env_fn)
+    half = train(tiny_args(tmp_path, run_name="half", **dict(common, total_timesteps=3 * 8 * 8)), env_fn=env_fn)
+    ckpt = half["run_dir"] / "final.pt"
+    args = ppo_stack.parse_args(["--resume", str(ckpt), "--total-timesteps", str(6 * 8 * 8)])
+    assert args.num_envs == 8 and args.hidden == (32, 32)  # settings come from the checkpoint
+    resumed = train(args, env_fn=env_fn)
+    assert not torch.equal(flat_state(half["agent"]), flat_state(full["agent"]))
+    assert torch.equal(flat_state(resumed["agent"]), flat_state(full["agent"]))
+    assert resumed["curriculum"].state_dict() == full["curriculum"].state_dict()
+    assert [r["global_step"] for r in resumed["history"]] == [r["global_step"] for r in full["history"][3:]]
+
+
+def test_stop_request_saves_last_checkpoint(tmp_path, monkeypatch):
+    calls = {"n": 0}
+    orig = ppo_stack.ppo_update
+
+    def update_then_ctrl_c(*a, **k):
+        calls["n"] += 1
+        if calls["n"] == 2:
+            os.kill(os.getpid(), __import__("signal").SIGINT)  # Ctrl-C during the second update
+        return orig(*a, **k)
+
+    monkeypatch.setattr(ppo_stack, "ppo_update", update_then_ctrl_c)
+    out = train(tiny_args(tmp_path, total_timesteps=10 * 8 * 4), env_fn=fake_env_fn())
+    assert len(out["history"]) == 2  # finished the update in progress, then stopped
+    ckpt = torch.load(out["run_dir"] / "last.pt", weights_only=False)
+    assert ckpt["update"] == 2 and not (out["run_dir"] / "final.pt").exists()
+
+
+# ----------------------------------------------------------------------------------------------
+# Arguments
+# ----------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("argv, message", [
+    (["--horizon", "200"], "--horizon 200, which exceeds the episode length 150"),
+    (["--num-objects", "7"], "--num-objects 7: must be 1 to 6"),
+    (["--num-objects", "0"], "--num-objects 0: must be 1 to 6"),
+    (["--start-stage", "4"], "--start-stage 4: must be 1 to --num-objects (3)"),
+    (["--curriculum", "absolute", "--start-stage", "2"], "only the staged curricula"),
+    (["--horizon-curriculum", "60", "--fixed-episode-length"], "gives H = 180 at stage 3"),
+    (["--minibatch-size", "100000"], "--minibatch-size 100000 exceeds the rollout"),
+    (["--stage-threshold", "1.5"], "--stage-threshold 1.5: must be in (0, 1]"),
+    (["--video", "x.mp4"], "--video x.mp4 needs --eval PATH"),
+    (["--num-envs", "0"], "--num-envs 0: must be >= 1"),
+    (["--resume", "/nonexistent.pt"], "does not exist"),
+])
+def test_bad_arguments_raise_value_error(argv, message):
+    with pytest.raises(ValueError) as e:
+        ppo_stack.parse_args(argv)
+    assert message in str(e.value)
+
+
+def test_unknown_choices_are_refused():
+    with pytest.raises(ValueError, match="--curriculum 'bogus': must be one of absolute, padded, fixed, staggered, permute"):
+        ppo_stack.validate(Args(curriculum="bogus"))
+    r = subprocess.run([sys.executable, "ppo_stack.py", "--curriculum", "bogus"], cwd=REPO, capture_output=True,
+                       text=True, timeout=60)
+    assert r.returncode != 0 and "bogus" in r.stderr and "permute" in r.stderr
+    r = subprocess.run([sys.executable, "ppo_stack.py", "--horizon", "200"], cwd=REPO, capture_output=True,
+                       text=True, timeout=60)
+    assert r.returncode != 0 and "ppo_stack.py: error: --horizon 200" in r.stderr
+
+
+def test_presets_from_one_dataclass():
+    paper = ppo_stack.parse_args(["--preset", "paper"])
+    assert (paper.num_envs, paper.minibatch_size, paper.backend) == (16384, 32768, "warp")
+    assert paper.learning_rate == Args().learning_rate  # everything else from Args
+    assert ppo_stack.parse_args(["--preset", "paper", "--num-envs", "8192"]).num_envs == 8192
+    assert ppo_stack.parse_args([]) == Args()
+
+
+# ----------------------------------------------------------------------------------------------
+# torchrun: 2 processes on the CPU (gloo)
+# ----------------------------------------------------------------------------------------------
+TORCHRUN_SCRIPT = """
+import os, sys, torch
+sys.path.insert(0, {repo!r}); sys.path.insert(0, {tests!r})
+import ppo_stack, test_ppo
+rank = int(os.environ["RANK"])
+probs = {probs}[rank]
+args = test_ppo.tiny_args(__import__("pathlib").Path({tmp!r}), num_envs=8, minibatch_size=32,
+                          total_timesteps=4 * 8 * 8, run_name="ddp")
+env_fn = test_ppo.fake_env_fn(probs) if {fake} else ppo_stack.make_env
+out = ppo_stack.train(args, env_fn=env_fn)
+torch.save({{"state": out["agent"].state_dict(), "stages": [r["stage"] for r in out["history"]]}},
+           os.path.join({tmp!r}, f"rank{{rank}}.pt"))
+"""
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.mark.parametrize("case", ["both_succeed", "ranks_disagree", "stack_env"])
+def test_two_process_torchrun_keeps_ranks_identical(tmp_path, case):
+    if case == "stack_env" and not HAVE_STACK_ENV:
+        pytest.skip("stack_env.py not written yet")
+    # ranks_disagree: alone, rank 0 (always succeeds) would advance and rank 1 (never) would not
+    probs = {"both_succeed": [{1: 1.0, 2: 0.0, 3: 0.0}] * 2,
+             "ranks_disagree": [{1: 1.0, 2: 0.0, 3: 0.0}, {1: 0.0, 2: 0.0, 3: 0.0}],
+             "stack_env": [None, None]}[case]
+    script = tmp_path / "ddp_run.py"
+    script.write_text(textwrap.dedent(TORCHRUN_SCRIPT.format(repo=str(REPO), tests=str(REPO / "tests"),
+                                                             tmp=str(tmp_path), probs=probs,
+                                                             fake=case != "stack_env")))
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2", "--master-addr", "127.0.0.1",
+           "--master-port", str(free_port()), str(script)]
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=180, env=dict(os.environ, OMP_NUM_THREADS="1"))
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    res = [torch.load(tmp_path / f"rank{i}.pt", weights_only=False) for i in (0, 1)]
+    for k, v in res[0]["state"].items():
+        assert torch.equal(v, res[1]["state"][k]), k
+    assert res[0]["stages"] == res[1]["stages"]
+    expected = {"both_succeed": [1, 2, 2, 2], "ranks_disagree": [1, 1, 1, 1], "stack_env": [1, 1, 1, 1]}[case]
+    assert res[0]["stages"] == expected
+    assert not torch.equal(res[0]["state"]["actor_logstd"], torch.zeros(9))  # it did train (log-std starts at 0)
+    assert res[0]["state"]["obs_rms.count"] > 4 * 8 * 8 - 1  # normaliser statistics of both ranks' samples
