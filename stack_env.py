@@ -1,0 +1,762 @@
+"""The batched stacking environment of "Achieving Goals using Reward Shaping and Curriculum Learning".
+
+A Franka Panda stacks objects (6 cm cubes, or L/T/I tetrominoes) into a tower at a goal on a table.
+Read top to bottom:
+
+  1. constants from the paper and the authors' release (REFERENCE.md)
+  2. build_model(): the MuJoCo model from franka_scene.xml, variants built with mujoco.MjSpec
+  3. CpuPhysics: the physics seam (C MuJoCo on a thread pool); the Warp backend swaps only this
+  4. StackEnv: resets, observation, the shaped reward (one function), success, curriculum mechanics
+  5. ScriptedStacker: a Jacobian controller that proves the world is solvable
+  6. the CLI: `python stack_env.py demo|bench`
+
+Everything per environment is a torch tensor op on the physics backend's device: no Python loop over
+environments in `step`. Observations and rewards come out as torch tensors.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+os.environ.setdefault("MUJOCO_GL", "egl")  # headless offscreen rendering; "osmesa" also works
+
+import gymnasium as gym
+import mujoco
+import numpy as np
+import torch
+
+SCENE_XML = Path(__file__).with_name("franka_scene.xml")
+
+# ---------------------------------------------------------------------------------------------------
+# 1. Numbers from the paper and the release (../shared/REFERENCE.md)
+# ---------------------------------------------------------------------------------------------------
+CONTROL_DT = 1.0 / 60.0  # 60 Hz control (REFERENCE "Scene, physics")
+ACTION_SCALE = 7.5  # joint targets += speed_scale * dt * action * 7.5
+SPEED_SCALES = (1.0,) * 7 + (0.1, 0.1)  # arm, fingers
+Q_HOME = (0.1, 0.348, -0.103, -1.95, 0.0, 2.26, 0.785398, 0.024, 0.024)
+TABLE_TOP = 0.15
+CUBE_SIZE = 0.06
+GRID_X = (0.35, 0.75)  # 5 x 5 grid of initial object cells (paper, Methods)
+GRID_Y = (-0.3, 0.3)
+GOAL_X = (0.35, 0.75)  # goal uniform over the table region
+GOAL_Y = (-0.3, 0.3)
+SINGLE_OBJECT_GOAL_ZMAX = 0.45  # release: with one active object the goal may be in the air
+SUCCESS_TOL = 0.03  # per axis (REFERENCE "success of an object")
+TOUCH_TABLE_MARGIN = 0.08  # release: penalty when finger midpoint z <= table top + 0.08
+GRASP_TOL = 0.03  # grasp indicator: hand within 0.03 per axis of the current object
+TETROMINO_UNIT = CUBE_SIZE / 4 ** (1 / 3)  # 4 unit cubes with the volume of one 6 cm cube
+TETROMINO_STEP = 0.01  # tetromino success: each piece higher than the one before by > 0.01 m
+# Unit-cube cells (x, y) of each piece lying flat; their centre of mass is the body origin.
+TETROMINOES = {
+    "L": ((-1, 0), (0, 0), (1, 0), (1, 1)),
+    "T": ((-1, 0), (0, 0), (1, 0), (0, 1)),
+    "I": ((-1.5, 0), (-0.5, 0), (0.5, 0), (1.5, 0)),
+}
+TETROMINO_ORDER = ("L", "T", "I")
+
+# Reward lambdas (paper, Table "Reward function set"); grasp from "Increasing complexity".
+REWARD_SCALES = {
+    "goal_achieved": 150.0,
+    "sub_goal_bonus": 150.0,
+    "objects_on_target": 1.0,
+    "box_to_goal": 5.0,
+    "ee_to_box": 5.0,
+    "action_penalty": 0.01,
+    "touching_table": 5.0,
+    "orientation": 0.1,
+    "grasp": 0.0,
+}
+
+ARM_JOINTS = tuple(f"joint{i}" for i in range(1, 8))
+FINGER_JOINTS = ("finger_joint1", "finger_joint2")
+ROBOT_JOINTS = ARM_JOINTS + FINGER_JOINTS
+OBJECT_COLORS = (
+    (0.85, 0.15, 0.15, 1), (0.15, 0.7, 0.2, 1), (0.2, 0.35, 0.9, 1),
+    (0.95, 0.75, 0.1, 1), (0.7, 0.2, 0.8, 1), (0.1, 0.75, 0.8, 1),
+)
+MAX_OBJECTS = 6
+SHAPES = ("cubes", "tetrominoes")
+
+
+def _check_choice(name, value, allowed):
+    if value not in allowed:
+        raise ValueError(f"{name}={value!r} is not allowed; choose one of {list(allowed)}")
+
+
+# ---------------------------------------------------------------------------------------------------
+# 2. The model
+# ---------------------------------------------------------------------------------------------------
+def object_half_height(shape: str) -> float:
+    return CUBE_SIZE / 2 if shape == "cubes" else TETROMINO_UNIT / 2
+
+
+def build_model(num_objects: int = 3, shape: str = "cubes") -> mujoco.MjModel:
+    """franka_scene.xml with `num_objects` objects of `shape`, built with mujoco.MjSpec.
+
+    The file's three cubes are replaced by the requested objects (same classes, colours in order),
+    so every variant comes from the one scene file.
+    """
+    if not isinstance(num_objects, (int, np.integer)) or not 1 <= num_objects <= MAX_OBJECTS:
+        raise ValueError(f"num_objects={num_objects!r} is not allowed; use an integer from 1 to {MAX_OBJECTS}")
+    _check_choice("shape", shape, SHAPES)
+    spec = mujoco.MjSpec.from_file(str(SCENE_XML))
+    for i in range(3):
+        spec.delete(spec.body(f"object{i}"))
+    object_class = spec.find_default("object")
+    h = object_half_height(shape)
+    for i in range(num_objects):
+        cx = GRID_X[0] + 0.1 * (i % 5)
+        body = spec.worldbody.add_body(name=f"object{i}", pos=[cx, -0.3 + 0.15 * (i // 5), TABLE_TOP + h])
+        body.add_freejoint(name=f"object{i}")
+        if shape == "cubes":
+            body.add_geom(name=f"object{i}", default=object_class, type=mujoco.mjtGeom.mjGEOM_BOX,
+                          size=[h, h, h], rgba=OBJECT_COLORS[i])
+        else:
+            piece = TETROMINO_ORDER[i % 3]
+            for j, (u, v) in enumerate(TETROMINOES[piece]):
+                cu, cv = np.mean(TETROMINOES[piece], axis=0)  # body origin at the centroid
+                body.add_geom(name=f"object{i}_{j}", default=object_class, type=mujoco.mjtGeom.mjGEOM_BOX,
+                              size=[h, h, h], pos=[(u - cu) * 2 * h, (v - cv) * 2 * h, 0], rgba=OBJECT_COLORS[i])
+    spec.delete(spec.key("home"))  # its qpos was written for three cubes
+    return spec.compile()
+
+
+# ---------------------------------------------------------------------------------------------------
+# 3. The physics seam. Everything backend-specific lives in this class; WarpPhysics (warp_backend.py)
+#    has the same surface. State comes out as float32 torch tensors on `device`.
+# ---------------------------------------------------------------------------------------------------
+class CpuPhysics:
+    """C MuJoCo, `num_envs` copies of one model stepped on a persistent thread pool (mujoco.batch)."""
+
+    MAX_QVEL = 1e3  # a joint or object faster than this (rad/s or m/s) has diverged
+
+    def __init__(self, model: mujoco.MjModel, num_envs: int, substeps: int, nthread: int = 0):
+        from mujoco import batch as mj_batch  # noqa: PLC0415  (mujoco >= 4.0.1)
+
+        self.model, self.num_envs, self.substeps = model, num_envs, substeps
+        self.device = torch.device("cpu")
+        self.batch = mj_batch.Batch(model, nsim=num_envs, nthread=nthread or (os.cpu_count() or 1))
+        b = self.batch
+        self._qpos, self._qvel, self._ctrl = b.bind("qpos"), b.bind("qvel"), b.bind("ctrl")
+        self._time = b.bind("time")
+        self._site_xpos, self._site_xquat = b.bind("site_xpos"), b.bind("site_xquat")
+        b.bind("ncon")  # MUJOCO_NOTES: bind derived counters before stepping
+        b.reset()
+        self._refresh()
+
+    def _refresh(self):
+        # One copy of the small state arrays per step; the float64 rows stay MuJoCo's.
+        self.qpos = torch.from_numpy(self._qpos.astype(np.float32))
+        self.qvel = torch.from_numpy(self._qvel.astype(np.float32))
+        self.site_xpos = torch.from_numpy(self._site_xpos.astype(np.float32))
+        self.site_xquat = torch.from_numpy(self._site_xquat.astype(np.float32))
+
+    def reset(self, env_ids: torch.Tensor, qpos: torch.Tensor, qvel: torch.Tensor, ctrl: torch.Tensor) -> None:
+        ids = env_ids.cpu().numpy()
+        self.batch.reset(ids, stage=mujoco.mjtStage.mjSTAGE_NONE)
+        self._qpos[ids] = qpos.cpu().numpy()
+        self._qvel[ids] = qvel.cpu().numpy()
+        self._ctrl[ids] = ctrl.cpu().numpy()
+        self.batch.forward(ids, stage=mujoco.mjtStage.mjSTAGE_VEL)
+        self._refresh()
+
+    def step(self, ctrl: torch.Tensor) -> torch.Tensor:
+        self._ctrl[:] = ctrl.cpu().numpy()
+        time_before = self._time.copy()
+        try:
+            self.batch.step(nstep=self.substeps, stage=mujoco.mjtStage.mjSTAGE_VEL)
+            failed = np.zeros(self.num_envs, bool)
+        except mujoco.batch.SimulationError as e:  # those sims kept their state; flag them
+            failed = np.zeros(self.num_envs, bool)
+            failed[np.asarray(e.ids)] = True
+        self._refresh()
+        # MuJoCo resets a simulation whose accelerations blow up (mjWARN_BADQACC): its clock restarts.
+        auto_reset = self._time < time_before + 0.5 * self.substeps * self.model.opt.timestep
+        bad_state = ~(torch.isfinite(self.qpos).all(1) & torch.isfinite(self.qvel).all(1))
+        bad_state |= self.qvel.abs().amax(1) > self.MAX_QVEL
+        return bad_state | torch.from_numpy(auto_reset | failed)
+
+    def raw_step(self, nstep: int) -> None:
+        """Bare physics stepping, nothing else: the benchmark's reference rate."""
+        self.batch.step(nstep=nstep)
+
+    def mjdata(self, env_id: int) -> mujoco.MjData:
+        """One environment's MjData (positions current), for rendering."""
+        d = mujoco.MjData(self.model)
+        d.qpos[:] = self._qpos[env_id]
+        d.qvel[:] = self._qvel[env_id]
+        mujoco.mj_forward(self.model, d)
+        return d
+
+
+def make_physics(backend: str, model, num_envs: int, substeps: int, nthread: int, device: str):
+    _check_choice("backend", backend, ("cpu", "warp"))
+    if backend == "cpu":
+        if device != "cpu":
+            raise ValueError(f"device={device!r} is not allowed with backend='cpu'; use device='cpu' "
+                             "(or backend='warp' for a GPU)")
+        return CpuPhysics(model, num_envs, substeps, nthread)
+    from warp_backend import WarpPhysics  # noqa: PLC0415  (optional dependency: pip install -e .[warp])
+
+    return WarpPhysics(model, num_envs, substeps, device=device)
+
+
+# ---------------------------------------------------------------------------------------------------
+# Small quaternion helpers (MuJoCo's (w, x, y, z) convention), batched over leading dimensions.
+# ---------------------------------------------------------------------------------------------------
+def quat_mul(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    aw, ax, ay, az = a.unbind(-1)
+    bw, bx, by, bz = b.unbind(-1)
+    return torch.stack((aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
+                        aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw), -1)
+
+
+def quat_conj(q: torch.Tensor) -> torch.Tensor:
+    return q * q.new_tensor([1.0, -1.0, -1.0, -1.0])
+
+
+def quat_rotate(q: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    w, xyz = q[..., :1], q[..., 1:]
+    t = 2.0 * torch.linalg.cross(xyz, v, dim=-1)
+    return v + w * t + torch.linalg.cross(xyz, t, dim=-1)
+
+
+def orientation_error(desired: torch.Tensor, current: torch.Tensor) -> torch.Tensor:
+    """Vector part of desired * conj(current), sign-fixed so that it is the short rotation."""
+    q = quat_mul(desired, quat_conj(current))
+    return q[..., 1:] * torch.where(q[..., :1] < 0, -1.0, 1.0)
+
+
+# ---------------------------------------------------------------------------------------------------
+# 4. The environment
+# ---------------------------------------------------------------------------------------------------
+class StackEnv:
+    """`num_envs` stacking scenes with the gymnasium vector-env conventions and same-step autoreset.
+
+    Curriculum mechanics (the trainer decides when, the environment knows how; paper Table 3):
+      reward_mode  "gated": only the first S objects of the episode's order are rewarded, one at a
+                   time (the "current object"); "absolute": every term over every object at once.
+      stop_on      "active": the episode ends when the S active objects are placed; "all": only when
+                   every object is (the staggered baseline).
+      pad_inactive zero the observation of inactive objects (curriculum 1a).
+      order        "permute": a new random object order each episode (curriculum 1c); "fixed".
+      set_active_objects(S): the stage, per environment, in effect from each one's next reset.
+    """
+
+    def __init__(self, num_envs: int, num_objects: int = 3, seed: int = 0, *,
+                 shape: Literal["cubes", "tetrominoes"] = "cubes", random_orientation: bool = False,
+                 episode_length: int = 150, reward_mode: Literal["gated", "absolute"] = "gated",
+                 stop_on: Literal["active", "all"] = "active", pad_inactive: bool = False,
+                 order: Literal["permute", "fixed"] = "permute", grasp_scale: float | None = None,
+                 distance: Literal["l1", "l2sq"] = "l1", start_noise: Literal["release", "paper"] = "release",
+                 joint_penalty: Literal["midrange", "initial"] = "midrange", air_goal_single: bool = True,
+                 substeps: int = 4, backend: Literal["cpu", "warp"] = "cpu", device: str = "cpu",
+                 nthread: int = 0, active_objects: int | None = None):
+        if not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
+            raise ValueError(f"num_envs={num_envs!r} is not allowed; use an integer >= 1")
+        if not isinstance(episode_length, (int, np.integer)) or episode_length < 1:
+            raise ValueError(f"episode_length={episode_length!r} is not allowed; use an integer >= 1")
+        if not isinstance(substeps, (int, np.integer)) or substeps < 1:
+            raise ValueError(f"substeps={substeps!r} is not allowed; use an integer >= 1")
+        for name, value, allowed in (("reward_mode", reward_mode, ("gated", "absolute")),
+                                     ("stop_on", stop_on, ("active", "all")), ("order", order, ("permute", "fixed")),
+                                     ("distance", distance, ("l1", "l2sq")),
+                                     ("start_noise", start_noise, ("release", "paper")),
+                                     ("joint_penalty", joint_penalty, ("midrange", "initial"))):
+            _check_choice(name, value, allowed)
+        self.model = build_model(num_objects, shape)  # validates num_objects and shape
+        if grasp_scale is None:
+            grasp_scale = 0.0 if shape == "cubes" else 2.0  # paper, "Increasing complexity"
+        if not math.isfinite(grasp_scale) or grasp_scale < 0:
+            raise ValueError(f"grasp_scale={grasp_scale!r} is not allowed; use a finite value >= 0")
+        self.num_envs, self.num_objects, self.shape = int(num_envs), int(num_objects), shape
+        self.random_orientation, self.episode_length = random_orientation, int(episode_length)
+        self.reward_mode, self.stop_on, self.pad_inactive, self.order_mode = reward_mode, stop_on, pad_inactive, order
+        self.distance, self.start_noise, self.joint_penalty = distance, start_noise, joint_penalty
+        self.air_goal_single = air_goal_single
+        self.reward_scales = dict(REWARD_SCALES, grasp=float(grasp_scale))
+        self.physics = make_physics(backend, self.model, self.num_envs, substeps, nthread, device)
+        self.device = dev = self.physics.device
+        self._rng = torch.Generator(device=dev)
+        self._rng.manual_seed(seed)
+        self._setup_indices()
+
+        K, N = self.num_objects, self.num_envs
+        self.obs_dim = 9 + 9 + 3 + 13 * K + 3 + 1 + (4 if random_orientation else 0)
+        self.single_observation_space = gym.spaces.Box(-np.inf, np.inf, (self.obs_dim,), np.float32)
+        self.single_action_space = gym.spaces.Box(-1.0, 1.0, (9,), np.float32)
+        self.observation_space = gym.vector.utils.batch_space(self.single_observation_space, N)
+        self.action_space = gym.vector.utils.batch_space(self.single_action_space, N)
+
+        zeros = lambda *s, dtype=torch.float32: torch.zeros(*s, dtype=dtype, device=dev)  # noqa: E731
+        self.targets = zeros(N, 9)  # joint position targets, the controller's state
+        self.goal = zeros(N, 3)
+        self.order = torch.arange(K, device=dev).repeat(N, 1)  # object index at each tower position
+        self.ever_placed = zeros(N, K, dtype=torch.bool)  # sub-goal bonus collected, by tower position
+        self.q_initial = zeros(N, 9)
+        self.t = zeros(N, dtype=torch.long)
+        self.active_objects = torch.full((N,), K if active_objects is None else active_objects,
+                                         dtype=torch.long, device=dev)
+        self._pending_active = self.active_objects.clone()
+        self.set_active_objects(self.active_objects)
+        self._episode_return = zeros(N)
+        self._episode_terms = {k: zeros(N) for k in self.reward_scales}
+        self._last_action = zeros(N, 9)
+        self._obs = zeros(N, self.obs_dim)
+
+    # -- indices into the physics state ---------------------------------------------------------------
+    def _setup_indices(self):
+        m, dev = self.model, self.device
+        self._q_adr = torch.tensor([m.joint(n).qposadr[0] for n in ROBOT_JOINTS], device=dev)
+        self._dq_adr = torch.tensor([m.joint(n).dofadr[0] for n in ROBOT_JOINTS], device=dev)
+        obj_q = [m.joint(f"object{i}").qposadr[0] for i in range(self.num_objects)]
+        obj_v = [m.joint(f"object{i}").dofadr[0] for i in range(self.num_objects)]
+        self._obj_q_adr = torch.tensor(obj_q, device=dev)[:, None] + torch.arange(7, device=dev)
+        self._obj_v_adr = torch.tensor(obj_v, device=dev)[:, None] + torch.arange(6, device=dev)
+        self._site = {n: m.site(n).id for n in ("hand", "left_finger", "right_finger")}
+        lo, hi = m.jnt_range[[m.joint(n).id for n in ROBOT_JOINTS]].T
+        self.q_low = torch.tensor(lo, dtype=torch.float32, device=dev)
+        self.q_high = torch.tensor(hi, dtype=torch.float32, device=dev)
+        self.q_home = torch.tensor(Q_HOME, dtype=torch.float32, device=dev)
+        self._speed = torch.tensor(SPEED_SCALES, dtype=torch.float32, device=dev)
+        grid_x = torch.linspace(*GRID_X, 5, device=dev)
+        grid_y = torch.linspace(*GRID_Y, 5, device=dev)
+        self._cells = torch.stack(torch.meshgrid(grid_x, grid_y, indexing="ij"), -1).reshape(25, 2)
+        self._h = object_half_height(self.shape)
+        self._slot_height = 2 * self._h
+        # Reference hand orientation: link7 pointing straight down (180 deg about x), as in the release.
+        self._down = torch.tensor([0.0, 1.0, 0.0, 0.0], device=dev)
+
+    # -- curriculum -----------------------------------------------------------------------------------
+    def set_active_objects(self, active_objects) -> None:
+        """The stage S (active objects), per env or for all; takes effect at each env's next reset."""
+        s = torch.as_tensor(active_objects, device=self.device).long().expand(self.num_envs)
+        if ((s < 1) | (s > self.num_objects)).any():
+            raise ValueError(f"active_objects={active_objects!r} is not allowed; use 1 to {self.num_objects}")
+        self._pending_active = s.clone()
+
+    # -- state read-out -------------------------------------------------------------------------------
+    def _read_state(self) -> dict:
+        p = self.physics
+        obj_q = p.qpos[:, self._obj_q_adr]  # [N, K, 7]
+        obj_v = p.qvel[:, self._obj_v_adr]  # [N, K, 6]: world linear, body-frame angular velocity
+        obj_quat = obj_q[..., 3:]
+        return {
+            "q": p.qpos[:, self._q_adr], "dq": p.qvel[:, self._dq_adr],
+            "hand_pos": p.site_xpos[:, self._site["hand"]], "hand_quat": p.site_xquat[:, self._site["hand"]],
+            # "finger midpoint" of the release: the mean of the two finger bodies' origins
+            "ee": 0.5 * (p.site_xpos[:, self._site["left_finger"]] + p.site_xpos[:, self._site["right_finger"]]),
+            "obj_pos": obj_q[..., :3], "obj_quat": obj_quat,
+            "obj_linvel": obj_v[..., :3], "obj_angvel": quat_rotate(obj_quat, obj_v[..., 3:]),
+        }
+
+    def _slots(self) -> torch.Tensor:
+        """Tower slot k of each env: goal + (0, 0, k * object height). [N, K, 3]"""
+        k = torch.arange(self.num_objects, device=self.device, dtype=torch.float32)
+        return self.goal[:, None, :] + torch.stack((0 * k, 0 * k, k * self._slot_height), -1)
+
+    def _active_mask(self) -> torch.Tensor:
+        """[N, K] by tower position: which positions are active in this episode's stage."""
+        k = torch.arange(self.num_objects, device=self.device)
+        if self.reward_mode == "absolute":
+            return torch.ones(self.num_envs, self.num_objects, dtype=torch.bool, device=self.device)
+        return k[None, :] < self.active_objects[:, None]
+
+    def _current_position(self, active: torch.Tensor) -> torch.Tensor:
+        """Tower position of the current object: the first active one whose sub-goal is not yet achieved."""
+        pending = active & ~self.ever_placed
+        first = pending.float().argmax(1)
+        last_active = active.long().sum(1) - 1
+        return torch.where(pending.any(1), first, last_active)
+
+    def _observe(self, st: dict) -> torch.Tensor:
+        """REFERENCE.md "Observation": 64 values for 3 objects, 13 per extra object."""
+        q_scaled = 2.0 * (st["q"] - self.q_low) / (self.q_high - self.q_low) - 1.0
+        objects = torch.cat((st["obj_pos"], st["obj_quat"], st["obj_linvel"], st["obj_angvel"]), -1)  # [N,K,13]
+        if self.pad_inactive:
+            active_by_object = torch.zeros_like(self.ever_placed).scatter(1, self.order, self._active_mask())
+            objects = objects * active_by_object[..., None]
+        current = self.order.gather(1, self._current_position(self._active_mask())[:, None])
+        parts = [q_scaled, 0.1 * st["dq"], st["hand_pos"], objects.flatten(1), self.goal, current.float()]
+        if self.random_orientation:
+            parts.append(st["hand_quat"])
+        return torch.cat(parts, -1)
+
+    # -- the reward: every term of the paper's Table "Reward function set", named, gated or absolute ----
+    def compute_reward(self, st: dict, action: torch.Tensor) -> tuple[dict, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Returns (weighted terms, placed [N, K] by tower position, new sub-goals [N, K], success [N])."""
+        N, K = self.num_envs, self.num_objects
+        rows = torch.arange(N, device=self.device)
+        ordered = st["obj_pos"].gather(1, self.order[..., None].expand(N, K, 3))  # object at tower position k
+        slots = self._slots()
+        active = self._active_mask()
+        if self.reward_mode == "absolute":
+            # Release: slot k counts as filled by any object; distances over all objects to the goal.
+            err = (st["obj_pos"][:, None, :, :] - slots[:, :, None, :]).abs()  # [N, slot, object, 3]
+            in_place = self._in_slot(err, slots[:, :, None, 2], st["obj_pos"][:, None, :, 2]).any(2)
+            placed = in_place
+            box_to_goal = self._dist(st["obj_pos"] - self.goal[:, None]).mean(1)
+            ee_to_box = self._dist(st["obj_pos"] - st["ee"][:, None]).mean(1)
+            near_current = torch.zeros(N, dtype=torch.bool, device=self.device)
+        else:
+            in_place = self._in_slot((ordered - slots).abs(), slots[..., 2], ordered[..., 2])
+            placed = in_place & active
+            c = self._current_position(active)  # before this step's sub-goals, as in the release
+            box_to_goal = self._dist(ordered[rows, c] - slots[rows, c])
+            ee_to_box = self._dist(st["ee"] - ordered[rows, c])
+            near_current = ((st["ee"] - ordered[rows, c]).abs() <= GRASP_TOL).all(-1)
+        new_sub_goals = placed & ~self.ever_placed
+        if self.stop_on == "all":
+            success = in_place.all(1)
+        else:
+            success = (placed | ~active).all(1)
+        q = st["q"]
+        q_ref = 0.5 * (self.q_low + self.q_high) if self.joint_penalty == "midrange" else self.q_initial
+        raw = {
+            "goal_achieved": success.float(),
+            "sub_goal_bonus": new_sub_goals.sum(1).float(),
+            "objects_on_target": placed.sum(1).float(),
+            "box_to_goal": -box_to_goal,
+            "ee_to_box": -ee_to_box,
+            "action_penalty": -((action ** 2).sum(1) + ((q - q_ref) ** 2).sum(1)),
+            "touching_table": -(st["ee"][:, 2] <= TABLE_TOP + TOUCH_TABLE_MARGIN).float(),
+            "orientation": -orientation_error(self._down, st["hand_quat"]).abs().sum(1),
+            "grasp": near_current.float(),
+        }
+        terms = {k: self.reward_scales[k] * v for k, v in raw.items()}
+        return terms, placed, new_sub_goals, success
+
+    def _dist(self, d: torch.Tensor) -> torch.Tensor:
+        return d.abs().sum(-1) if self.distance == "l1" else (d ** 2).sum(-1)
+
+    def _in_slot(self, err: torch.Tensor, slot_z: torch.Tensor, obj_z: torch.Tensor) -> torch.Tensor:
+        if self.shape == "cubes":
+            return (err <= SUCCESS_TOL).all(-1)
+        # Tetrominoes (REFERENCE): xy within 0.03 of the goal, each piece higher than the one below by
+        # > 0.01 m; the slot's own height stands in for "the one below" (slot 0: on the table).
+        xy_ok = (err[..., :2] <= SUCCESS_TOL).all(-1)
+        return xy_ok & (obj_z > slot_z - self._slot_height + TETROMINO_STEP) & (err[..., 2] <= self._slot_height)
+
+    # -- reset ---------------------------------------------------------------------------------------
+    def _rand(self, *shape):
+        return torch.rand(*shape, generator=self._rng, device=self.device)
+
+    def _reset_envs(self, ids: torch.Tensor) -> None:
+        n, K = len(ids), self.num_objects
+        if n == 0:
+            return
+        self.active_objects[ids] = self._pending_active[ids]
+        if self.start_noise == "release":
+            q = self.q_home + 0.25 * (self._rand(n, 9) - 0.5)
+        else:  # paper, Methods: s0 = s_home + 0.08 * L * U[-1, 1]
+            q = self.q_home + 0.08 * (self.q_high - self.q_low) * (2 * self._rand(n, 9) - 1)
+        q = torch.minimum(torch.maximum(q, self.q_low), self.q_high)
+        cells = self._rand(n, 25).argsort(1)[:, :K]  # distinct cells of the 5 x 5 grid
+        obj_xy = self._cells[cells]  # [n, K, 2]
+        obj_z = torch.full((n, K, 1), TABLE_TOP + self._h + 1e-3, device=self.device)
+        yaw = (2 * self._rand(n, K, 1) - 1) * math.pi if self.random_orientation else torch.zeros(n, K, 1, device=self.device)
+        obj_quat = torch.cat((torch.cos(yaw / 2), 0 * yaw, 0 * yaw, torch.sin(yaw / 2)), -1)
+        goal = torch.stack((GOAL_X[0] + (GOAL_X[1] - GOAL_X[0]) * self._rand(n),
+                            GOAL_Y[0] + (GOAL_Y[1] - GOAL_Y[0]) * self._rand(n),
+                            torch.full((n,), TABLE_TOP + self._h, device=self.device)), -1)
+        if self.air_goal_single and self.reward_mode == "gated":
+            z_air = TABLE_TOP + self._h + (SINGLE_OBJECT_GOAL_ZMAX - TABLE_TOP - self._h) * self._rand(n)
+            goal[:, 2] = torch.where(self.active_objects[ids] == 1, z_air, goal[:, 2])
+        self.order[ids] = (self._rand(n, K).argsort(1) if self.order_mode == "permute"
+                           else torch.arange(K, device=self.device).expand(n, K))
+        qpos = torch.zeros(n, self.model.nq, device=self.device)
+        qpos[:, self._q_adr] = q
+        qpos[:, self._obj_q_adr] = torch.cat((obj_xy, obj_z, obj_quat), -1)
+        self.physics.reset(ids, qpos, torch.zeros(n, self.model.nv, device=self.device),
+                           torch.cat((q, torch.zeros(n, self.model.nu - 9, device=self.device)), 1))
+        self.targets[ids], self.q_initial[ids], self.goal[ids] = q, q, goal
+        self.ever_placed[ids] = False
+        self.t[ids] = 0
+        self._episode_return[ids] = 0
+        for v in self._episode_terms.values():
+            v[ids] = 0
+
+    def reset(self, seed: int | None = None, options: dict | None = None):
+        if seed is not None:
+            self._rng.manual_seed(seed)
+        self._reset_envs(torch.arange(self.num_envs, device=self.device))
+        self._obs = self._observe(self._read_state())
+        return self._obs.clone(), {}
+
+    # -- step ----------------------------------------------------------------------------------------
+    def step(self, actions):
+        a = torch.as_tensor(actions, dtype=torch.float32, device=self.device)
+        if a.shape != (self.num_envs, 9):
+            raise ValueError(f"actions have shape {tuple(a.shape)}; expected ({self.num_envs}, 9)")
+        a = torch.nan_to_num(a, nan=0.0).clamp(-1.0, 1.0)
+        self.targets = torch.minimum(torch.maximum(self.targets + self._speed * CONTROL_DT * ACTION_SCALE * a,
+                                                   self.q_low), self.q_high)
+        unstable = self.physics.step(self.targets)
+        self.t += 1
+        st = self._read_state()
+        terms, placed, new_sub_goals, success = self.compute_reward(st, a)
+        reward = sum(terms.values())
+        obs = self._observe(st)
+        unstable |= ~torch.isfinite(obs).all(1) | ~torch.isfinite(reward)
+        # A diverged simulation: this step is dropped (zero reward, the last good observation) and the
+        # env restarts; it counts as a truncation so the trainer bootstraps rather than learns a crash.
+        if unstable.any():
+            obs = torch.where(unstable[:, None], self._obs, obs)
+            reward = torch.where(unstable, 0.0, reward)
+            terms = {k: torch.where(unstable, 0.0, v) for k, v in terms.items()}
+            success &= ~unstable
+            new_sub_goals &= ~unstable[:, None]
+        self.ever_placed |= new_sub_goals
+        terminated = success
+        truncated = ~terminated & ((self.t >= self.episode_length) | unstable)
+        self._episode_return += reward
+        for k, v in terms.items():
+            self._episode_terms[k] += v
+        done = terminated | truncated
+        infos = self._step_infos(st, terms, placed, done, success, unstable)
+        infos["final_obs"] = obs
+        done_ids = done.nonzero().squeeze(1)
+        if len(done_ids):
+            self._reset_envs(done_ids)
+            obs = torch.where(done[:, None], self._observe(self._read_state()), obs)
+        self._obs = obs
+        return obs.clone(), reward, terminated, truncated, infos
+
+    def _step_infos(self, st, terms, placed, done, success, unstable) -> dict:
+        N = self.num_envs
+        rows = torch.arange(N, device=self.device)
+        active = self._active_mask()
+        c = self._current_position(active)
+        current = st["obj_pos"][rows, self.order[rows, c]]
+        ee_to_object = (st["ee"] - current).norm(dim=-1)
+        metrics = {"ee_to_object": ee_to_object,
+                   "object_to_slot": (current - self._slots()[rows, c]).norm(dim=-1),
+                   "placed": placed.sum(1).float()}
+        episode = {"r": self._episode_return.clone(), "l": self.t.float(), "success": success.float(),
+                   "stage": self.active_objects.float(), "ee_to_object": ee_to_object}
+        episode.update({f"reward/{k}": v.clone() for k, v in self._episode_terms.items()})
+        return {"_final_obs": done, "episode": episode, "_episode": done, "reward_terms": terms,
+                "sim_resets": int(unstable.sum()), "metrics": metrics}
+
+    # -- rendering -----------------------------------------------------------------------------------
+    def render(self, env_id: int = 0, camera: str = "front", width: int = 480, height: int = 480,
+               renderer: "mujoco.Renderer | None" = None) -> np.ndarray:
+        """An RGB frame (uint8 HxWx3) of one environment, offscreen (set MUJOCO_GL=egl or osmesa)."""
+        if not 0 <= env_id < self.num_envs:
+            raise ValueError(f"env_id={env_id} is not allowed; use 0 to {self.num_envs - 1}")
+        d = self.physics.mjdata(env_id)
+        d.mocap_pos[0] = self.goal[env_id].cpu().numpy()
+        mujoco.mj_forward(self.model, d)
+        r = renderer or mujoco.Renderer(self.model, height, width)
+        r.update_scene(d, camera=camera)
+        return r.render()
+
+    def close(self):
+        pass
+
+
+# ---------------------------------------------------------------------------------------------------
+# 5. The scripted stacker: proof that the world is solvable and that success detection is right
+# ---------------------------------------------------------------------------------------------------
+def _quat_to_mat(q: torch.Tensor) -> torch.Tensor:
+    w, x, y, z = q.unbind(-1)
+    return torch.stack((1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
+                        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
+                        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)), -1).reshape(q.shape[:-1] + (3, 3))
+
+
+def _rot_z(a: torch.Tensor) -> torch.Tensor:
+    c, s, o, i = torch.cos(a), torch.sin(a), torch.zeros_like(a), torch.ones_like(a)
+    return torch.stack((c, -s, o, s, c, o, o, o, i), -1).reshape(a.shape + (3, 3))
+
+
+class PandaKinematics:
+    """Forward kinematics and the grip-point Jacobian of the arm, in torch, read from the MjModel."""
+
+    GRIP_OFFSET = 0.0584 + 0.0415  # hand origin to the finger pads' centre (franka_scene.xml)
+
+    def __init__(self, model: mujoco.MjModel, device):
+        chain = [f"link{i}" for i in range(1, 8)] + ["hand"]
+        f = lambda a: torch.tensor(np.asarray(a), dtype=torch.float32, device=device)  # noqa: E731
+        self.base = f(model.body("link0").pos)
+        self.offsets = f([model.body(b).pos for b in chain])
+        self.rotations = _quat_to_mat(f([model.body(b).quat for b in chain]))
+
+    def __call__(self, q_arm: torch.Tensor):
+        """q_arm [N, 7] -> grip point [N, 3], hand rotation [N, 3, 3], Jacobian [N, 6, 7]."""
+        n = q_arm.shape[0]
+        R = torch.eye(3, device=q_arm.device).expand(n, 3, 3)
+        p = self.base.expand(n, 3)
+        axes, origins = [], []
+        for i in range(7):
+            p = p + (R @ self.offsets[i])
+            R = R @ self.rotations[i]
+            axes.append(R[:, :, 2])
+            origins.append(p)
+            R = R @ _rot_z(q_arm[:, i])
+        p = p + R @ self.offsets[7]
+        R = R @ self.rotations[7]
+        grip = p + R[:, :, 2] * self.GRIP_OFFSET
+        z, o = torch.stack(axes, -1), torch.stack(origins, -1)  # [N, 3, 7]
+        jac = torch.cat((torch.linalg.cross(z, grip[:, :, None] - o, dim=1), z), 1)
+        return grip, R, jac
+
+
+class ScriptedStacker:
+    """Picks and stacks the active objects in the episode's order through the policy's own interface:
+    9 actions in [-1, 1] that move the joint targets, with the same limits a policy has.
+
+    A damped-least-squares controller moves a "virtual arm" (the joint targets) towards the next way
+    point; the real arm follows through the position drives. One phase tensor per env, no env loop.
+    """
+
+    APPROACH, DESCEND, CLOSE, LIFT, CARRY, LOWER, RELEASE, RETREAT, DONE = range(9)
+    MAX_STEP = 0.04  # m of way point travel per control step (2.4 m/s)
+    HOVER = 0.05  # m above an object before descending
+    GAIN = 0.4  # fraction of the way point error the virtual arm closes per step
+    MAX_ACCEL = 0.006  # m per step per step (22 m/s^2)
+    CARRY_Z = TABLE_TOP + 0.1  # carried object's centre clears the cubes on the table
+    LEAD = 0.15  # s; the arm drives lag a moving target by damping / stiffness = 0.2 s
+
+    def __init__(self, env: StackEnv):
+        self.env, dev = env, env.device
+        self.kin = PandaKinematics(env.model, dev)
+        self.phase = torch.zeros(env.num_envs, dtype=torch.long, device=dev)
+        self.k = torch.zeros_like(self.phase)  # tower position being built
+        self.timer = torch.zeros_like(self.phase)
+        self.yaw = torch.zeros(env.num_envs, device=dev)
+        self.grip_to_object = torch.zeros(env.num_envs, 3, device=dev)
+        self.reference = env.targets[:, :7].clone()  # the virtual arm the real one tracks
+        self.reference_velocity = torch.zeros_like(self.reference)
+        self.last_step = torch.zeros(env.num_envs, 3, device=dev)
+
+    def reset(self, done: torch.Tensor | None = None) -> None:
+        mask = torch.ones_like(self.phase, dtype=torch.bool) if done is None else done
+        for x in (self.phase, self.k, self.timer):
+            x[mask] = 0
+        self.reference[mask] = self.env.targets[mask, :7]
+        self.reference_velocity[mask] = 0
+        self.last_step[mask] = 0
+
+    def act(self) -> torch.Tensor:
+        env, N = self.env, self.env.num_envs
+        rows = torch.arange(N, device=env.device)
+        st = env._read_state()
+        k = self.k.clamp(max=env.num_objects - 1)
+        obj_id = env.order[rows, k]
+        obj = st["obj_pos"][rows, obj_id]
+        slot = env._slots()[rows, k]
+        grip_now, _, _ = self.kin(st["q"][:, :7])
+        grip_virtual, R, jac = self.kin(self.reference)
+        up = torch.tensor([0.0, 0.0, 1.0], device=env.device)
+        ph = self.phase
+        self.timer += 1
+
+        # way point of the grip point, per phase
+        carry_z = torch.maximum(slot[:, 2] + 2 * env._h + 0.02, torch.full_like(slot[:, 2], self.CARRY_Z))
+        target = grip_now.clone()
+        target = torch.where((ph == self.APPROACH)[:, None], obj + self.HOVER * up, target)
+        target = torch.where((ph == self.DESCEND)[:, None], obj + 0.006 * up, target)
+        hold = (ph == self.CLOSE) | (ph == self.RELEASE)
+        target = torch.where(hold[:, None], grip_virtual, target)
+        lift_to = torch.cat((grip_now[:, :2], carry_z[:, None]), 1)
+        target = torch.where((ph == self.LIFT)[:, None], lift_to, target)
+        target = torch.where((ph == self.CARRY)[:, None], torch.cat((slot[:, :2] + self.grip_to_object[:, :2], carry_z[:, None]), 1), target)
+        target = torch.where((ph == self.LOWER)[:, None], slot + self.grip_to_object + 0.004 * up, target)
+        target = torch.where((ph >= self.RETREAT)[:, None], torch.cat((grip_now[:, :2], carry_z[:, None] + 0.03), 1), target)
+
+        # transitions on the real arm's state
+        err = target - grip_now
+        near = lambda tol_xy, tol_z: (err[:, :2].norm(dim=1) < tol_xy) & (err[:, 2].abs() < tol_z)  # noqa: E731
+        fingers = st["q"][:, 7:].sum(1)
+        nxt = ph.clone()
+        nxt = torch.where((ph == self.APPROACH) & near(0.01, 0.04), self.DESCEND, nxt)
+        nxt = torch.where((ph == self.DESCEND) & (near(0.007, 0.01) | (self.timer > 30)), self.CLOSE, nxt)
+        nxt = torch.where((ph == self.CLOSE) & (self.timer > 6) & (fingers < 2 * env._h + 0.004), self.LIFT, nxt)
+        nxt = torch.where((ph == self.LIFT) & (grip_now[:, 2] > carry_z - 0.03), self.CARRY, nxt)
+        nxt = torch.where((ph == self.CARRY) & near(0.012, 0.04), self.LOWER, nxt)
+        placed = ((obj - slot).abs() <= SUCCESS_TOL * 0.5).all(1)
+        nxt = torch.where((ph == self.LOWER) & (near(0.006, 0.006) | placed & (err[:, 2] > -0.002)), self.RELEASE, nxt)
+        nxt = torch.where((ph == self.RELEASE) & (self.timer > 4), self.RETREAT, nxt)
+        retreated = (ph == self.RETREAT) & (grip_now[:, 2] > obj[:, 2] + 2 * env._h + 0.01)
+        last = self.k + 1 >= env.active_objects
+        nxt = torch.where(retreated & last, self.DONE, nxt)
+        nxt = torch.where(retreated & ~last, self.APPROACH, nxt)
+        self.k = torch.where(retreated & ~last, self.k + 1, self.k)
+        # a dropped object: go back for it
+        dropped = ((ph == self.LIFT) | (ph == self.CARRY)) & ((obj - grip_now).norm(dim=1) > 0.05)
+        nxt = torch.where(dropped, self.APPROACH, nxt)
+        grasped_now = (nxt == self.LIFT) & (ph == self.CLOSE)
+        self.grip_to_object = torch.where(grasped_now[:, None], grip_now - obj, self.grip_to_object)
+        self.timer = torch.where(nxt != ph, 0, self.timer)
+        self.phase = nxt
+
+        # yaw: fingers close across the object's faces (cube: any face pair, nearest to the hand's yaw)
+        obj_yaw = _yaw(st["obj_quat"][rows, obj_id])
+        hand_yaw = torch.atan2(R[:, 1, 0], R[:, 0, 0])
+        period = math.pi / 2 if env.shape == "cubes" else math.pi
+        yaw_goal = obj_yaw + period * torch.round((hand_yaw - obj_yaw) / period)
+        aim = (self.phase == self.APPROACH) | (self.phase == self.DESCEND)
+        self.yaw = torch.where(aim, yaw_goal, torch.where(self.timer == 0, hand_yaw, self.yaw))
+        R_des = _rot_z(self.yaw) @ torch.diag(torch.tensor([1.0, -1.0, -1.0], device=env.device))
+        rot_err = 0.5 * torch.linalg.cross(R, R_des, dim=1).sum(2)
+
+        # damped least squares on the virtual arm
+        # Speed towards the way point: capped, and low enough to stop there with limited deceleration.
+        to_go = target - grip_virtual
+        dist = to_go.norm(dim=1, keepdim=True)
+        speed = torch.minimum(torch.minimum(self.GAIN * dist, torch.sqrt(1.8 * self.MAX_ACCEL * dist)),
+                              torch.full_like(dist, self.MAX_STEP))
+        step = to_go / dist.clamp(min=1e-9) * speed
+        change = step - self.last_step  # limited acceleration: a jerk would throw a grasped object
+        step = self.last_step + change * (self.MAX_ACCEL / change.norm(dim=1, keepdim=True).clamp(min=self.MAX_ACCEL))
+        self.last_step = step
+        dx = torch.cat((step, 0.5 * rot_err), 1)[..., None]
+        JJt = jac @ jac.transpose(1, 2) + 0.05 ** 2 * torch.eye(6, device=env.device)
+        dq = (jac.transpose(1, 2) @ torch.linalg.solve(JJt, dx)).squeeze(-1)
+        closed = (self.phase == self.CLOSE) | (self.phase == self.LIFT) | (self.phase == self.CARRY) | (self.phase == self.LOWER)
+        finger_goal = torch.where(closed, 0.0, 0.04)[:, None].expand(N, 2)
+        self.reference = torch.minimum(torch.maximum(self.reference + dq, env.q_low[:7]), env.q_high[:7])
+        self.reference_velocity = 0.5 * self.reference_velocity + 0.5 * dq / CONTROL_DT
+        # The drives lag a moving target by (damping / stiffness) * velocity: lead by as much.
+        q_goal = torch.cat((self.reference + self.LEAD * self.reference_velocity, finger_goal), 1)
+        return ((q_goal - env.targets) / (env._speed * CONTROL_DT * ACTION_SCALE)).clamp(-1.0, 1.0)
+
+
+def _yaw(quat: torch.Tensor) -> torch.Tensor:
+    w, x, y, z = quat.unbind(-1)
+    return torch.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+
+
+def run_stacker(env: StackEnv, episodes: int, video: str | None = None, progress: bool = True) -> dict:
+    """Run the scripted stacker until `episodes` episodes have finished; success rate and lengths."""
+    env.reset()
+    stacker = ScriptedStacker(env)
+    successes, lengths, frames = [], [], []
+    renderer = mujoco.Renderer(env.model, 480, 480) if video else None
+    while len(successes) < episodes:
+        obs, reward, terminated, truncated, infos = env.step(stacker.act())
+        done = terminated | truncated
+        if done.any():
+            ep = infos["episode"]
+            successes += ep["success"][done].tolist()
+            lengths += ep["l"][done].tolist()
+            stacker.reset(done)
+            if progress:
+                print(f"episodes {min(len(successes), episodes)}/{episodes}  success {np.mean(successes):.2f}", end="\r")
+        if renderer is not None and len(successes) < 3:
+            frames.append(env.render(0, "front", renderer=renderer))
+    if progress:
+        print()
+    successes, lengths = successes[:episodes], lengths[:episodes]
+    if video:
+        import imageio.v2 as imageio  # noqa: PLC0415
+
+        imageio.mimsave(video, frames, fps=int(round(1 / CONTROL_DT)))
+    return {"success_rate": float(np.mean(successes)), "successes": int(np.sum(successes)),
+            "episodes": episodes, "mean_length": float(np.mean(lengths)), "lengths": lengths}
