@@ -81,15 +81,18 @@ def default_sizes(model: mujoco.MjModel) -> tuple[int, int]:
 
 
 def _resolve_device(device) -> tuple[torch.device, str]:
-    dev = torch.device(device)
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, TypeError):
+        dev = None
+    if dev is None or dev.type not in ("cpu", "cuda"):
+        raise ValueError(f"device={device!r} is not allowed: use 'cuda' (or 'cuda:N') or 'cpu'")
     if dev.type == "cpu":
         return dev, "cpu"
-    if dev.type == "cuda":
-        if not torch.cuda.is_available() or wp.get_cuda_device_count() == 0:
-            raise ValueError(f"device={device!r}: no CUDA device is visible to torch and Warp; use device='cpu'")
-        index = torch.cuda.current_device() if dev.index is None else dev.index
-        return torch.device("cuda", index), f"cuda:{index}"
-    raise ValueError(f"device={device!r} is not allowed: use 'cuda' (or 'cuda:N') or 'cpu'")
+    if not torch.cuda.is_available() or wp.get_cuda_device_count() == 0:
+        raise ValueError(f"device={device!r}: no CUDA device is visible to torch and Warp; use device='cpu'")
+    index = torch.cuda.current_device() if dev.index is None else dev.index
+    return torch.device("cuda", index), f"cuda:{index}"
 
 
 class WarpPhysics:
@@ -151,7 +154,7 @@ class WarpPhysics:
         self._streams: dict[int, wp.Stream] = {}
         self._step_graph = self._capture(self._record_step)
         self._refresh_graph = self._capture(self._record_refresh)
-        self._raw_graph = None
+        self._raw_graphs: dict[int, wp.Graph] = {}
 
     # Recorded sequences (captured once, replayed every call).
     def _record_refresh(self):
@@ -226,10 +229,9 @@ class WarpPhysics:
 
     def raw_step(self, nstep: int) -> None:
         """Bare physics stepping (`nstep` mjw.step calls, the last ctrl held), for the benchmark."""
-        if self._raw_graph is None:
-            self._raw_graph = self._capture(lambda: mjw.step(self.m, self.d))
-        for _ in range(nstep):
-            self._launch(self._raw_graph)
+        if nstep not in self._raw_graphs:
+            self._raw_graphs[nstep] = self._capture(lambda: [mjw.step(self.m, self.d) for _ in range(nstep)])
+        self._launch(self._raw_graphs[nstep])
 
     def synchronize(self) -> None:
         """Wait for queued device work (a GPU runs ahead of Python): call before reading a timer."""
@@ -245,3 +247,57 @@ class WarpPhysics:
         d.qvel[:] = self.qvel[env_id].cpu().double().numpy()
         mujoco.mj_forward(self.model, d)
         return d
+
+
+def _check_and_time(device: str, num_envs: list[int], steps: int) -> None:
+    """Agreement with C MuJoCo after one control step, then control steps per second of WarpPhysics alone."""
+    import time  # noqa: PLC0415
+
+    import stack_env  # noqa: PLC0415
+
+    model = stack_env.build_model(3, "cubes")
+    n = 8
+    t0 = time.perf_counter()
+    w = WarpPhysics(model, n, 4, device=device)
+    print(f"WarpPhysics({n} envs, {device}) built and captured in {time.perf_counter() - t0:.1f} s", flush=True)
+    c = stack_env.CpuPhysics(model, n, 4, nthread=1)
+    d = mujoco.MjData(model)
+    mujoco.mj_resetData(model, d)
+    qpos = torch.tensor(np.tile(d.qpos, (n, 1)), dtype=torch.float32)
+    for i, j in enumerate(stack_env.ROBOT_JOINTS):
+        qpos[:, model.joint(j).qposadr[0]] = stack_env.Q_HOME[i]
+    ctrl = qpos[:, [model.joint(j).qposadr[0] for j in stack_env.ROBOT_JOINTS]].clone()
+    for p in (w, c):
+        p.reset(torch.arange(n), qpos, torch.zeros(n, model.nv), ctrl)
+    target = ctrl + 0.05 * torch.randn(n, 9, generator=torch.Generator().manual_seed(0))
+    unstable = w.step(target.to(w.device)).cpu()
+    c.step(target)
+    err = (w.qpos.cpu() - c.qpos).abs().max().item()
+    print(f"max |qpos_warp - qpos_C| after one control step: {err:.2e} (unstable: {int(unstable.sum())})", flush=True)
+    for n in num_envs:
+        t0 = time.perf_counter()
+        w = WarpPhysics(model, n, 4, device=device)
+        build = time.perf_counter() - t0
+        w.reset(torch.arange(n, device=w.device), qpos[:1].expand(n, -1).to(w.device),
+                torch.zeros(n, model.nv, device=w.device), ctrl[:1].expand(n, -1).to(w.device))
+        target = ctrl[:1].expand(n, -1).to(w.device)
+        w.step(target)
+        w.synchronize()
+        t0 = time.perf_counter()
+        for _ in range(steps):
+            unstable = w.step(target)
+        w.synchronize()
+        rate = n * steps / (time.perf_counter() - t0)
+        print(f"num_envs {n:>6}: {rate:>12,.0f} control steps/s ({4 * rate:,.0f} physics steps/s), "
+              f"unstable {int(unstable.sum())}, built in {build:.1f} s", flush=True)
+
+
+if __name__ == "__main__":
+    import argparse  # noqa: PLC0415
+
+    parser = argparse.ArgumentParser(description="WarpPhysics self-check against C MuJoCo, and its raw rate")
+    parser.add_argument("--device", default="cuda")
+    parser.add_argument("--num-envs", type=int, nargs="+", default=[4096, 16384])
+    parser.add_argument("--steps", type=int, default=100)
+    a = parser.parse_args()
+    _check_and_time(a.device, a.num_envs, a.steps)

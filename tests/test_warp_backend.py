@@ -1,0 +1,229 @@
+"""WarpPhysics (MuJoCo Warp, here on Warp's CPU device) against CpuPhysics (C MuJoCo) on the real scene.
+
+Warp compiles its kernels for a model the first time it steps one (~1.5 min cold on 2 cores, then cached
+in ~/.cache/warp): every test here shares one module-scoped WarpPhysics of build_model(3, "cubes"), and the
+StackEnv tests build that same model, so they hit the cache.
+
+Tolerances, measured on this scene (see warp_backend.py): Warp is float32, C MuJoCo float64, and the two
+solvers are separate implementations of the same formulation. After one control step (4 physics steps)
+joint and object positions agree to ~1e-5 (the C state rounded to float32 is already 1e-7 off); quiet
+worlds (resting or settling cubes, a free arm) stay within ~1e-5 for seconds. Contact-rich motion
+(a pinch, a sliding cube) is chaotic in both engines and separates at the millimetre level within a few
+control steps, so it is checked for one step only.
+"""
+
+import numpy as np
+import pytest
+import torch
+
+mjw = pytest.importorskip("mujoco_warp")
+import mujoco  # noqa: E402
+
+import stack_env  # noqa: E402
+from warp_backend import WarpPhysics  # noqa: E402
+
+pytestmark = pytest.mark.warp
+
+N, SUBSTEPS = 4, 4
+STEP_TOL = 1e-4  # rad or m, after one control step, every world
+QUIET_TOL = 1e-3  # rad or m, after 30 control steps (0.5 s), worlds 0-2 (nothing touches the arm)
+H = stack_env.CUBE_SIZE / 2
+
+
+@pytest.fixture(scope="module")
+def model():
+    return stack_env.build_model(3, "cubes")
+
+
+@pytest.fixture(scope="module")
+def warp_physics(model):
+    torch.set_num_threads(1)
+    return WarpPhysics(model, N, SUBSTEPS, device="cpu")
+
+
+def _adr(model, joint):
+    return model.joint(joint).qposadr[0]
+
+
+def _scenarios(model, seed=0):
+    """Four start states: 0 cubes resting (random yaw), 1 cubes dropped from 1-2 cm, 2 a 3-cube tower,
+    3 cube 0 between the open fingers as they close. Arm at Q_HOME (+ noise in 1 and 2)."""
+    rng = np.random.default_rng(seed)
+    qpos = np.zeros((N, model.nq))
+    ctrl = np.zeros((N, model.nu))
+    q_home = np.array(stack_env.Q_HOME)
+    cells = [(0.45, -0.2), (0.55, 0.05), (0.65, 0.2)]
+    for w in range(N):
+        noise = rng.uniform(-0.1, 0.1, 9) * (w in (1, 2))
+        noise[7:] = 0
+        q = q_home + noise
+        for i, j in enumerate(stack_env.ROBOT_JOINTS):
+            qpos[w, _adr(model, j)] = q[i]
+        ctrl[w, :9] = q
+        for k, (x, y) in enumerate(cells):
+            yaw = rng.uniform(-np.pi, np.pi)
+            z = stack_env.TABLE_TOP + H + (rng.uniform(0.01, 0.02) if w == 1 else 1e-3)
+            if w == 2:
+                x, y, z, yaw = 0.55, 0.1 + 0.004 * k, stack_env.TABLE_TOP + H + 2 * H * k + 1e-3 * (k + 1), 0.0
+            a = _adr(model, f"object{k}")
+            qpos[w, a:a + 7] = [x, y, z, np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)]
+    d = mujoco.MjData(model)
+    d.qpos[:] = qpos[3]
+    d.qpos[_adr(model, "finger_joint1")] = d.qpos[_adr(model, "finger_joint2")] = 0.04
+    mujoco.mj_kinematics(model, d)
+    hand = model.body("hand").id
+    pads = _grip(d.site_xpos, model) + d.xmat[hand].reshape(3, 3)[:, 2] * 0.0415  # franka_scene.xml pad offset
+    a = _adr(model, "object0")
+    qpos[3, a:a + 7] = np.concatenate([pads, d.xquat[hand]])
+    qpos[3, [_adr(model, "finger_joint1"), _adr(model, "finger_joint2")]] = H - 2e-4  # pads touch the cube
+    ctrl[3, 7:9] = 0.0  # close
+    return qpos, ctrl
+
+
+def _grip(site_xpos, model):
+    return 0.5 * (site_xpos[..., model.site("left_finger").id, :] + site_xpos[..., model.site("right_finger").id, :])
+
+
+def _ctrl_sequence(ctrl0, steps, seed=1):
+    """Joint targets that wander like a policy's (a few mm of travel per step); world 3 holds its grip."""
+    rng = np.random.default_rng(seed)
+    walk = np.cumsum(rng.normal(0, 0.01, (steps,) + ctrl0.shape), axis=0)
+    walk[..., 7:] = 0
+    walk[:, 3] = 0
+    return torch.tensor(ctrl0 + walk, dtype=torch.float32)
+
+
+def _reset_both(phys_list, qpos, ctrl, model):
+    ids = torch.arange(N)
+    for p in phys_list:
+        p.reset(ids, torch.tensor(qpos, dtype=torch.float32), torch.zeros(N, model.nv), torch.tensor(ctrl, dtype=torch.float32))
+
+
+def _c_physics(model):
+    return stack_env.CpuPhysics(model, N, SUBSTEPS, nthread=1)
+
+
+def test_surface_shares_warp_memory(warp_physics, model):
+    p = warp_physics
+    assert p.device == torch.device("cpu") and p.num_envs == N
+    for name, shape in (("qpos", (N, model.nq)), ("qvel", (N, model.nv)),
+                        ("site_xpos", (N, model.nsite, 3)), ("site_xquat", (N, model.nsite, 4))):
+        t = getattr(p, name)
+        assert t.dtype == torch.float32 and tuple(t.shape) == shape, name
+    ptrs = (p.qpos.data_ptr(), p.qvel.data_ptr(), p.site_xpos.data_ptr())
+    assert ptrs == (p.d.qpos.ptr, p.d.qvel.ptr, p.d.site_xpos.ptr)  # views of Warp's arrays, no copies
+    unstable = p.step(p.qpos[:, :9].clone())
+    assert unstable.dtype == torch.bool and unstable.shape == (N,)
+    assert (p.qpos.data_ptr(), p.qvel.data_ptr(), p.site_xpos.data_ptr()) == ptrs  # updated in place
+
+
+def test_tracks_c_mujoco(warp_physics, model):
+    qpos, ctrl = _scenarios(model)
+    ctrls = _ctrl_sequence(ctrl, 30)
+    c = _c_physics(model)
+    _reset_both([warp_physics, c], qpos, ctrl, model)
+    # reset already computed kinematics: sites agree with C before any step
+    assert torch.allclose(warp_physics.site_xpos, c.site_xpos, atol=1e-5)
+    assert torch.allclose(warp_physics.site_xquat, c.site_xquat, atol=1e-5)
+    for t in range(30):
+        assert not warp_physics.step(ctrls[t]).any() and not c.step(ctrls[t]).any()
+        if t == 0:
+            err = (warp_physics.qpos - c.qpos).abs().amax(1)
+            assert (err < STEP_TOL).all(), f"qpos after one control step differs by {err.tolist()}"
+            assert (warp_physics.qvel - c.qvel).abs().amax() < 1e-2  # velocities: contact impulses
+            assert (warp_physics.site_xpos - c.site_xpos).abs().amax() < STEP_TOL
+            assert (warp_physics.site_xquat - c.site_xquat).abs().amax() < STEP_TOL
+    err = (warp_physics.qpos[:3] - c.qpos[:3]).abs().amax(1)
+    assert (err < QUIET_TOL).all(), f"quiet worlds drifted by {err.tolist()} after 0.5 s"
+
+
+def test_stays_sane_for_two_seconds(warp_physics, model):
+    qpos, ctrl = _scenarios(model, seed=2)
+    steps = int(2.0 / stack_env.CONTROL_DT)
+    ctrls = _ctrl_sequence(ctrl, steps, seed=3)
+    _reset_both([warp_physics], qpos, ctrl, model)
+    obj = torch.tensor([[_adr(model, f"object{k}") + i for i in range(3)] for k in range(3)])
+    for t in range(steps):
+        assert not warp_physics.step(ctrls[t]).any(), f"diverged at control step {t}"
+    q = warp_physics.qpos
+    assert torch.isfinite(q).all() and torch.isfinite(warp_physics.qvel).all()
+    assert warp_physics.qvel.abs().amax() < 0.5  # settled: nothing is shaking or flying
+    pos = q[:, obj]  # [N, 3 objects, xyz]
+    on_table = pos[:3, :, 2].amin() > stack_env.TABLE_TOP + H - 3e-3
+    assert on_table and (pos[:3, :, 0] - 0.55).abs().amax() < 0.44 and pos[:3, :, 1].abs().amax() < 0.5
+    tower = pos[2]
+    assert (tower[:, :2] - tower[0, :2]).norm(dim=1).amax() < 0.01, "the tower fell"
+    assert (tower[:, 2] - (stack_env.TABLE_TOP + H + 2 * H * torch.arange(3))).abs().amax() < 3e-3
+    # the pinched cube is still between the pads (0.0415 m out from the finger sites), up in the air
+    held = (pos[3, 0] - _grip(warp_physics.site_xpos[3], model)).norm()
+    assert abs(held - 0.0415) < 0.01 and pos[3, 0, 2] > stack_env.TABLE_TOP + 0.1, "the pinched cube slipped"
+
+
+def test_reset_subset_only_touches_those_envs(warp_physics, model):
+    qpos, ctrl = _scenarios(model)
+    _reset_both([warp_physics], qpos, ctrl, model)
+    for t in range(3):
+        warp_physics.step(torch.tensor(ctrl, dtype=torch.float32))
+    before = warp_physics.qpos.clone(), warp_physics.site_xpos.clone()
+    warmstart = mjw_torch(warp_physics.d.qacc_warmstart)
+    assert warmstart[[0, 2]].abs().amax() > 0  # the solver's warm start is live in the envs we keep
+    ids = torch.tensor([1, 3])
+    new_qpos = torch.tensor(qpos[[2, 0]], dtype=torch.float32)  # swap in other scenarios' states
+    warp_physics.reset(ids, new_qpos, torch.zeros(2, model.nv), torch.tensor(ctrl[[2, 0]], dtype=torch.float32))
+    assert torch.equal(warp_physics.qpos[ids], new_qpos)
+    assert (warp_physics.qvel[ids] == 0).all() and (warmstart[ids] == 0).all()
+    keep = torch.tensor([0, 2])
+    assert torch.equal(warp_physics.qpos[keep], before[0][keep]) and torch.equal(warp_physics.site_xpos[keep], before[1][keep])
+    c = _c_physics(model)
+    c.reset(ids, new_qpos, torch.zeros(2, model.nv), torch.tensor(ctrl[[2, 0]], dtype=torch.float32))
+    assert (warp_physics.site_xpos[ids] - c.site_xpos[ids]).abs().amax() < 1e-5  # kinematics done
+
+
+def mjw_torch(array):
+    import warp as wp  # noqa: PLC0415
+
+    return wp.to_torch(array)
+
+
+def test_unstable_flags_only_the_diverged_env_and_reset_recovers(warp_physics, model):
+    qpos, ctrl = _scenarios(model)
+    ctrl_t = torch.tensor(ctrl, dtype=torch.float32)
+    qvel = torch.zeros(N, model.nv)
+    qvel[1, 0] = float("nan")
+    qvel[2, 9] = 5e3  # an object flying at 5 km/s
+    warp_physics.reset(torch.arange(N), torch.tensor(qpos, dtype=torch.float32), qvel, ctrl_t)
+    assert warp_physics.step(ctrl_t).tolist() == [False, True, True, False]
+    warp_physics.reset(torch.tensor([1, 2]), torch.tensor(qpos[[1, 2]], dtype=torch.float32),
+                       torch.zeros(2, model.nv), ctrl_t[[1, 2]])
+    assert not warp_physics.step(ctrl_t).any()
+    assert torch.isfinite(warp_physics.qpos).all()
+
+
+def test_bad_input_raises(warp_physics, model):
+    with pytest.raises(ValueError, match="ctrl"):
+        warp_physics.step(torch.zeros(N, model.nu + 1))
+    with pytest.raises(ValueError, match="out of range"):
+        warp_physics.reset(torch.tensor([N]), torch.zeros(1, model.nq), torch.zeros(1, model.nv), torch.zeros(1, model.nu))
+    with pytest.raises(ValueError, match="qvel"):
+        warp_physics.reset(torch.tensor([0]), torch.zeros(1, model.nq), torch.zeros(2, model.nv), torch.zeros(1, model.nu))
+    with pytest.raises(ValueError, match="device"):
+        WarpPhysics(model, 2, 1, device="tpu")
+    with pytest.raises(ValueError, match="num_envs"):
+        WarpPhysics(model, 0, 1, device="cpu")
+
+
+def test_stack_env_same_observations_and_rewards(model):
+    kw = dict(num_objects=3, seed=0, order="fixed", device="cpu", nthread=1)
+    env_c, env_w = stack_env.StackEnv(N, backend="cpu", **kw), stack_env.StackEnv(N, backend="warp", **kw)
+    (obs_c, _), (obs_w, _) = env_c.reset(), env_w.reset()
+    assert obs_w.dtype == obs_c.dtype == torch.float32 and obs_w.shape == obs_c.shape
+    assert (obs_w - obs_c).abs().amax() < 1e-5
+    actions = torch.rand((5, N, 9), generator=torch.Generator().manual_seed(0)) * 2 - 1
+    for a in actions:
+        out_c, out_w = env_c.step(a), env_w.step(a)
+        for x_c, x_w in zip(out_c[:4], out_w[:4]):
+            assert x_w.dtype == x_c.dtype and x_w.shape == x_c.shape
+        assert (out_w[0] - out_c[0]).abs().amax() < 1e-3, "observations"
+        assert (out_w[1] - out_c[1]).abs().amax() < 1e-2, "rewards"
+        assert torch.equal(out_w[2], out_c[2]) and torch.equal(out_w[3], out_c[3])
+        assert out_w[4].keys() == out_c[4].keys()
