@@ -72,6 +72,8 @@ class Args:
     """train 1 + --bench-updates updates without logging and print where the time goes"""
     bench_updates: int = 3
     """timed updates in --bench (after one warm-up update)"""
+    plot: Optional[str] = None
+    """write <this run dir>/curves.png (success, end-effector-to-object distance, return) from its events"""
     # --- environment (stack_env.StackEnv) ------------------------------------------------------
     num_envs: int = 256
     """parallel environments in total (split evenly over ranks); 256 keeps 2 CPU cores busy with physics"""
@@ -80,7 +82,7 @@ class Args:
     shapes: Literal["cubes", "tetrominoes"] = "cubes"
     """object shapes (paper, Increasing complexity: L, T and I tetrominoes)"""
     random_orientation: bool = False
-    """random initial yaw of the objects; adds the hand quaternion to the observation (Table A? RandOr row)"""
+    """random initial yaw of the objects, with the hand quaternion in the observation (paper, RandOr row)"""
     grasp_scale: Optional[float] = None
     """lambda of the grasp reward term (None: the env's default, 0 for cubes, 2 for tetrominoes)"""
     distance: Literal["l1", "l2sq"] = "l1"
@@ -123,19 +125,29 @@ class Args:
     update_epochs: int = 8
     """mini-epochs over each rollout"""
     gamma: float = 0.99
+    """discount factor (paper Table A2)"""
     gae_lambda: float = 0.95
+    """GAE lambda (paper Table A2: GAE tau)"""
     reward_scale: float = 0.01
     """the env's reward is multiplied by this before GAE (rl_games reward_shaper scale_value)"""
     clip_coef: float = 0.2
+    """surrogate clipping, also the value clipping range (rl_games e_clip)"""
     clip_vloss: bool = True
+    """clipped value loss (rl_games clip_value)"""
     vf_coef: float = 4.0
     """critic coefficient (rl_games critic_coef)"""
     ent_coef: float = 0.0
+    """entropy coefficient"""
     bounds_loss_coef: float = 1e-4
+    """penalty on action means outside [-1.1, 1.1] (rl_games bounds_loss_coef)"""
     max_grad_norm: float = 1.0
+    """gradient-norm clip"""
     norm_adv: bool = True
+    """normalise advantages over the whole rollout (all ranks)"""
     normalize_obs: bool = True
+    """running mean/std input normalisation (saved in checkpoints)"""
     normalize_value: bool = True
+    """running mean/std value normalisation (saved in checkpoints)"""
 
 
 # One source of truth for defaults: a preset is the Args above with a few fields replaced.
@@ -210,6 +222,8 @@ def validate(args: Args) -> None:
         raise ValueError(f"--video {args.video} needs --eval PATH")
     if args.bench and (args.eval is not None or args.resume is not None):
         raise ValueError("--bench runs a fresh training; it excludes --eval and --resume")
+    if args.plot is not None and not os.path.isdir(args.plot):
+        raise ValueError(f"--plot {args.plot!r}: not a run directory")
 
 
 def horizon_for(args: Args, stage: int) -> int:
@@ -738,166 +752,69 @@ def episode_summary(episodes: torch.Tensor, keys: list[str]) -> dict[str, float]
 # ----------------------------------------------------------------------------------------------
 # Training
 # ----------------------------------------------------------------------------------------------
-def train(args: Args, env_fn: EnvFn = make_env) -> dict:
-    """Train (or benchmark with args.bench). Returns {"agent", "curriculum", "history", "run_dir", "bench"}."""
-    validate(args)
-    rank, world, local_rank = setup_distributed(args)
-    if args.num_envs % world or args.minibatch_size % world:
-        raise ValueError(f"--num-envs {args.num_envs} and --minibatch-size {args.minibatch_size} must be "
-                         f"divisible by the number of processes ({world})")
-    torch.set_num_threads(cpu_share(args.torch_threads))
-    device_name = resolve_device(args, local_rank)
-    local_envs = args.num_envs // world
+@dataclass
+class Run:
+    """The training state: everything a checkpoint holds (per rank: RNG, env state, next observation)."""
+    args: Args
+    env: object
+    agent: Agent
+    optimizer: torch.optim.Optimizer
+    curriculum: StageCurriculum
+    obs: torch.Tensor
+    rank: int = 0
+    world: int = 1
+    global_step: int = 0
+    update: int = 0
+    elapsed: float = 0.0
+    best_score: tuple = (-1, -1.0)
+
+    def save(self, path: Optional[Path]) -> None:
+        """Collective under torch.distributed (every rank sends its part); rank 0 writes atomically."""
+        mine = _to_cpu({"rng": rng_state(self.obs.device), "next_obs": self.obs,
+                        "env": self.env.state_dict() if hasattr(self.env, "state_dict") else None})
+        ranks = [None] * self.world if self.rank == 0 else None
+        if dist_on():
+            dist.gather_object(mine, ranks, dst=0)
+        else:
+            ranks = [mine]
+        if self.rank == 0 and path is not None:
+            save_atomic({"args": asdict(self.args), "agent": self.agent.state_dict(),
+                         "optimizer": self.optimizer.state_dict(), "curriculum": self.curriculum.state_dict(),
+                         "global_step": self.global_step, "update": self.update, "elapsed": self.elapsed,
+                         "best_score": list(self.best_score), "world_size": self.world, "ranks": ranks}, path)
+
+
+def make_run(args: Args, env_fn: EnvFn, rank: int, world: int, local_rank: int) -> Run:
+    """Seeded env, agent, optimiser and curriculum; restored from args.resume if given."""
     random.seed(args.seed + rank)
     np.random.seed(args.seed + rank)
     torch.manual_seed(args.seed)  # the same initial network on every rank
     env_seed = args.seed + 10_000 * rank
-    env = env_fn(args, num_envs=local_envs, seed=env_seed, device=device_name, nthread=cpu_share(args.env_threads))
+    env = env_fn(args, num_envs=args.num_envs // world, seed=env_seed, device=resolve_device(args, local_rank),
+                 nthread=cpu_share(args.env_threads))
     device = torch.device(env.device)
     agent = Agent(env.obs_dim, env.single_action_space, hidden=default_hidden(args),
                   normalize_obs=args.normalize_obs, normalize_value=args.normalize_value).to(device)
     optimizer = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-8)
-    torch.manual_seed(args.seed + rank)  # per-rank sampling from here on
+    torch.manual_seed(args.seed + rank)  # per-rank action sampling from here on
     curriculum = StageCurriculum(first_stage(args), args.num_objects, window=args.num_envs,
                                  threshold=args.stage_threshold, enabled=args.curriculum in STAGED_CURRICULA)
-    global_step, update, elapsed_before, best_score = 0, 0, 0.0, (-1, -1.0)
-    obs = None
+    run = Run(args, env, agent, optimizer, curriculum, obs=torch.zeros(0, device=device), rank=rank, world=world)
     ckpt = torch.load(args.resume, map_location="cpu", weights_only=False) if args.resume else None
     if ckpt is not None:
         agent.load_state_dict(ckpt["agent"])
         optimizer.load_state_dict(ckpt["optimizer"])
         curriculum.load_state_dict(ckpt["curriculum"])
-        global_step, update, elapsed_before = ckpt["global_step"], ckpt["update"], ckpt["elapsed"]
-        best_score = tuple(ckpt["best_score"])
+        run.global_step, run.update, run.elapsed = ckpt["global_step"], ckpt["update"], ckpt["elapsed"]
+        run.best_score = tuple(ckpt["best_score"])
     if dist_on():  # guard: every rank starts from rank 0's parameters and buffers
         for t in list(agent.parameters()) + list(agent.buffers()):
             dist.broadcast(t.data, src=0)
     env.set_active_objects(curriculum.stage)
     env.episode_length = episode_length_for(args, curriculum.stage)
-    if ckpt is not None:
-        obs = restore_rank_state(ckpt, rank, world, env, device)
-    if obs is None:
-        obs, _ = env.reset(seed=env_seed if ckpt is None else env_seed + global_step)
-
-    run_dir, writer = None, None
-    if rank == 0 and not args.bench:
-        run_dir = Path(args.resume).parent if args.resume else Path(args.runs_dir) / (
-            args.run_name or f"{args.exp_name}__{args.curriculum}__{args.seed}__{int(time.time())}")
-        run_dir.mkdir(parents=True, exist_ok=True)
-        from torch.utils.tensorboard import SummaryWriter
-
-        writer = SummaryWriter(str(run_dir), purge_step=global_step if ckpt is not None else None)
-        writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" +
-                        "\n".join(f"|{k}|{v}|" for k, v in asdict(args).items()) + f"\n|world_size|{world}|")
-
-    def checkpoint(name: str) -> None:
-        ranks = [None] * world if rank == 0 else None
-        mine = _to_cpu({"rng": rng_state(device), "next_obs": obs,
-                        "env": env.state_dict() if hasattr(env, "state_dict") else None})
-        if dist_on():
-            dist.gather_object(mine, ranks, dst=0)
-        else:
-            ranks = [mine]
-        if rank == 0 and run_dir is not None:
-            save_atomic({"args": asdict(args), "agent": agent.state_dict(), "optimizer": optimizer.state_dict(),
-                         "curriculum": curriculum.state_dict(), "global_step": global_step, "update": update,
-                         "elapsed": elapsed_before + time.time() - start, "best_score": list(best_score),
-                         "world_size": world, "ranks": ranks}, run_dir / name)
-
-    timer = Timer(device)
-    total_timesteps = args.total_timesteps
-    if args.bench:
-        total_timesteps = (1 + args.bench_updates) * horizon_for(args, curriculum.stage) * args.num_envs
-    stopper = GracefulStop()
-    history: list[dict] = []
-    start, step0, env_time0 = time.time(), global_step, 0.0
-    bench_start, bench_step0 = None, 0
-    try:
-        while global_step < total_timesteps:
-            if args.bench and update == 1:  # the first update is warm-up
-                timer.totals.clear()
-                bench_start, bench_step0 = time.perf_counter(), global_step
-            horizon = horizon_for(args, curriculum.stage)
-            agent.eval()
-            roll = collect_rollout(agent, env, obs, horizon, args, timer)
-            obs, b = roll["next_obs"], roll["buf"]
-            with timer("update"):
-                with torch.no_grad():
-                    next_value = agent.get_value(obs)
-                advantages, returns = compute_gae(b["rewards"], b["values"], b["dones"], next_value,
-                                                  args.gamma, args.gae_lambda)
-                batch = {k: b[k].reshape(horizon * local_envs, *b[k].shape[2:])
-                         for k in ("obs", "actions", "logprobs", "values")}
-                batch["advantages"], batch["returns"] = advantages.reshape(-1), returns.reshape(-1)
-                agent.train()
-                stats = ppo_update(agent, optimizer, batch, update_epochs=args.update_epochs,
-                                   minibatch_size=args.minibatch_size // world, clip_coef=args.clip_coef,
-                                   vf_coef=args.vf_coef, ent_coef=args.ent_coef,
-                                   bounds_loss_coef=args.bounds_loss_coef, max_grad_norm=args.max_grad_norm,
-                                   clip_vloss=args.clip_vloss, norm_adv=args.norm_adv,
-                                   kl_threshold=args.kl_threshold if args.lr_schedule == "adaptive" else None)
-            global_step += horizon * args.num_envs
-            update += 1
-            keys = roll["episode_keys"]
-            episodes = all_gather_rows(roll["episodes"])
-            if "_t" in keys:  # every rank's episodes in the order they finished (stable: rank order on ties)
-                episodes = episodes[torch.sort(episodes[:, keys.index("_t")], stable=True).indices]
-            sim_resets = int(all_reduce_(torch.tensor([roll["sim_resets"]], device=device))[0])
-            if "stage" in keys and "success" in keys:
-                curriculum.record(episodes[:, keys.index("stage")], episodes[:, keys.index("success")])
-            stage, window_rate, window_n = curriculum.stage, curriculum.success_rate, len(curriculum.successes)
-            window_full = curriculum.full
-            if curriculum.maybe_advance():  # takes effect at each env's next reset (CONTRACTS.md)
-                env.set_active_objects(curriculum.stage)
-                env.episode_length = episode_length_for(args, curriculum.stage)
-            now = time.time()
-            elapsed = elapsed_before + now - start
-            sps = (global_step - step0) / max(now - start, 1e-9)
-            env_time = timer.totals["env"] - env_time0
-            env_time0 = timer.totals["env"]
-            record = {"update": update, "global_step": global_step, "stage": stage, "next_stage": curriculum.stage,
-                      "horizon": horizon, "success_window": window_rate, "sps": sps,
-                      "env_sps": horizon * args.num_envs / max(env_time, 1e-9) / world, "sim_resets": sim_resets,
-                      "episode_length_limit": episode_length_for(args, stage), **stats,
-                      **episode_summary(episodes, keys)}
-            history.append(record)
-            if writer is not None:
-                log_update(writer, record, global_step)
-            if rank == 0 and not args.bench:
-                print(f"[ppo] step {global_step:,}/{total_timesteps:,} | SPS {sps:,.0f} | stage {stage}/"
-                      f"{args.num_objects} | success {window_rate:.2f} ({window_n} ep) | ep_len "
-                      f"{record.get('l', float('nan')):.1f} | H {horizon} | elapsed {fmt_time(elapsed)} | ETA "
-                      f"{fmt_time((total_timesteps - global_step) / max(sps, 1e-9))}"
-                      + (f" | -> stage {curriculum.stage}" if curriculum.stage != stage else ""), flush=True)
-            if args.bench:
-                continue
-            if window_full and (stage, window_rate) > best_score:  # best by success at the highest stage
-                best_score = (stage, window_rate)
-                checkpoint("best.pt")
-            stop = all_reduce_(torch.tensor([float(stopper.requested)], device=device), dist.ReduceOp.MAX
-                               if dist_on() else None)
-            if bool(stop[0]):
-                checkpoint("last.pt")
-                if rank == 0:
-                    print(f"[ppo] saved {run_dir / 'last.pt'}; resume with --resume {run_dir / 'last.pt'}")
-                break
-            if update % args.save_interval == 0:
-                checkpoint("last.pt")
-        else:
-            if not args.bench:
-                checkpoint("final.pt")
-                checkpoint("last.pt")
-    finally:
-        stopper.restore()
-        if writer is not None:
-            writer.close()
-    bench = None
-    if args.bench:
-        bench = bench_report(args, agent, timer, time.perf_counter() - bench_start, global_step - bench_step0,
-                             local_envs, device, world, rank)
-    if dist_on():
-        dist.barrier()
-    return {"agent": agent, "curriculum": curriculum, "history": history, "run_dir": run_dir, "bench": bench}
+    obs = restore_rank_state(ckpt, rank, world, env, device) if ckpt is not None else None
+    run.obs = obs if obs is not None else env.reset(seed=env_seed + run.global_step)[0]
+    return run
 
 
 def restore_rank_state(ckpt: dict, rank: int, world: int, env, device: torch.device) -> Optional[torch.Tensor]:
@@ -915,6 +832,137 @@ def restore_rank_state(ckpt: dict, rank: int, world: int, env, device: torch.dev
         return None
     env.load_state_dict(state["env"])
     return state["next_obs"].to(device)
+
+
+def open_run_dir(args: Args, world: int, global_step: int):
+    """runs/<run name>/ (the checkpoint's directory when resuming) and its TensorBoard writer."""
+    from torch.utils.tensorboard import SummaryWriter
+
+    run_dir = Path(args.resume).parent if args.resume else Path(args.runs_dir) / (
+        args.run_name or f"{args.exp_name}__{args.curriculum}__{args.seed}__{int(time.time())}")
+    run_dir.mkdir(parents=True, exist_ok=True)
+    writer = SummaryWriter(str(run_dir), purge_step=global_step if args.resume else None)
+    writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" +
+                    "\n".join(f"|{k}|{v}|" for k, v in asdict(args).items()) + f"\n|world_size|{world}|")
+    return run_dir, writer
+
+
+def learn(run: Run, roll: dict, horizon: int) -> dict[str, float]:
+    """GAE over the rollout, then the PPO update on this rank's H * num_envs/world samples."""
+    args, agent, b = run.args, run.agent, roll["buf"]
+    with torch.no_grad():
+        next_value = agent.get_value(roll["next_obs"])
+    advantages, returns = compute_gae(b["rewards"], b["values"], b["dones"], next_value, args.gamma, args.gae_lambda)
+    batch = {k: b[k].flatten(0, 1) for k in ("obs", "actions", "logprobs", "values")}
+    batch["advantages"], batch["returns"] = advantages.flatten(), returns.flatten()
+    return ppo_update(agent, run.optimizer, batch, update_epochs=args.update_epochs,
+                      minibatch_size=args.minibatch_size // run.world, clip_coef=args.clip_coef,
+                      vf_coef=args.vf_coef, ent_coef=args.ent_coef, bounds_loss_coef=args.bounds_loss_coef,
+                      max_grad_norm=args.max_grad_norm, clip_vloss=args.clip_vloss, norm_adv=args.norm_adv,
+                      kl_threshold=args.kl_threshold if args.lr_schedule == "adaptive" else None)
+
+
+def gather_episodes(roll: dict, device: torch.device) -> tuple[torch.Tensor, list[str], int]:
+    """Every rank's finished episodes of this rollout, in the order they finished, and the sim resets."""
+    keys = roll["episode_keys"]
+    episodes = all_gather_rows(roll["episodes"])
+    if "_t" in keys:  # stable sort: rank order on ties
+        episodes = episodes[torch.sort(episodes[:, keys.index("_t")], stable=True).indices]
+    sim_resets = int(all_reduce_(torch.tensor([roll["sim_resets"]], device=device))[0])
+    return episodes, keys, sim_resets
+
+
+def advance_curriculum(run: Run, episodes: torch.Tensor, keys: list[str]) -> dict:
+    """Feed the episodes to the curriculum; on an advance, set the env's stage and episode length."""
+    cur = run.curriculum
+    if "stage" in keys and "success" in keys:
+        cur.record(episodes[:, keys.index("stage")], episodes[:, keys.index("success")])
+    out = {"stage": cur.stage, "success_window": cur.success_rate, "window_episodes": len(cur.successes),
+           "window_full": cur.full}
+    if cur.maybe_advance():  # takes effect at each env's next reset (CONTRACTS.md)
+        run.env.set_active_objects(cur.stage)
+        run.env.episode_length = episode_length_for(run.args, cur.stage)
+    out["next_stage"] = cur.stage
+    return out
+
+
+def progress_line(r: dict, total: int, num_objects: int, elapsed: float) -> str:
+    eta = (total - r["global_step"]) / max(r["sps"], 1e-9)
+    return (f"[ppo] step {r['global_step']:,}/{total:,} | SPS {r['sps']:,.0f} | stage {r['stage']}/{num_objects} | "
+            f"success {r['success_window']:.2f} ({r['window_episodes']} ep) | ep_len {r.get('l', float('nan')):.1f}"
+            f" | H {r['horizon']} | elapsed {fmt_time(elapsed)} | ETA {fmt_time(eta)}"
+            + (f" | -> stage {r['next_stage']}" if r["next_stage"] != r["stage"] else ""))
+
+
+def train(args: Args, env_fn: EnvFn = make_env) -> dict:
+    """Train (or benchmark with args.bench). Returns {"agent", "curriculum", "history", "run_dir", "bench"}."""
+    validate(args)
+    rank, world, local_rank = setup_distributed(args)
+    if args.num_envs % world or args.minibatch_size % world:
+        raise ValueError(f"--num-envs {args.num_envs} and --minibatch-size {args.minibatch_size} must be "
+                         f"divisible by the number of processes ({world})")
+    torch.set_num_threads(cpu_share(args.torch_threads))
+    run = make_run(args, env_fn, rank, world, local_rank)
+    device = run.obs.device
+    run_dir, writer = open_run_dir(args, world, run.global_step) if rank == 0 and not args.bench else (None, None)
+    total = args.total_timesteps
+    if args.bench:  # one warm-up update, then bench_updates timed ones
+        total = (1 + args.bench_updates) * horizon_for(args, run.curriculum.stage) * args.num_envs
+    timer, stopper, history = Timer(device), GracefulStop(), []
+    start, step0, elapsed0, env_time0 = time.time(), run.global_step, run.elapsed, 0.0
+    bench_t0, step0_bench = 0.0, 0
+    try:
+        while run.global_step < total:
+            if args.bench and len(history) == 1:
+                timer.totals.clear()
+                bench_t0, step0_bench = time.perf_counter(), run.global_step
+            horizon = horizon_for(args, run.curriculum.stage)
+            roll = collect_rollout(run.agent, run.env, run.obs, horizon, args, timer)
+            run.obs = roll["next_obs"]
+            with timer("update"):
+                stats = learn(run, roll, horizon)
+            run.global_step += horizon * args.num_envs
+            run.update += 1
+            run.elapsed = elapsed0 + time.time() - start
+            episodes, keys, sim_resets = gather_episodes(roll, device)
+            env_time, env_time0 = timer.totals["env"] - env_time0, timer.totals["env"]
+            r = {"update": run.update, "global_step": run.global_step, "horizon": horizon,
+                 "episode_length_limit": episode_length_for(args, run.curriculum.stage), "sim_resets": sim_resets,
+                 "sps": (run.global_step - step0) / max(time.time() - start, 1e-9),
+                 "env_sps": horizon * args.num_envs / max(env_time, 1e-9) / world,
+                 **advance_curriculum(run, episodes, keys), **stats, **episode_summary(episodes, keys)}
+            history.append(r)
+            if writer is not None:
+                log_update(writer, r, run.global_step)
+                print(progress_line(r, total, args.num_objects, run.elapsed), flush=True)
+            if args.bench:
+                continue
+            if r["window_full"] and (r["stage"], r["success_window"]) > run.best_score:
+                run.best_score = (r["stage"], r["success_window"])  # best by success at the highest stage
+                run.save(run_dir / "best.pt" if run_dir else None)
+            stop = torch.tensor([float(stopper.requested)], device=device)
+            if bool(all_reduce_(stop, dist.ReduceOp.MAX if dist_on() else None)[0]):
+                run.save(run_dir / "last.pt" if run_dir else None)
+                if run_dir is not None:
+                    print(f"[ppo] saved {run_dir / 'last.pt'}; continue with --resume {run_dir / 'last.pt'}")
+                break
+            if run.update % args.save_interval == 0:
+                run.save(run_dir / "last.pt" if run_dir else None)
+        else:
+            if not args.bench:
+                for name in ("final.pt", "last.pt"):
+                    run.save(run_dir / name if run_dir else None)
+    finally:
+        stopper.restore()
+        if writer is not None:
+            writer.close()
+    bench = None
+    if args.bench:
+        bench = bench_report(args, run.agent, timer, time.perf_counter() - bench_t0, run.global_step - step0_bench,
+                             device, world, rank)
+    if dist_on():
+        dist.barrier()
+    return {"agent": run.agent, "curriculum": run.curriculum, "history": history, "run_dir": run_dir, "bench": bench}
 
 
 # TensorBoard tag of each per-update record entry; reward/<term> and success_stage_<S> are added as they come.
@@ -962,8 +1010,8 @@ def matmul_gflops(m: int, k: int, n: int, device: torch.device, seconds: float =
     return 2.0 * m * k * n * reps / timer.totals["mm"] / 1e9
 
 
-def bench_report(args: Args, agent: Agent, timer: Timer, wall: float, steps: int, local_envs: int,
-                 device: torch.device, world: int, rank: int) -> dict:
+def bench_report(args: Args, agent: Agent, timer: Timer, wall: float, steps: int, device: torch.device,
+                 world: int, rank: int) -> dict:
     t = dict(timer.totals)
     t["other"] = max(wall - t.get("env", 0) - t.get("inference", 0) - t.get("update", 0), 0.0)
     local_samples = steps // world
@@ -999,6 +1047,8 @@ def evaluate(args: Args, env_fn: EnvFn = make_env) -> dict[int, tuple[int, int, 
     Returns {S: (successes, episodes, mean_length)}; the last printed line is for the checkpoint's stage."""
     validate(args)
     torch.set_num_threads(cpu_share(args.torch_threads))
+    if args.video is not None:
+        os.environ.setdefault("MUJOCO_GL", "egl")  # offscreen rendering on a headless machine
     ckpt = torch.load(args.eval, map_location="cpu", weights_only=False)
     trained_stage = int(ckpt["curriculum"]["stage"])
     env = env_fn(args, num_envs=args.episodes, seed=args.seed, device=resolve_device(args, 0),
@@ -1010,14 +1060,18 @@ def evaluate(args: Args, env_fn: EnvFn = make_env) -> dict[int, tuple[int, int, 
     agent.eval()
     stages = range(1, args.num_objects + 1) if args.curriculum in STAGED_CURRICULA else [args.num_objects]
     frames: list[np.ndarray] = []
-    if args.video is not None and not hasattr(env, "render"):
-        raise ValueError(f"--video {args.video}: this StackEnv has no render(env_ids, camera)")
+    render = None
+    if args.video is not None:
+        import mujoco
+
+        renderer = mujoco.Renderer(env.model, 480, 480)  # one renderer for the whole video
+        render = lambda: env.render(env_id=0, camera="front", renderer=renderer)  # noqa: E731
     results = {}
     print(f"[eval] {args.eval}: {args.episodes} episodes per stage, trained up to stage {trained_stage}")
     print(f"{'objects':>8}  {'success':>16}  {'mean_length':>11}")
     for stage in stages:
         results[stage] = run_episodes(agent, env, stage, episode_length_for(args, stage), args.seed + stage,
-                                      frames if args.video else None)
+                                      frames, render)
         s, n, length = results[stage]
         print(f"{stage:>8}  {s / n:>6.2f} ({s:>3}/{n:<3})  {length:>11.1f}")
     if args.video is not None:
@@ -1031,9 +1085,10 @@ def evaluate(args: Args, env_fn: EnvFn = make_env) -> dict[int, tuple[int, int, 
 
 
 @torch.no_grad()
-def run_episodes(agent: Agent, env, stage: int, episode_length: int, seed: int,
-                 frames: Optional[list]) -> tuple[int, int, float]:
-    """One episode per env at `stage` active objects; (successes, episodes, mean length)."""
+def run_episodes(agent: Agent, env, stage: int, episode_length: int, seed: int, frames: list,
+                 render: Optional[Callable[[], np.ndarray]] = None) -> tuple[int, int, float]:
+    """One episode per env at `stage` active objects; (successes, episodes, mean length).
+    With `render`, frames of env 0 are appended until its episode ends."""
     env.set_active_objects(stage)
     env.episode_length = episode_length
     obs, _ = env.reset(seed=seed)
@@ -1041,9 +1096,8 @@ def run_episodes(agent: Agent, env, stage: int, episode_length: int, seed: int,
     done = torch.zeros(n, dtype=torch.bool, device=obs.device)
     success, length = torch.zeros(n, device=obs.device), torch.zeros(n, device=obs.device)
     for _ in range(episode_length + 1):
-        if frames is not None and not bool(done[0]):
-            frame = np.asarray(env.render(env_ids=[0], camera="front"))
-            frames.append(frame[0] if frame.ndim == 4 else frame)
+        if render is not None and not bool(done[0]):
+            frames.append(np.asarray(render()))
         action = agent.get_action_and_value(obs, deterministic=True)[0]
         obs, _, terminated, truncated, infos = env.step(action)
         new = (terminated | truncated) & ~done
@@ -1055,12 +1109,48 @@ def run_episodes(agent: Agent, env, stage: int, episode_length: int, seed: int,
     raise RuntimeError(f"episodes did not end within the episode length {episode_length}")
 
 
+def plot_run(run_dir: str, out: Optional[str] = None) -> Path:
+    """The learning curves of a run (for the README): success of the current stage, final end-effector to
+    object distance and episode return against environment steps, with the stage changes marked."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    acc = EventAccumulator(run_dir, size_guidance={"scalars": 0})
+    acc.Reload()
+    series = {t: ([e.step for e in acc.Scalars(t)], [e.value for e in acc.Scalars(t)]) for t in acc.Tags()["scalars"]}
+    panels = [("curriculum/success_window", "success (last num_envs episodes of the stage)"),
+              ("charts/ee_to_object", "end-effector to object at episode end (m)"),
+              ("charts/episodic_return", "episode return (unscaled)")]
+    fig, axes = plt.subplots(1, 3, figsize=(14, 3.8))
+    steps, stages = series.get("curriculum/stage", ([], []))
+    for ax, (tag, title) in zip(axes, panels):
+        if tag in series:
+            ax.plot(*series[tag], lw=1.2)
+        for i in range(1, len(stages)):
+            if stages[i] != stages[i - 1]:
+                ax.axvline(steps[i], color="grey", ls="--", lw=0.8)
+        ax.set_title(title, fontsize=10)
+        ax.set_xlabel("environment steps")
+        ax.grid(alpha=0.3)
+    fig.suptitle(Path(run_dir).name, fontsize=10)
+    fig.tight_layout()
+    path = Path(out) if out else Path(run_dir) / "curves.png"
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
 def main(argv: Optional[list[str]] = None) -> None:
     try:
         args = parse_args(argv)
     except ValueError as e:
         raise SystemExit(f"ppo_stack.py: error: {e}")
-    if args.eval is not None:
+    if args.plot is not None:
+        print(f"[ppo] wrote {plot_run(args.plot)}")
+    elif args.eval is not None:
         evaluate(args)
     else:
         train(args)

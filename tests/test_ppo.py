@@ -308,6 +308,24 @@ def test_tiny_run_with_stub_env_logs_reward_terms(tmp_path):
     assert (out["run_dir"] / "best.pt").exists()
 
 
+def test_eval_counts_one_episode_per_env_and_ends_with_summary_line(tmp_path, capsys):
+    env_fn = fake_env_fn({1: 1.0, 2: 0.0, 3: 0.0})  # stage 1 succeeds after 3 steps, stage 2 never
+    out = train(tiny_args(tmp_path, num_envs=8, minibatch_size=32, total_timesteps=2 * 8 * 8), env_fn=env_fn)
+    assert out["curriculum"].stage == 2
+    args = ppo_stack.parse_args(["--eval", str(out["run_dir"] / "final.pt"), "--episodes", "10"])
+    capsys.readouterr()
+    results = ppo_stack.evaluate(args, env_fn=env_fn)
+    assert results == {1: (10, 10, 3.0), 2: (0, 10, 8.0), 3: (0, 10, 8.0)}
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert lines[-1] == "success_rate: 0.00 (0/10) mean_length: 8.0"  # the checkpoint's stage, 2
+
+
+def test_plot_writes_png(tmp_path):
+    out = train(tiny_args(tmp_path, total_timesteps=3 * 8 * 4), env_fn=fake_env_fn())
+    path = ppo_stack.plot_run(str(out["run_dir"]))
+    assert path.exists() and path.stat().st_size > 10_000
+
+
 def flat_state(agent) -> torch.Tensor:
     return torch.cat([v.reshape(-1).double() for v in agent.state_dict().values()])
 
