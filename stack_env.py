@@ -611,17 +611,17 @@ class ScriptedStacker:
     """Picks and stacks the active objects in the episode's order through the policy's own interface:
     9 actions in [-1, 1] that move the joint targets, with the same limits a policy has.
 
-    A damped-least-squares controller moves a "virtual arm" (the joint targets) towards the next way
-    point; the real arm follows through the position drives. One phase tensor per env, no env loop.
+    A Cartesian P controller on the real grip point: joint targets = q + gain * J^+ (way point - grip),
+    with the error capped so that the position drives (stiffness 400, damping 80) move at a bounded
+    speed; the fingers open or close. One phase tensor per env, no Python loop over environments.
     """
 
     APPROACH, DESCEND, CLOSE, LIFT, CARRY, LOWER, RELEASE, RETREAT, DONE = range(9)
-    MAX_STEP = 0.04  # m of way point travel per control step (2.4 m/s)
+    GAIN = 3.0  # the drives then close a grip error with a time constant of damping / (stiffness * gain)
+    MAX_ERROR = 0.08  # m of grip error acted on at once: caps the speed at ~ 5 * GAIN * MAX_ERROR m/s
     HOVER = 0.05  # m above an object before descending
-    GAIN = 0.4  # fraction of the way point error the virtual arm closes per step
-    MAX_ACCEL = 0.006  # m per step per step (22 m/s^2)
-    CARRY_Z = TABLE_TOP + 0.1  # carried object's centre clears the cubes on the table
-    LEAD = 0.15  # s; the arm drives lag a moving target by damping / stiffness = 0.2 s
+    FUNNEL = 3.0  # m of height per m of horizontal error on the way down to a grasp or a slot
+    CARRY_Z = TABLE_TOP + 0.12  # carried object's centre clears the cubes on the table
 
     def __init__(self, env: StackEnv):
         self.env, dev = env, env.device
@@ -630,18 +630,13 @@ class ScriptedStacker:
         self.k = torch.zeros_like(self.phase)  # tower position being built
         self.timer = torch.zeros_like(self.phase)
         self.yaw = torch.zeros(env.num_envs, device=dev)
+        self.hold_at = torch.zeros(env.num_envs, 3, device=dev)
         self.grip_to_object = torch.zeros(env.num_envs, 3, device=dev)
-        self.reference = env.targets[:, :7].clone()  # the virtual arm the real one tracks
-        self.reference_velocity = torch.zeros_like(self.reference)
-        self.last_step = torch.zeros(env.num_envs, 3, device=dev)
 
     def reset(self, done: torch.Tensor | None = None) -> None:
         mask = torch.ones_like(self.phase, dtype=torch.bool) if done is None else done
         for x in (self.phase, self.k, self.timer):
             x[mask] = 0
-        self.reference[mask] = self.env.targets[mask, :7]
-        self.reference_velocity[mask] = 0
-        self.last_step[mask] = 0
 
     def act(self) -> torch.Tensor:
         env, N = self.env, self.env.num_envs
@@ -651,49 +646,60 @@ class ScriptedStacker:
         obj_id = env.order[rows, k]
         obj = st["obj_pos"][rows, obj_id]
         slot = env._slots()[rows, k]
-        grip_now, _, _ = self.kin(st["q"][:, :7])
-        grip_virtual, R, jac = self.kin(self.reference)
+        grip, R, jac = self.kin(st["q"][:, :7])
         up = torch.tensor([0.0, 0.0, 1.0], device=env.device)
         ph = self.phase
         self.timer += 1
 
         # way point of the grip point, per phase
         carry_z = torch.maximum(slot[:, 2] + 2 * env._h + 0.02, torch.full_like(slot[:, 2], self.CARRY_Z))
-        target = grip_now.clone()
-        target = torch.where((ph == self.APPROACH)[:, None], obj + self.HOVER * up, target)
-        target = torch.where((ph == self.DESCEND)[:, None], obj + 0.006 * up, target)
-        hold = (ph == self.CLOSE) | (ph == self.RELEASE)
-        target = torch.where(hold[:, None], grip_virtual, target)
-        lift_to = torch.cat((grip_now[:, :2], carry_z[:, None]), 1)
-        target = torch.where((ph == self.LIFT)[:, None], lift_to, target)
-        target = torch.where((ph == self.CARRY)[:, None], torch.cat((slot[:, :2] + self.grip_to_object[:, :2], carry_z[:, None]), 1), target)
-        target = torch.where((ph == self.LOWER)[:, None], slot + self.grip_to_object + 0.004 * up, target)
-        target = torch.where((ph >= self.RETREAT)[:, None], torch.cat((grip_now[:, :2], carry_z[:, None] + 0.03), 1), target)
+        # Funnels: descend as the horizontal error shrinks, so approach and descent are one motion.
+        def funnel(xy_goal, z_goal, z_top):
+            xy_err = (grip[:, :2] - xy_goal).norm(dim=1)
+            z = torch.minimum(z_goal + self.FUNNEL * (xy_err - 0.003).clamp(min=0), z_top)
+            return torch.cat((xy_goal, z[:, None]), 1)
 
-        # transitions on the real arm's state
-        err = target - grip_now
+        way = {
+            self.APPROACH: funnel(obj[:, :2], obj[:, 2] + 0.006, obj[:, 2] + self.HOVER),
+            self.DESCEND: obj + 0.006 * up,
+            self.CLOSE: self.hold_at,
+            self.LIFT: torch.cat((self.hold_at[:, :2], carry_z[:, None]), 1),
+            self.CARRY: funnel(slot[:, :2] + self.grip_to_object[:, :2], slot[:, 2] + self.grip_to_object[:, 2] + 0.004, carry_z),
+            self.LOWER: slot + self.grip_to_object + 0.004 * up,
+            self.RELEASE: self.hold_at,
+            self.RETREAT: torch.cat((self.hold_at[:, :2], carry_z[:, None] + 0.03), 1),
+            self.DONE: self.hold_at,
+        }
+        target = torch.zeros_like(grip)
+        for phase, point in way.items():
+            target = torch.where((ph == phase)[:, None], point, target)
+
+        # transitions on the arm's state
+        err = target - grip
         near = lambda tol_xy, tol_z: (err[:, :2].norm(dim=1) < tol_xy) & (err[:, 2].abs() < tol_z)  # noqa: E731
+        slow = st["dq"][:, :7].abs().amax(1) < 0.3
         fingers = st["q"][:, 7:].sum(1)
         nxt = ph.clone()
-        nxt = torch.where((ph == self.APPROACH) & near(0.01, 0.04), self.DESCEND, nxt)
-        nxt = torch.where((ph == self.DESCEND) & (near(0.007, 0.01) | (self.timer > 30)), self.CLOSE, nxt)
-        nxt = torch.where((ph == self.CLOSE) & (self.timer > 6) & (fingers < 2 * env._h + 0.004), self.LIFT, nxt)
-        nxt = torch.where((ph == self.LIFT) & (grip_now[:, 2] > carry_z - 0.03), self.CARRY, nxt)
-        nxt = torch.where((ph == self.CARRY) & near(0.012, 0.04), self.LOWER, nxt)
-        placed = ((obj - slot).abs() <= SUCCESS_TOL * 0.5).all(1)
-        nxt = torch.where((ph == self.LOWER) & (near(0.006, 0.006) | placed & (err[:, 2] > -0.002)), self.RELEASE, nxt)
-        nxt = torch.where((ph == self.RELEASE) & (self.timer > 4), self.RETREAT, nxt)
-        retreated = (ph == self.RETREAT) & (grip_now[:, 2] > obj[:, 2] + 2 * env._h + 0.01)
+        nxt = torch.where((ph == self.APPROACH) & near(0.006, 0.008), self.CLOSE, nxt)
+        nxt = torch.where((ph == self.DESCEND) & (near(0.006, 0.006) | (self.timer > 30)), self.CLOSE, nxt)
+        nxt = torch.where((ph == self.CLOSE) & (self.timer > 4) & (fingers < 2 * env._h + 0.004), self.LIFT, nxt)
+        clear = obj[:, 2] > TABLE_TOP + 3 * env._h  # above the objects standing on the table
+        nxt = torch.where((ph == self.LIFT) & clear, self.CARRY, nxt)
+        nxt = torch.where((ph == self.CARRY) & near(0.006, 0.01), self.LOWER, nxt)
+        nxt = torch.where((ph == self.LOWER) & ((near(0.005, 0.005) & slow) | (self.timer > 8)), self.RELEASE, nxt)
+        nxt = torch.where((ph == self.RELEASE) & (self.timer > 2) & (fingers > 2 * env._h + 0.008), self.RETREAT, nxt)
+        retreated = (ph == self.RETREAT) & (grip[:, 2] > obj[:, 2] + env._h + 0.025)
         last = self.k + 1 >= env.active_objects
         nxt = torch.where(retreated & last, self.DONE, nxt)
         nxt = torch.where(retreated & ~last, self.APPROACH, nxt)
         self.k = torch.where(retreated & ~last, self.k + 1, self.k)
-        # a dropped object: go back for it
-        dropped = ((ph == self.LIFT) | (ph == self.CARRY)) & ((obj - grip_now).norm(dim=1) > 0.05)
-        nxt = torch.where(dropped, self.APPROACH, nxt)
-        grasped_now = (nxt == self.LIFT) & (ph == self.CLOSE)
-        self.grip_to_object = torch.where(grasped_now[:, None], grip_now - obj, self.grip_to_object)
-        self.timer = torch.where(nxt != ph, 0, self.timer)
+        dropped = ((ph == self.LIFT) | (ph == self.CARRY) | (ph == self.LOWER)) & ((obj - grip).norm(dim=1) > 0.05)
+        nxt = torch.where(dropped, self.APPROACH, nxt)  # go back for it
+        grasped = (nxt == self.LIFT) & (ph == self.CLOSE)
+        self.grip_to_object = torch.where(grasped[:, None], grip - obj, self.grip_to_object)
+        changed = nxt != ph
+        self.hold_at = torch.where(changed[:, None], grip, self.hold_at)
+        self.timer = torch.where(changed, 0, self.timer)
         self.phase = nxt
 
         # yaw: fingers close across the object's faces (cube: any face pair, nearest to the hand's yaw)
@@ -702,29 +708,19 @@ class ScriptedStacker:
         period = math.pi / 2 if env.shape == "cubes" else math.pi
         yaw_goal = obj_yaw + period * torch.round((hand_yaw - obj_yaw) / period)
         aim = (self.phase == self.APPROACH) | (self.phase == self.DESCEND)
-        self.yaw = torch.where(aim, yaw_goal, torch.where(self.timer == 0, hand_yaw, self.yaw))
+        self.yaw = torch.where(aim, yaw_goal, torch.where(changed, hand_yaw, self.yaw))
         R_des = _rot_z(self.yaw) @ torch.diag(torch.tensor([1.0, -1.0, -1.0], device=env.device))
         rot_err = 0.5 * torch.linalg.cross(R, R_des, dim=1).sum(2)
 
-        # damped least squares on the virtual arm
-        # Speed towards the way point: capped, and low enough to stop there with limited deceleration.
-        to_go = target - grip_virtual
-        dist = to_go.norm(dim=1, keepdim=True)
-        speed = torch.minimum(torch.minimum(self.GAIN * dist, torch.sqrt(1.8 * self.MAX_ACCEL * dist)),
-                              torch.full_like(dist, self.MAX_STEP))
-        step = to_go / dist.clamp(min=1e-9) * speed
-        change = step - self.last_step  # limited acceleration: a jerk would throw a grasped object
-        step = self.last_step + change * (self.MAX_ACCEL / change.norm(dim=1, keepdim=True).clamp(min=self.MAX_ACCEL))
-        self.last_step = step
-        dx = torch.cat((step, 0.5 * rot_err), 1)[..., None]
+        # damped least squares from the grip error to joint targets
+        err = target - grip
+        err = err * (self.MAX_ERROR / err.norm(dim=1, keepdim=True).clamp(min=self.MAX_ERROR))
+        dx = self.GAIN * torch.cat((err, 0.5 * rot_err), 1)[..., None]
         JJt = jac @ jac.transpose(1, 2) + 0.05 ** 2 * torch.eye(6, device=env.device)
         dq = (jac.transpose(1, 2) @ torch.linalg.solve(JJt, dx)).squeeze(-1)
-        closed = (self.phase == self.CLOSE) | (self.phase == self.LIFT) | (self.phase == self.CARRY) | (self.phase == self.LOWER)
+        closed = (self.phase >= self.CLOSE) & (self.phase <= self.LOWER)
         finger_goal = torch.where(closed, 0.0, 0.04)[:, None].expand(N, 2)
-        self.reference = torch.minimum(torch.maximum(self.reference + dq, env.q_low[:7]), env.q_high[:7])
-        self.reference_velocity = 0.5 * self.reference_velocity + 0.5 * dq / CONTROL_DT
-        # The drives lag a moving target by (damping / stiffness) * velocity: lead by as much.
-        q_goal = torch.cat((self.reference + self.LEAD * self.reference_velocity, finger_goal), 1)
+        q_goal = torch.cat((st["q"][:, :7] + dq, finger_goal), 1)
         return ((q_goal - env.targets) / (env._speed * CONTROL_DT * ACTION_SCALE)).clamp(-1.0, 1.0)
 
 
@@ -760,3 +756,79 @@ def run_stacker(env: StackEnv, episodes: int, video: str | None = None, progress
         imageio.mimsave(video, frames, fps=int(round(1 / CONTROL_DT)))
     return {"success_rate": float(np.mean(successes)), "successes": int(np.sum(successes)),
             "episodes": episodes, "mean_length": float(np.mean(lengths)), "lengths": lengths}
+
+
+# ---------------------------------------------------------------------------------------------------
+# 6. Command line: `python stack_env.py demo ...` and `python stack_env.py bench ...`
+# ---------------------------------------------------------------------------------------------------
+@dataclass
+class Demo:
+    """Run the scripted stacker: the proof that the world is solvable and success detection is right."""
+
+    episodes: int = 100
+    num_objects: int = 3
+    num_envs: int = 25
+    episode_length: int = 150
+    shape: Literal["cubes", "tetrominoes"] = "cubes"
+    seed: int = 0
+    video: str | None = None
+    """write an mp4 of the first episodes of env 0 from the front camera"""
+
+
+@dataclass
+class Bench:
+    """Environment steps per second (random actions, full observation and reward) against the bare
+    physics rate of the same model, same substeps and threads, measured in the same run."""
+
+    num_envs: list[int] = (64, 256, 1024)
+    steps: int = 100
+    backend: Literal["cpu", "warp"] = "cpu"
+    device: str = "cpu"
+    nthread: int = 0
+
+
+def demo(args: Demo) -> None:
+    env = StackEnv(args.num_envs, args.num_objects, args.seed, shape=args.shape,
+                   episode_length=args.episode_length, order="permute")
+    r = run_stacker(env, args.episodes, video=args.video)
+    if args.video:
+        print(f"video: {args.video}")
+    print(f"success_rate: {r['success_rate']:.2f} ({r['successes']}/{r['episodes']}) mean_length: {r['mean_length']:.1f}")
+
+
+def bench(args: Bench) -> None:
+    torch.set_num_threads(1)  # the physics threads are MuJoCo's; torch's small ops run on this one
+    print(f"{'num_envs':>9} {'env steps/s':>12} {'raw physics env-steps/s':>24} {'ratio':>6}")
+    ratios = {}
+    for n in args.num_envs:
+        env = StackEnv(n, 3, seed=0, backend=args.backend, device=args.device, nthread=args.nthread)
+        env.reset()
+        actions = 2 * torch.rand(args.steps, n, 9, device=env.device) - 1
+        env.step(actions[0])  # warm-up (and Warp's kernel compilation)
+        t0 = time.perf_counter()
+        for a in actions:
+            env.step(a)
+        _sync(env.device)
+        env_rate = n * args.steps / (time.perf_counter() - t0)
+        substeps = env.physics.substeps
+        t0 = time.perf_counter()
+        for _ in range(args.steps):
+            env.physics.raw_step(substeps)
+        _sync(env.device)
+        raw_rate = n * args.steps / (time.perf_counter() - t0)
+        ratios[n] = env_rate / raw_rate
+        print(f"{n:>9} {env_rate:>12,.0f} {raw_rate:>24,.0f} {ratios[n]:>6.2f}")
+    key = 256 if 256 in ratios else args.num_envs[-1]
+    print(f"env/raw physics ratio at {key} envs: {ratios[key]:.2f}")
+
+
+def _sync(device):
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+if __name__ == "__main__":
+    import tyro
+
+    cmd = tyro.extras.subcommand_cli_from_dict({"demo": Demo, "bench": Bench})
+    demo(cmd) if isinstance(cmd, Demo) else bench(cmd)
