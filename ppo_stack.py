@@ -206,7 +206,7 @@ def validate(args: Args) -> None:
         raise ValueError(f"--hidden {args.hidden}: must be one or more positive layer widths")
     if args.fixed_episode_length and args.horizon_curriculum == 0:
         raise ValueError("--fixed-episode-length needs --horizon-curriculum > 0")
-    for stage in range(1, args.num_objects + 1):
+    for stage in range(first_stage(args), args.num_objects + 1):
         h, e = horizon_for(args, stage), episode_length_for(args, stage)
         if h > e:  # paper, Types of curriculum: "H must be smaller than the episode length"
             what = f"--horizon-curriculum {args.horizon_curriculum} gives H = {h} at stage {stage}" \
@@ -465,16 +465,46 @@ def bounds_loss(mu: Optional[torch.Tensor], soft_bound: float = 1.1) -> torch.Te
     return ((mu - soft_bound).clamp_min(0.0) ** 2 + (mu + soft_bound).clamp_max(0.0) ** 2).sum(-1).mean()
 
 
+def ppo_loss(agent: Agent, obs, actions, old_logprobs, advantages, old_v, ret, *, clip_coef: float,
+             vf_coef: float, ent_coef: float, bounds_loss_coef: float, clip_vloss: bool):
+    """Clipped surrogate + vf_coef * clipped value loss (normalised units) - entropy bonus + bounds loss."""
+    logprob, entropy, v, mu = agent.evaluate_actions(obs, actions)
+    logratio = logprob - old_logprobs
+    ratio = logratio.exp()
+    pg_loss = torch.max(-advantages * ratio, -advantages * ratio.clamp(1 - clip_coef, 1 + clip_coef)).mean()
+    v_err = (v - ret) ** 2
+    if clip_vloss:
+        v_clipped = old_v + (v - old_v).clamp(-clip_coef, clip_coef)
+        v_err = torch.max(v_err, (v_clipped - ret) ** 2)
+    v_loss = 0.5 * v_err.mean()
+    b_loss = bounds_loss(mu).to(v_loss.device)
+    loss = pg_loss + vf_coef * v_loss - ent_coef * entropy.mean() + bounds_loss_coef * b_loss
+    with torch.no_grad():
+        stats = {"policy_loss": pg_loss, "value_loss": v_loss, "entropy": entropy.mean(), "bounds_loss": b_loss,
+                 "approx_kl": ((ratio - 1) - logratio).mean(),
+                 "clipfrac": ((ratio - 1).abs() > clip_coef).float().mean()}
+    return loss, {k: v.detach() for k, v in stats.items()}
+
+
+def adapt_learning_rate(optimizer: torch.optim.Optimizer, kl: float, kl_threshold: float) -> None:
+    """rl_games' AdaptiveScheduler: lr / 1.5 when KL > 2 * threshold, lr * 1.5 when KL < threshold / 2."""
+    for group in optimizer.param_groups:
+        if kl > 2.0 * kl_threshold:
+            group["lr"] = max(group["lr"] / 1.5, 1e-6)
+        elif kl < 0.5 * kl_threshold:
+            group["lr"] = min(group["lr"] * 1.5, 1e-2)
+
+
 def ppo_update(agent: Agent, optimizer: torch.optim.Optimizer, batch: dict[str, torch.Tensor], *,
                update_epochs: int, minibatch_size: int, clip_coef: float = 0.2, vf_coef: float = 4.0,
                ent_coef: float = 0.0, bounds_loss_coef: float = 1e-4, max_grad_norm: float = 1.0,
                clip_vloss: bool = True, norm_adv: bool = True, kl_threshold: Optional[float] = None
                ) -> dict[str, float]:
-    """update_epochs passes over the flat batch (this rank's samples) in minibatches, gradients averaged over
-    ranks. Value normaliser: updated with the batch's returns first, and the value loss is taken in normalised
-    units. Observation normaliser: updated with the batch's observations last, so that the log-probs stored
-    during the rollout and the first epoch see the same normalisation. kl_threshold: rl_games' adaptive
-    learning rate (divide by 1.5 when the epoch's KL > 2 * threshold, multiply by 1.5 when < threshold / 2)."""
+    """update_epochs passes over the flat batch (this rank's samples) in round(n / minibatch_size) near-equal
+    minibatches, gradients averaged over ranks. Advantages are normalised over the whole batch (all ranks).
+    Value normaliser: updated with the batch's returns first; the value loss is in normalised units.
+    Observation normaliser: updated with the batch's observations last, so that the rollout's log-probs and
+    the first epoch see the same normalisation. kl_threshold: adaptive learning rate once per epoch."""
     obs, actions, old_logprobs = batch["obs"], batch["actions"], batch["logprobs"]
     advantages, returns, old_values = batch["advantages"], batch["returns"], batch["values"]
     n = obs.shape[0]
@@ -490,41 +520,22 @@ def ppo_update(agent: Agent, optimizer: torch.optim.Optimizer, batch: dict[str, 
     for _ in range(update_epochs):
         epoch_kl = torch.zeros((), device=obs.device)
         for idx in torch.randperm(n, device=obs.device).tensor_split(num_minibatches):
-            logprob, entropy, v, mu = agent.evaluate_actions(obs[idx], actions[idx])
-            logratio = logprob - old_logprobs[idx]
-            ratio = logratio.exp()
-            mb_adv = advantages[idx]
-            pg_loss = torch.max(-mb_adv * ratio, -mb_adv * ratio.clamp(1 - clip_coef, 1 + clip_coef)).mean()
-            v_err = (v - ret[idx]) ** 2
-            if clip_vloss:
-                v_clipped = old_v[idx] + (v - old_v[idx]).clamp(-clip_coef, clip_coef)
-                v_err = torch.max(v_err, (v_clipped - ret[idx]) ** 2)
-            v_loss = 0.5 * v_err.mean()
-            b_loss = bounds_loss(mu).to(v_loss.device)
-            loss = pg_loss + vf_coef * v_loss - ent_coef * entropy.mean() + bounds_loss_coef * b_loss
+            loss, mb_stats = ppo_loss(agent, obs[idx], actions[idx], old_logprobs[idx], advantages[idx], old_v[idx],
+                                      ret[idx], clip_coef=clip_coef, vf_coef=vf_coef, ent_coef=ent_coef,
+                                      bounds_loss_coef=bounds_loss_coef, clip_vloss=clip_vloss)
             optimizer.zero_grad(set_to_none=False)
             loss.backward()
             all_reduce_grads(params)
             nn.utils.clip_grad_norm_(params, max_grad_norm)
             optimizer.step()
-            with torch.no_grad():
-                kl = ((ratio - 1) - logratio).mean()
-                epoch_kl += kl / num_minibatches
-                for k, val in (("policy_loss", pg_loss), ("value_loss", v_loss), ("entropy", entropy.mean()),
-                               ("bounds_loss", b_loss), ("approx_kl", kl),
-                               ("clipfrac", ((ratio - 1).abs() > clip_coef).float().mean())):
-                    sums[k] += val.detach()
+            epoch_kl += mb_stats["approx_kl"] / num_minibatches
+            for k, v in mb_stats.items():
+                sums[k] += v
         if kl_threshold is not None:
-            kl_all = float(all_reduce_(epoch_kl.clone())) / world_size()
-            for group in optimizer.param_groups:
-                if kl_all > 2.0 * kl_threshold:
-                    group["lr"] = max(group["lr"] / 1.5, 1e-6)
-                elif kl_all < 0.5 * kl_threshold:
-                    group["lr"] = min(group["lr"] * 1.5, 1e-2)
+            adapt_learning_rate(optimizer, float(all_reduce_(epoch_kl)) / world_size(), kl_threshold)
     if agent.obs_rms is not None:
         agent.obs_rms.update(obs)
-    steps = update_epochs * num_minibatches
-    stats = {k: float(v) / steps for k, v in sums.items()}
+    stats = {k: float(v) / (update_epochs * num_minibatches) for k, v in sums.items()}
     var_y = returns.var()
     stats["explained_variance"] = float("nan") if var_y == 0 else float(1 - (returns - old_values).var() / var_y)
     stats["learning_rate"] = optimizer.param_groups[0]["lr"]
@@ -872,18 +883,20 @@ def gather_episodes(roll: dict, device: torch.device) -> tuple[torch.Tensor, lis
     return episodes, keys, sim_resets
 
 
-def advance_curriculum(run: Run, episodes: torch.Tensor, keys: list[str]) -> dict:
-    """Feed the episodes to the curriculum; on an advance, set the env's stage and episode length."""
-    cur = run.curriculum
+def record_episodes(cur: StageCurriculum, episodes: torch.Tensor, keys: list[str]) -> dict:
+    """Feed the finished episodes to the curriculum; its window statistics."""
     if "stage" in keys and "success" in keys:
         cur.record(episodes[:, keys.index("stage")], episodes[:, keys.index("success")])
-    out = {"stage": cur.stage, "success_window": cur.success_rate, "window_episodes": len(cur.successes),
-           "window_full": cur.full}
-    if cur.maybe_advance():  # takes effect at each env's next reset (CONTRACTS.md)
-        run.env.set_active_objects(cur.stage)
-        run.env.episode_length = episode_length_for(run.args, cur.stage)
-    out["next_stage"] = cur.stage
-    return out
+    return {"stage": cur.stage, "success_window": cur.success_rate, "window_episodes": len(cur.successes),
+            "window_full": cur.full}
+
+
+def advance_curriculum(run: Run) -> int:
+    """Next stage if the window says so; the env gets it at each env's next reset (CONTRACTS.md)."""
+    if run.curriculum.maybe_advance():
+        run.env.set_active_objects(run.curriculum.stage)
+        run.env.episode_length = episode_length_for(run.args, run.curriculum.stage)
+    return run.curriculum.stage
 
 
 def progress_line(r: dict, total: int, num_objects: int, elapsed: float) -> str:
@@ -930,16 +943,17 @@ def train(args: Args, env_fn: EnvFn = make_env) -> dict:
                  "episode_length_limit": episode_length_for(args, run.curriculum.stage), "sim_resets": sim_resets,
                  "sps": (run.global_step - step0) / max(time.time() - start, 1e-9),
                  "env_sps": horizon * args.num_envs / max(env_time, 1e-9) / world,
-                 **advance_curriculum(run, episodes, keys), **stats, **episode_summary(episodes, keys)}
+                 **record_episodes(run.curriculum, episodes, keys), **stats, **episode_summary(episodes, keys)}
+            if not args.bench and r["window_full"] and (r["stage"], r["success_window"]) > run.best_score:
+                run.best_score = (r["stage"], r["success_window"])  # best by success at the highest stage
+                run.save(run_dir / "best.pt" if run_dir else None)  # before an advance: its stage is r["stage"]
+            r["next_stage"] = advance_curriculum(run)
             history.append(r)
             if writer is not None:
                 log_update(writer, r, run.global_step)
                 print(progress_line(r, total, args.num_objects, run.elapsed), flush=True)
             if args.bench:
                 continue
-            if r["window_full"] and (r["stage"], r["success_window"]) > run.best_score:
-                run.best_score = (r["stage"], r["success_window"])  # best by success at the highest stage
-                run.save(run_dir / "best.pt" if run_dir else None)
             stop = torch.tensor([float(stopper.requested)], device=device)
             if bool(all_reduce_(stop, dist.ReduceOp.MAX if dist_on() else None)[0]):
                 run.save(run_dir / "last.pt" if run_dir else None)

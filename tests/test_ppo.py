@@ -13,7 +13,6 @@ import os
 import socket
 import subprocess
 import sys
-import textwrap
 from pathlib import Path
 
 import gymnasium as gym
@@ -218,6 +217,22 @@ def test_ppo_update_improves_the_surrogate_and_value():
     assert ((new_values - returns) ** 2).mean() < ((values - returns) ** 2).mean()
 
 
+@pytest.mark.parametrize("kl_threshold, factor", [(1e-12, 1 / 1.5 ** 3), (1e3, 1.5 ** 3)])
+def test_adaptive_kl_schedule_changes_lr_once_per_epoch(kl_threshold, factor):
+    torch.manual_seed(0)
+    agent = Agent(6, gym.spaces.Box(-1, 1, (2,)), hidden=(16,))
+    opt = torch.optim.Adam(agent.parameters(), lr=1e-3)
+    obs = torch.randn(64, 6)
+    with torch.no_grad():
+        actions, logprobs, _, values = agent.get_action_and_value(obs)
+    batch = dict(obs=obs, actions=actions, logprobs=logprobs, values=values, advantages=torch.randn(64),
+                 returns=torch.randn(64))
+    stats = ppo_update(agent, opt, batch, update_epochs=3, minibatch_size=16, kl_threshold=kl_threshold)
+    assert stats["learning_rate"] == pytest.approx(1e-3 * factor)
+    ppo_update(agent, opt, batch, update_epochs=3, minibatch_size=16)  # no threshold: lr stays
+    assert opt.param_groups[0]["lr"] == pytest.approx(1e-3 * factor)
+
+
 # ----------------------------------------------------------------------------------------------
 # Curriculum
 # ----------------------------------------------------------------------------------------------
@@ -384,12 +399,13 @@ def test_bad_arguments_raise_value_error(argv, message):
     assert message in str(e.value)
 
 
-def test_unknown_choices_are_refused():
+def test_unknown_choices_are_refused(capsys):
     with pytest.raises(ValueError, match="--curriculum 'bogus': must be one of absolute, padded, fixed, staggered, permute"):
         ppo_stack.validate(Args(curriculum="bogus"))
-    r = subprocess.run([sys.executable, "ppo_stack.py", "--curriculum", "bogus"], cwd=REPO, capture_output=True,
-                       text=True, timeout=60)
-    assert r.returncode != 0 and "bogus" in r.stderr and "permute" in r.stderr
+    with pytest.raises(SystemExit) as e:  # on the command line tyro refuses it, listing the choices
+        ppo_stack.parse_args(["--curriculum", "bogus"])
+    err = capsys.readouterr().err
+    assert e.value.code != 0 and "bogus" in err and "permute" in err
     r = subprocess.run([sys.executable, "ppo_stack.py", "--horizon", "200"], cwd=REPO, capture_output=True,
                        text=True, timeout=60)
     assert r.returncode != 0 and "ppo_stack.py: error: --horizon 200" in r.stderr
@@ -411,13 +427,13 @@ import os, sys, torch
 sys.path.insert(0, {repo!r}); sys.path.insert(0, {tests!r})
 import ppo_stack, test_ppo
 rank = int(os.environ["RANK"])
-probs = {probs}[rank]
-args = test_ppo.tiny_args(__import__("pathlib").Path({tmp!r}), num_envs=8, minibatch_size=32,
-                          total_timesteps=4 * 8 * 8, run_name="ddp")
-env_fn = test_ppo.fake_env_fn(probs) if {fake} else ppo_stack.make_env
-out = ppo_stack.train(args, env_fn=env_fn)
-torch.save({{"state": out["agent"].state_dict(), "stages": [r["stage"] for r in out["history"]]}},
-           os.path.join({tmp!r}, f"rank{{rank}}.pt"))
+for case, probs in {cases!r}.items():
+    args = test_ppo.tiny_args(__import__("pathlib").Path({tmp!r}), num_envs=8, minibatch_size=32,
+                              total_timesteps=4 * 8 * 8, run_name=case)
+    env_fn = ppo_stack.make_env if probs is None else test_ppo.fake_env_fn(probs[rank])
+    out = ppo_stack.train(args, env_fn=env_fn)
+    torch.save({{"state": out["agent"].state_dict(), "stages": [r["stage"] for r in out["history"]]}},
+               os.path.join({tmp!r}, f"{{case}}_rank{{rank}}.pt"))
 """
 
 
@@ -427,27 +443,25 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-@pytest.mark.parametrize("case", ["both_succeed", "ranks_disagree", "stack_env"])
-def test_two_process_torchrun_keeps_ranks_identical(tmp_path, case):
-    if case == "stack_env" and not HAVE_STACK_ENV:
-        pytest.skip("stack_env.py not written yet")
-    # ranks_disagree: alone, rank 0 (always succeeds) would advance and rank 1 (never) would not
-    probs = {"both_succeed": [{1: 1.0, 2: 0.0, 3: 0.0}] * 2,
-             "ranks_disagree": [{1: 1.0, 2: 0.0, 3: 0.0}, {1: 0.0, 2: 0.0, 3: 0.0}],
-             "stack_env": [None, None]}[case]
+def test_two_process_torchrun_keeps_ranks_identical(tmp_path):
+    # One torchrun launch, several runs. ranks_disagree: alone, rank 0 (always succeeds) would advance
+    # and rank 1 (never) would not; with the gathered window neither does.
+    cases = {"both_succeed": [{1: 1.0, 2: 0.0, 3: 0.0}] * 2,
+             "ranks_disagree": [{1: 1.0, 2: 0.0, 3: 0.0}, {1: 0.0, 2: 0.0, 3: 0.0}]}
+    expected = {"both_succeed": [1, 2, 2, 2], "ranks_disagree": [1, 1, 1, 1]}
+    if HAVE_STACK_ENV:
+        cases["stack_env"], expected["stack_env"] = None, [1, 1, 1, 1]
     script = tmp_path / "ddp_run.py"
-    script.write_text(textwrap.dedent(TORCHRUN_SCRIPT.format(repo=str(REPO), tests=str(REPO / "tests"),
-                                                             tmp=str(tmp_path), probs=probs,
-                                                             fake=case != "stack_env")))
+    script.write_text(TORCHRUN_SCRIPT.format(repo=str(REPO), tests=str(REPO / "tests"), tmp=str(tmp_path),
+                                             cases=cases))
     cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2", "--master-addr", "127.0.0.1",
            "--master-port", str(free_port()), str(script)]
-    r = subprocess.run(cmd, capture_output=True, text=True, timeout=180, env=dict(os.environ, OMP_NUM_THREADS="1"))
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=240, env=dict(os.environ, OMP_NUM_THREADS="1"))
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
-    res = [torch.load(tmp_path / f"rank{i}.pt", weights_only=False) for i in (0, 1)]
-    for k, v in res[0]["state"].items():
-        assert torch.equal(v, res[1]["state"][k]), k
-    assert res[0]["stages"] == res[1]["stages"]
-    expected = {"both_succeed": [1, 2, 2, 2], "ranks_disagree": [1, 1, 1, 1], "stack_env": [1, 1, 1, 1]}[case]
-    assert res[0]["stages"] == expected
-    assert not torch.equal(res[0]["state"]["actor_logstd"], torch.zeros(9))  # it did train (log-std starts at 0)
-    assert res[0]["state"]["obs_rms.count"] > 4 * 8 * 8 - 1  # normaliser statistics of both ranks' samples
+    for case in cases:
+        res = [torch.load(tmp_path / f"{case}_rank{i}.pt", weights_only=False) for i in (0, 1)]
+        for k, v in res[0]["state"].items():
+            assert torch.equal(v, res[1]["state"][k]), (case, k)
+        assert res[0]["stages"] == res[1]["stages"] == expected[case], case
+        assert not torch.equal(res[0]["state"]["actor_logstd"], torch.zeros(9))  # it trained (log-std starts at 0)
+        assert res[0]["state"]["obs_rms.count"] > 4 * 8 * 8 - 1  # normaliser saw both ranks' samples
