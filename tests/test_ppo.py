@@ -10,6 +10,7 @@ import dataclasses
 import glob
 import math
 import os
+import signal
 import socket
 import subprocess
 import sys
@@ -360,6 +361,17 @@ def test_resume_matches_uninterrupted_run(tmp_path):
     assert [r["global_step"] for r in resumed["history"]] == [r["global_step"] for r in full["history"][3:]]
 
 
+@pytest.mark.skipif(not HAVE_STACK_ENV or not hasattr(__import__("stack_env").StackEnv, "state_dict"),
+                    reason="StackEnv has no state_dict()/load_state_dict() yet")
+def test_resume_matches_uninterrupted_run_with_stack_env(tmp_path):
+    common = dict(hidden=(64, 64), minibatch_size=16)
+    full = train(tiny_args(tmp_path, run_name="full", total_timesteps=4 * 8 * 4, **common))
+    half = train(tiny_args(tmp_path, run_name="half", total_timesteps=2 * 8 * 4, **common))
+    args = ppo_stack.parse_args(["--resume", str(half["run_dir"] / "final.pt"), "--total-timesteps", "128"])
+    resumed = train(args)
+    assert torch.equal(flat_state(resumed["agent"]), flat_state(full["agent"]))
+
+
 def test_stop_request_saves_last_checkpoint(tmp_path, monkeypatch):
     calls = {"n": 0}
     orig = ppo_stack.ppo_update
@@ -367,7 +379,7 @@ def test_stop_request_saves_last_checkpoint(tmp_path, monkeypatch):
     def update_then_ctrl_c(*a, **k):
         calls["n"] += 1
         if calls["n"] == 2:
-            os.kill(os.getpid(), __import__("signal").SIGINT)  # Ctrl-C during the second update
+            os.kill(os.getpid(), signal.SIGINT)  # Ctrl-C during the second update
         return orig(*a, **k)
 
     monkeypatch.setattr(ppo_stack, "ppo_update", update_then_ctrl_c)
@@ -456,8 +468,14 @@ def test_two_process_torchrun_keeps_ranks_identical(tmp_path):
                                              cases=cases))
     cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2", "--master-addr", "127.0.0.1",
            "--master-port", str(free_port()), str(script)]
-    r = subprocess.run(cmd, capture_output=True, text=True, timeout=240, env=dict(os.environ, OMP_NUM_THREADS="1"))
-    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True,
+                            env=dict(os.environ, OMP_NUM_THREADS="1"))
+    try:
+        output = proc.communicate(timeout=240)[0]
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)  # the workers too, not only torchrun
+        pytest.fail("torchrun run timed out (ranks out of step in a collective?)")
+    assert proc.returncode == 0, output[-5000:]
     for case in cases:
         res = [torch.load(tmp_path / f"{case}_rank{i}.pt", weights_only=False) for i in (0, 1)]
         for k, v in res[0]["state"].items():
