@@ -174,7 +174,9 @@ class WarpPhysics:
 
     def _capture(self, record):
         with wp.ScopedDevice(self._wp_device):
-            with wp.ScopedCapture(force_module_load=True) as capture:
+            # Modules compile on first use inside the capture (Warp CPU graphs, CUDA drivers >= 12.3); forcing
+            # a load first would compile every mujoco_warp module, used or not (~3.5 min cold vs ~1.5 on 2 cores).
+            with wp.ScopedCapture() as capture:
                 record()
         return capture.graph
 
