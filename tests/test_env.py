@@ -1,0 +1,720 @@
+"""Tests of stack_env.StackEnv on the CPU backend (issue 2, "Tests").
+
+Expected values are recomputed here from the MuJoCo state (an MjData of one environment, float64) and
+from REFERENCE.md's numbers, not from the environment's own helpers. States are set up by writing
+positions into the physics through env.physics.reset (the CPU backend's bound arrays).
+
+Tests named `test_bug_*` fail on purpose until the environment bug they describe is fixed.
+"""
+
+from __future__ import annotations
+
+import math
+
+import mujoco
+import numpy as np
+import pytest
+import torch
+
+import stack_env
+from stack_env import ScriptedStacker, StackEnv, run_stacker
+
+# The scripted stacker's budget for the full 3-cube tower (the issue's target is 150 steps).
+STACKER_EPISODE_LENGTH = 400
+STACKER_TOWER_THRESHOLD = 0.5
+STACKER_SINGLE_THRESHOLD = 0.8
+
+# REFERENCE.md numbers
+Q_HOME = np.array([0.1, 0.348, -0.103, -1.95, 0.0, 2.26, 0.785398, 0.024, 0.024])
+TABLE_TOP, HALF, SLOT_H, TOL = 0.15, 0.03, 0.06, 0.03
+LAMBDA = {"goal_achieved": 150.0, "sub_goal_bonus": 150.0, "objects_on_target": 1.0, "box_to_goal": 5.0,
+          "ee_to_box": 5.0, "action_penalty": 0.01, "touching_table": 5.0, "orientation": 0.1}
+SPEED = np.array([1.0] * 7 + [0.1] * 2)
+ROBOT_JOINTS = [f"joint{i}" for i in range(1, 8)] + ["finger_joint1", "finger_joint2"]
+DOWN = np.array([0.0, 1.0, 0.0, 0.0])  # 180 degrees about x: link7 pointing straight down
+
+OBJ0 = 9 + 9 + 3  # first object value in the observation
+GOAL = (0.45, -0.2, TABLE_TOP + HALF)  # a tower site away from the hand's home position (x 0.61, y 0)
+PARK = ((0.72, 0.25), (0.40, 0.25), (0.72, -0.05), (0.36, 0.08), (0.60, 0.28))  # objects not placed
+LOW_ARM = Q_HOME.copy()
+LOW_ARM[[1, 3, 5]] = (0.4, -2.6, 3.0)  # finger midpoint ~(0.42, -0.01, 0.21): under table top + 0.08
+TILTED_ARM = Q_HOME.copy()
+TILTED_ARM[5] += 0.785  # hand axis ~45 degrees from vertical
+TILTED_ARM[7:] = 0.04  # fingers open
+
+
+def zeros(env):
+    return np.zeros((env.num_envs, 9), np.float32)
+
+
+def robot_adr(m):
+    return np.array([m.joint(n).qposadr[0] for n in ROBOT_JOINTS])
+
+
+def obj_adr(m, j):
+    return int(m.joint(f"object{j}").qposadr[0])
+
+
+def joint_range(m):
+    return m.jnt_range[[m.joint(n).id for n in ROBOT_JOINTS]].T
+
+
+def teleport(env, i, positions=None, *, quats=None, velocities=None, robot_q=None):
+    """Write env i's physics state through env.physics.reset: object j to positions[j] (upright, at rest
+    unless velocities[j] is given), the arm to robot_q (also the joint targets); the rest unchanged."""
+    m = env.model
+    qpos, qvel = env.physics._qpos[i].copy(), np.zeros(m.nv)
+    for j, p in (positions or {}).items():
+        a = obj_adr(m, j)
+        qpos[a:a + 3] = p
+        qpos[a + 3:a + 7] = (quats or {}).get(j, (1.0, 0.0, 0.0, 0.0))
+        if velocities and j in velocities:
+            v = int(m.joint(f"object{j}").dofadr[0])
+            qvel[v:v + 6] = velocities[j]
+    if robot_q is not None:
+        qpos[robot_adr(m)] = robot_q
+        env.targets[i] = torch.as_tensor(robot_q, dtype=torch.float32)
+    ctrl = env.targets[i].double().numpy()
+    env.physics.reset(torch.tensor([i]), torch.from_numpy(qpos[None]), torch.from_numpy(qvel[None]),
+                      torch.from_numpy(ctrl[None]))
+
+
+def place_tower(env, i, n_placed, offset=(0.0, 0.0, 0.0), slot_offsets=None):
+    """Move env i's goal to GOAL and the first n_placed objects of its order into their slots (+ offset);
+    the other objects are parked on the table away from the tower."""
+    env.goal[i] = torch.tensor(GOAL)
+    order = env.order[i].tolist()
+    pos = {}
+    for k, j in enumerate(order):
+        if k < n_placed:
+            extra = slot_offsets[k] if slot_offsets is not None else offset
+            pos[j] = np.add(GOAL, (0.0, 0.0, k * SLOT_H)) + extra
+        else:
+            pos[j] = (*PARK[k - n_placed], TABLE_TOP + HALF + 1e-3)
+    teleport(env, i, pos)
+
+
+# ---------------------------------------------------------------------------------------------------
+# shapes, spaces, dtypes, actions
+# ---------------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("K", [1, 3, 6])
+def test_shapes_dtypes_and_spaces(K):
+    N = 2
+    env = StackEnv(N, K, seed=0)
+    dim = 9 + 9 + 3 + 13 * K + 3 + 1
+    assert env.obs_dim == dim
+    if K == 3:
+        assert dim == 64
+    assert env.single_observation_space.shape == (dim,) and env.single_observation_space.dtype == np.float32
+    assert env.observation_space.shape == (N, dim)
+    assert env.single_action_space.shape == (9,) and env.action_space.shape == (N, 9)
+    np.testing.assert_array_equal(env.single_action_space.low, -1.0)
+    np.testing.assert_array_equal(env.single_action_space.high, 1.0)
+    obs, infos = env.reset(seed=1)
+    assert isinstance(obs, torch.Tensor) and obs.shape == (N, dim) and obs.dtype == torch.float32
+    assert isinstance(infos, dict)
+    assert env.observation_space.contains(obs.numpy())
+    for actions in (np.zeros((N, 9)), torch.zeros(N, 9), env.action_space.sample()):
+        obs, reward, terminated, truncated, infos = env.step(actions)
+        assert obs.shape == (N, dim) and obs.dtype == torch.float32
+        assert reward.shape == (N,) and reward.dtype == torch.float32
+        assert terminated.shape == (N,) and terminated.dtype == torch.bool
+        assert truncated.shape == (N,) and truncated.dtype == torch.bool
+        assert infos["final_obs"].shape == (N, dim)
+
+
+def test_random_orientation_appends_the_hand_quaternion():
+    env = StackEnv(2, 3, seed=0, shape="tetrominoes", random_orientation=True)
+    assert env.obs_dim == 64 + 4 and env.single_observation_space.shape == (68,)
+    obs, *_ = env.step(zeros(env))
+    assert obs.shape == (2, 68)
+    for i in range(2):
+        d = env.physics.mjdata(i)
+        q7 = d.body("link7").xquat
+        sign = np.sign(np.dot(obs[i, -4:].double().numpy(), q7))
+        np.testing.assert_allclose(obs[i, -4:].numpy() * sign, q7, atol=1e-5)
+
+
+def test_numpy_and_torch_actions_give_the_same_step():
+    a = np.random.default_rng(0).uniform(-1, 1, (3, 9))
+    results = []
+    for convert in (lambda x: x, lambda x: x.astype(np.float32), lambda x: torch.tensor(x, dtype=torch.float32),
+                    lambda x: torch.tensor(x, dtype=torch.float64)):
+        env = StackEnv(3, 3, seed=5)
+        env.reset()
+        results.append(env.step(convert(a))[:2])
+    for obs, reward in results[1:]:
+        assert torch.equal(obs, results[0][0]) and torch.equal(reward, results[0][1])
+
+
+def test_actions_are_clipped_and_move_the_joint_targets():
+    """REFERENCE: targets += speed_scale * dt * a * 7.5 with a clipped to [-1, 1], clamped to the limits."""
+    a = np.random.default_rng(1).uniform(-3, 3, (2, 9))
+    env, clipped_env = StackEnv(2, 3, seed=2), StackEnv(2, 3, seed=2)
+    env.reset(), clipped_env.reset()
+    lo, hi = joint_range(env.model)
+    before = env.targets.double().numpy()
+    obs, reward, *_ = env.step(a)
+    expected = np.clip(before + SPEED * (1 / 60) * 7.5 * np.clip(a, -1, 1), lo, hi)
+    np.testing.assert_allclose(env.targets.double().numpy(), expected, atol=1e-6)
+    np.testing.assert_allclose(env.physics._ctrl, expected, atol=1e-6)
+    obs2, reward2, *_ = clipped_env.step(np.clip(a, -1, 1))
+    assert torch.equal(obs, obs2) and torch.equal(reward, reward2)
+
+
+def test_control_step_is_one_sixtieth_of_a_second():
+    env = StackEnv(1, 3, seed=0)
+    assert env.model.opt.timestep * env.physics.substeps == pytest.approx(1 / 60, rel=1e-6)
+
+
+# ---------------------------------------------------------------------------------------------------
+# the observation against the MuJoCo state
+# ---------------------------------------------------------------------------------------------------
+def test_observation_matches_the_mujoco_state():
+    env = StackEnv(2, 3, seed=3)
+    env.reset()
+    # object 1 of env 0 flies through the air, tilted and spinning (body and world frames differ)
+    tilt = (math.cos(0.6), math.sin(0.6), 0.0, 0.0)
+    teleport(env, 0, {1: (0.5, 0.2, 0.4)}, quats={1: tilt}, velocities={1: (0.3, -0.2, 0.5, 2.0, -1.0, 3.0)})
+    obs, *_ = env.step(np.random.default_rng(0).uniform(-1, 1, (2, 9)))
+    m = env.model
+    lo, hi = joint_range(m)
+    dofs = [m.joint(n).dofadr[0] for n in ROBOT_JOINTS]
+    for i in range(2):
+        d, o = env.physics.mjdata(i), obs[i].double().numpy()
+        q = d.qpos[robot_adr(m)]
+        np.testing.assert_allclose(o[:9], 2 * (q - lo) / (hi - lo) - 1, atol=1e-5)
+        np.testing.assert_allclose(o[9:18], 0.1 * d.qvel[dofs], atol=1e-5)
+        np.testing.assert_allclose(o[18:21], d.site("hand").xpos, atol=1e-5)
+        for j in range(3):
+            block = o[OBJ0 + 13 * j: OBJ0 + 13 * (j + 1)]
+            a = obj_adr(m, j)
+            vel = np.zeros(6)  # [angular, linear], world frame, at the body origin
+            mujoco.mj_objectVelocity(m, d, mujoco.mjtObj.mjOBJ_BODY, m.body(f"object{j}").id, vel, 0)
+            np.testing.assert_allclose(block[:3], d.qpos[a:a + 3], atol=1e-5)
+            np.testing.assert_allclose(block[3:7], d.qpos[a + 3:a + 7], atol=1e-5)
+            np.testing.assert_allclose(block[7:10], vel[3:], atol=1e-4)
+            np.testing.assert_allclose(block[10:13], vel[:3], atol=1e-4)
+        np.testing.assert_allclose(o[-4:-1], env.goal[i].numpy(), atol=1e-7)
+        assert o[-1] == env.order[i, 0].item()  # nothing placed: the current object is the first in order
+    assert np.abs(obs[0, OBJ0 + 13 + 7:OBJ0 + 26].numpy()).min() > 0.1  # the flying object was seen moving
+
+
+# ---------------------------------------------------------------------------------------------------
+# seeded determinism
+# ---------------------------------------------------------------------------------------------------
+def _rollout(env, actions):
+    obs = [env.reset()[0]]
+    rewards = []
+    for a in actions:
+        o, r, *_ = env.step(a)
+        obs.append(o)
+        rewards.append(r)
+    return torch.stack(obs), torch.stack(rewards)
+
+
+def test_same_seed_same_trajectory_different_seed_differs():
+    actions = np.random.default_rng(0).uniform(-1, 1, (12, 3, 9))
+    # episode_length 5: the autoresets inside the rollout draw from the seeded generator too
+    a, b, c = (_rollout(StackEnv(3, 3, seed=s, episode_length=5), actions) for s in (7, 7, 8))
+    assert torch.equal(a[0], b[0]) and torch.equal(a[1], b[1])
+    assert (a[0][0] - c[0][0]).abs().max() > 1e-2  # different objects, goal and start pose
+    env = StackEnv(3, 3, seed=8)
+    assert torch.equal(env.reset(seed=7)[0], a[0][0])  # reset(seed=...) re-seeds
+
+
+# ---------------------------------------------------------------------------------------------------
+# success and the one-time sub-goal bonus
+# ---------------------------------------------------------------------------------------------------
+def test_tower_in_its_slots_terminates_with_goal_and_sub_goal_bonuses():
+    env = StackEnv(2, 3, seed=1)
+    env.reset()
+    place_tower(env, 0, 3)
+    place_tower(env, 1, 2)
+    obs, reward, terminated, truncated, infos = env.step(zeros(env))
+    t = {k: v.numpy() for k, v in infos["reward_terms"].items()}
+    assert terminated.tolist() == [True, False] and truncated.tolist() == [False, False]
+    assert t["goal_achieved"].tolist() == [150.0, 0.0]
+    assert t["sub_goal_bonus"].tolist() == [450.0, 300.0]
+    assert t["objects_on_target"].tolist() == [3.0, 2.0]
+    assert infos["_episode"].tolist() == [True, False]
+    assert infos["episode"]["success"][0] == 1.0 and infos["episode"]["l"][0] == 1.0
+    np.testing.assert_allclose(reward.numpy(), sum(t.values()), rtol=1e-6)
+    # env 0 started a new episode: its objects are back on the grid, not in the tower
+    final, new = infos["final_obs"][0], obs[0]
+    assert (final[OBJ0:OBJ0 + 39] - new[OBJ0:OBJ0 + 39]).abs().max() > 0.01
+
+
+def test_sub_goal_bonus_is_paid_once_per_object():
+    env = StackEnv(1, 3, seed=2)
+    env.reset()
+    place_tower(env, 0, 2)
+    bonuses, on_target, done = [], [], []
+    for _ in range(3):
+        _, _, terminated, truncated, infos = env.step(zeros(env))
+        bonuses.append(infos["reward_terms"]["sub_goal_bonus"].item())
+        on_target.append(infos["reward_terms"]["objects_on_target"].item())
+        done.append(bool(terminated | truncated))
+    assert bonuses == [300.0, 0.0, 0.0] and on_target == [2.0, 2.0, 2.0] and not any(done)
+    place_tower(env, 0, 3)  # the third object joins the (re-placed) tower
+    _, _, terminated, _, infos = env.step(zeros(env))
+    assert infos["reward_terms"]["sub_goal_bonus"].item() == 150.0
+    assert infos["reward_terms"]["goal_achieved"].item() == 150.0 and terminated.item()
+
+
+def test_stop_on_all_continues_after_the_stage_and_pays_only_active_bonuses():
+    env = StackEnv(1, 3, seed=3, stop_on="all", air_goal_single=False, active_objects=1)
+    env.reset()
+    place_tower(env, 0, 1)
+    bonuses = []
+    for _ in range(2):
+        _, _, terminated, truncated, infos = env.step(zeros(env))
+        bonuses.append(infos["reward_terms"]["sub_goal_bonus"].item())
+        assert not terminated.item() and not truncated.item()
+        assert infos["reward_terms"]["goal_achieved"].item() == 0.0
+    assert bonuses == [150.0, 0.0]
+    place_tower(env, 0, 3)
+    _, _, terminated, _, infos = env.step(zeros(env))
+    assert terminated.item() and infos["reward_terms"]["goal_achieved"].item() == 150.0
+    assert infos["reward_terms"]["sub_goal_bonus"].item() == 0.0  # objects 2 and 3 are not active in stage 1
+
+
+@pytest.mark.parametrize("axis", [0, 1, 2])
+def test_success_tolerance_is_three_centimetres_per_axis(axis):
+    env = StackEnv(2, 3, seed=4)
+    env.reset()
+    inside, outside = np.zeros(3), np.zeros(3)
+    inside[axis], outside[axis] = 0.02, 2 * TOL  # within the tolerance / twice the tolerance
+    place_tower(env, 0, 3, offset=inside)
+    place_tower(env, 1, 3, offset=outside)
+    _, _, terminated, truncated, infos = env.step(zeros(env))
+    t = infos["reward_terms"]
+    assert terminated.tolist() == [True, False] and not truncated.any()
+    assert t["goal_achieved"].tolist() == [150.0, 0.0]
+    assert t["sub_goal_bonus"].tolist() == [450.0, 0.0]
+    assert t["objects_on_target"].tolist() == [3.0, 0.0]
+
+
+# ---------------------------------------------------------------------------------------------------
+# every reward term against a value computed by hand from the MuJoCo state
+# ---------------------------------------------------------------------------------------------------
+def expected_terms(env, actions, ever, distance, grasp_scale, q_ref=None):
+    """REFERENCE.md's reward table, gated, from each env's MjData. `ever`: sub-goals achieved before."""
+    m = env.model
+    N, K = env.num_envs, env.num_objects
+    lo, hi = joint_range(m)
+    a = np.clip(actions, -1, 1)
+    dist = (lambda v: np.abs(v).sum()) if distance == "l1" else (lambda v: (v ** 2).sum())
+    out = {k: np.zeros(N) for k in [*LAMBDA, "grasp"]}
+    ever = ever.copy()
+    for i in range(N):
+        d = env.physics.mjdata(i)
+        order, S = env.order[i].numpy(), int(env.active_objects[i])
+        goal = env.goal[i].double().numpy()
+        pos = np.array([d.qpos[obj_adr(m, j):obj_adr(m, j) + 3] for j in range(K)])[order]  # by position
+        slots = goal + np.outer(np.arange(K), (0.0, 0.0, SLOT_H))
+        active = np.arange(K) < S
+        placed = (np.abs(pos - slots) <= TOL).all(1) & active
+        pending = active & ~ever[i]
+        c = int(np.argmax(pending)) if pending.any() else S - 1
+        ee = 0.5 * (d.site("left_finger").xpos + d.site("right_finger").xpos)
+        q = d.qpos[robot_adr(m)]
+        ref = 0.5 * (lo + hi) if q_ref is None else q_ref[i]
+        conj, err = np.zeros(4), np.zeros(4)
+        mujoco.mju_negQuat(conj, d.body("link7").xquat)
+        mujoco.mju_mulQuat(err, DOWN, conj)
+        raw = {"goal_achieved": float(placed[active].all()), "sub_goal_bonus": float((placed & ~ever[i]).sum()),
+               "objects_on_target": float(placed.sum()), "box_to_goal": -dist(pos[c] - slots[c]),
+               "ee_to_box": -dist(ee - pos[c]), "action_penalty": -((a[i] ** 2).sum() + ((q - ref) ** 2).sum()),
+               "touching_table": -float(ee[2] <= TABLE_TOP + 0.08), "orientation": -np.abs(err[1:]).sum(),
+               "grasp": float((np.abs(ee - pos[c]) <= 0.03).all())}
+        for k, v in raw.items():
+            out[k][i] = v * (grasp_scale if k == "grasp" else LAMBDA[k])
+        ever[i] |= placed
+    return out, ever
+
+
+def _prepare_reward_cases(env):
+    """env 0: as reset; 1: finger midpoint low over the table; 2: first object near its slot;
+    3: first object inside the open, tilted gripper (grasp indicator)."""
+    parked = lambda i, skip: {j: (*PARK[n], TABLE_TOP + HALF + 1e-3)  # noqa: E731
+                              for n, j in enumerate(x for x in env.order[i].tolist() if x not in skip)}
+    teleport(env, 1, parked(1, ()), robot_q=LOW_ARM)
+    first = env.order[2, 0].item()
+    env.goal[2] = torch.tensor(GOAL)
+    teleport(env, 2, {**parked(2, (first,)), first: np.add(GOAL, (0.01, -0.01, 0.0))})
+    # env 3: where the open gripper is when the arm is at TILTED_ARM
+    d = env.physics.mjdata(3)
+    d.qpos[robot_adr(env.model)] = TILTED_ARM
+    mujoco.mj_kinematics(env.model, d)
+    ee = 0.5 * (d.site("left_finger").xpos + d.site("right_finger").xpos)
+    axis = d.body("hand").xmat.reshape(3, 3)[:, 2]
+    cube = ee + 0.034 * axis  # clear of the palm, between the open pads
+    assert np.abs(cube - ee).max() < 0.027, "test set-up: the tilted gripper no longer tilts enough"
+    first = env.order[3, 0].item()
+    teleport(env, 3, {**parked(3, (first,)), first: cube}, quats={first: d.body("hand").xquat.copy()},
+             robot_q=TILTED_ARM)
+
+
+@pytest.mark.parametrize("distance,joint_penalty", [("l1", "midrange"), ("l2sq", "midrange"), ("l1", "initial")])
+def test_reward_terms_match_a_hand_computation(distance, joint_penalty):
+    env = StackEnv(4, 3, seed=6, distance=distance, joint_penalty=joint_penalty, grasp_scale=2.0)
+    env.reset()
+    q_initial = env.physics._qpos[:, robot_adr(env.model)].copy()
+    _prepare_reward_cases(env)
+    rng = np.random.default_rng(3)
+    ever = np.zeros((4, 3), bool)
+    seen = {k: [] for k in [*LAMBDA, "grasp"]}
+    for _ in range(2):
+        actions = rng.uniform(-1.5, 1.5, (4, 9))  # beyond [-1, 1]: the penalty uses the clipped action
+        actions[[1, 3]] = 0.0  # hold the prepared arms where they are
+        actions[3, 7:] = 1.0  # keep the gripper open
+        _, reward, _, _, infos = env.step(actions)
+        expected, ever = expected_terms(env, actions, ever, distance, 2.0,
+                                        None if joint_penalty == "midrange" else q_initial)
+        for k, v in expected.items():
+            np.testing.assert_allclose(infos["reward_terms"][k].numpy(), v, rtol=1e-4, atol=1e-6, err_msg=k)
+            seen[k].append(v)
+        np.testing.assert_allclose(reward.numpy(), sum(expected.values()), rtol=1e-4, atol=1e-4)
+    seen = {k: np.array(v) for k, v in seen.items()}  # [step, env]
+    # the prepared cases exercised both values of the indicator terms
+    assert seen["touching_table"][:, 1].tolist() == [-5.0, -5.0] and seen["touching_table"][:, 0].tolist() == [0, 0]
+    assert seen["grasp"][0, 3] == 2.0 and seen["grasp"][0, 0] == 0.0
+    assert seen["sub_goal_bonus"][:, 2].tolist() == [150.0, 0.0]
+    assert seen["objects_on_target"][:, 2].tolist() == [1.0, 1.0]
+
+
+# ---------------------------------------------------------------------------------------------------
+# reset distribution
+# ---------------------------------------------------------------------------------------------------
+def _reset_state(**kwargs):
+    env = StackEnv(512, 3, seed=kwargs.pop("seed", 11), **kwargs)
+    env.reset()
+    m = env.model
+    obj = np.stack([env.physics._qpos[:, obj_adr(m, j):obj_adr(m, j) + 7] for j in range(3)], 1)
+    return {"env": env, "q": env.physics._qpos[:, robot_adr(m)].copy(), "obj": obj,
+            "qvel": env.physics._qvel.copy(), "goal": env.goal.double().numpy(), "order": env.order.numpy()}
+
+
+@pytest.fixture(scope="module")
+def release_reset():
+    return _reset_state()
+
+
+def test_reset_objects_on_distinct_grid_cells(release_reset):
+    obj = release_reset["obj"]
+    gx, gy = np.linspace(0.35, 0.75, 5), np.linspace(-0.3, 0.3, 5)
+    ix = np.abs(obj[..., 0:1] - gx).argmin(-1)
+    iy = np.abs(obj[..., 1:2] - gy).argmin(-1)
+    np.testing.assert_allclose(obj[..., 0], gx[ix], atol=1e-6)
+    np.testing.assert_allclose(obj[..., 1], gy[iy], atol=1e-6)
+    cell = 5 * ix + iy  # [512, 3]
+    assert (np.sort(cell, 1)[:, 1:] != np.sort(cell, 1)[:, :-1]).all(), "two objects share a cell"
+    counts = np.bincount(cell.ravel(), minlength=25)
+    assert counts.min() > 30, counts  # every cell is used (61 expected each)
+    assert ((obj[..., 2] >= TABLE_TOP + HALF) & (obj[..., 2] <= 0.195)).all()  # resting on the table
+    np.testing.assert_allclose(obj[..., 3:], np.broadcast_to([1.0, 0, 0, 0], obj[..., 3:].shape), atol=1e-9)
+    assert not release_reset["qvel"].any()
+
+
+def test_reset_goal_uniform_over_the_table_region(release_reset):
+    g = release_reset["goal"]
+    assert ((g[:, 0] >= 0.35) & (g[:, 0] <= 0.75) & (g[:, 1] >= -0.3) & (g[:, 1] <= 0.3)).all()
+    np.testing.assert_allclose(g[:, 2], TABLE_TOP + HALF, atol=1e-6)  # three active objects: on the table
+    assert g[:, 0].min() < 0.37 and g[:, 0].max() > 0.73 and g[:, 1].min() < -0.28 and g[:, 1].max() > 0.28
+    assert abs(g[:, 0].mean() - 0.55) < 0.02 and abs(g[:, 1].mean()) < 0.03
+
+
+def test_reset_single_object_goal_in_the_air_when_gated():
+    g = _reset_state(active_objects=1)["goal"]
+    assert ((g[:, 2] >= TABLE_TOP + HALF - 1e-6) & (g[:, 2] <= 0.45 + 1e-6)).all()
+    assert g[:, 2].min() < 0.2 and g[:, 2].max() > 0.43
+    g = _reset_state(active_objects=1, air_goal_single=False)["goal"]
+    np.testing.assert_allclose(g[:, 2], TABLE_TOP + HALF, atol=1e-6)
+
+
+def test_reset_joints_release_noise(release_reset):
+    q, env = release_reset["q"], release_reset["env"]
+    lo, hi = joint_range(env.model)
+    assert ((q >= lo - 1e-9) & (q <= hi + 1e-9)).all()
+    noise = np.abs(q - Q_HOME)
+    assert noise.max() <= 0.125 + 1e-6  # release: q_home + 0.25 * (U[0, 1] - 0.5)
+    assert (noise[:, :7].max(0) > 0.12).all() and abs(noise[:, :7].mean() - 0.0625) < 0.005
+    np.testing.assert_allclose(env.targets.double().numpy(), q, atol=1e-6)  # targets start at the pose
+
+
+def test_reset_joints_paper_noise():
+    s = _reset_state(start_noise="paper")
+    lo, hi = joint_range(s["env"].model)
+    q = s["q"]
+    assert ((q >= lo - 1e-9) & (q <= hi + 1e-9)).all()
+    rel = np.abs(q - Q_HOME) / (hi - lo)
+    assert rel.max() <= 0.08 + 1e-6  # paper: q_home + 0.08 * range * U[-1, 1]
+    assert (rel[:, :7].max(0) > 0.075).all()
+
+
+def test_reset_order_permuted_or_fixed(release_reset):
+    order = release_reset["order"]
+    assert (np.sort(order, 1) == np.arange(3)).all()
+    perms, counts = np.unique(order, axis=0, return_counts=True)
+    assert len(perms) == 6 and counts.min() > 50, counts  # 85 expected each
+    fixed = _reset_state(order="fixed")["order"]
+    assert (fixed == np.arange(3)).all()
+
+
+# ---------------------------------------------------------------------------------------------------
+# termination, truncation, autoreset
+# ---------------------------------------------------------------------------------------------------
+def test_episode_limit_truncates_and_autoresets():
+    env = StackEnv(2, 3, seed=5, episode_length=5)
+    env.reset()
+    for t in range(1, 6):
+        obs, reward, terminated, truncated, infos = env.step(zeros(env))
+        assert not terminated.any()
+        assert truncated.tolist() == [t == 5] * 2, t
+    assert infos["_episode"].all() and infos["episode"]["l"].tolist() == [5.0, 5.0]
+    assert (infos["final_obs"] - obs).abs().amax(1).min() > 1e-3  # the reset observation is a new episode
+    assert torch.isfinite(infos["episode"]["r"]).all()
+    for _ in range(4):
+        _, _, terminated, truncated, _ = env.step(zeros(env))
+        assert not (terminated | truncated).any()
+    _, _, _, truncated, infos = env.step(zeros(env))
+    assert truncated.all() and infos["episode"]["l"].tolist() == [5.0, 5.0]
+
+
+# ---------------------------------------------------------------------------------------------------
+# curriculum mechanics: padded observations, the stage taking effect at the next reset
+# ---------------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("K", [3, 6])
+def test_padded_observations_zero_exactly_the_inactive_objects(K):
+    stages = torch.tensor([1, 2, K])
+    for pad in (True, False):
+        env = StackEnv(3, K, seed=7, pad_inactive=pad)
+        env.set_active_objects(stages)
+        obs_list = [env.reset()[0]]
+        obs_list.append(env.step(np.random.default_rng(0).uniform(-1, 1, (3, 9)))[0])
+        for obs in obs_list:
+            for i in range(3):
+                inactive = set(env.order[i, int(stages[i]):].tolist()) if pad else set()
+                for j in range(K):
+                    block = obs[i, OBJ0 + 13 * j: OBJ0 + 13 * (j + 1)]
+                    if j in inactive:
+                        assert (block == 0).all(), (pad, i, j)
+                    else:
+                        assert (block != 0).any(), (pad, i, j)
+
+
+def test_set_active_objects_takes_effect_at_the_next_reset():
+    env = StackEnv(3, 3, seed=8, episode_length=3)
+    env.reset()
+    assert env.active_objects.tolist() == [3, 3, 3]
+    env.set_active_objects(1)
+    env.step(zeros(env))
+    assert env.active_objects.tolist() == [3, 3, 3]  # not yet
+    env.set_active_objects(torch.tensor([1, 2, 1]))
+    env.step(zeros(env))
+    _, _, _, truncated, infos = env.step(zeros(env))  # the episode limit: autoreset
+    assert truncated.all()
+    assert infos["episode"]["stage"].tolist() == [3.0, 3.0, 3.0]  # the finished episodes' stage
+    assert env.active_objects.tolist() == [1, 2, 1]
+    env.set_active_objects(2)
+    env.reset()
+    assert env.active_objects.tolist() == [2, 2, 2]
+
+
+# ---------------------------------------------------------------------------------------------------
+# recovery from a diverging simulation
+# ---------------------------------------------------------------------------------------------------
+def _inject(env, how, i):
+    if how == "qvel":
+        env.physics._qvel[i, 3] = np.nan
+    else:  # NaN position of an object, written through the physics seam
+        qpos = env.physics._qpos[i].copy()
+        qpos[obj_adr(env.model, 0)] = np.nan
+        env.physics.reset(torch.tensor([i]), torch.from_numpy(qpos[None]), torch.zeros(1, env.model.nv),
+                          env.targets[i:i + 1].double())
+
+
+def _check_recovery(how, steps_before):
+    env, clean = StackEnv(3, 3, seed=9), StackEnv(3, 3, seed=9)
+    env.reset(), clean.reset()
+    actions = np.random.default_rng(0).uniform(-1, 1, (steps_before + 2, 3, 9))
+    for a in actions[:steps_before]:
+        env.step(a), clean.step(a)
+    _inject(env, how, 1)
+    obs, reward, terminated, truncated, infos = env.step(actions[steps_before])
+    obs_c, reward_c, *_ = clean.step(actions[steps_before])
+    assert infos["sim_resets"] >= 1
+    assert truncated.tolist() == [False, True, False] and not terminated.any()
+    for x in (obs, reward, infos["final_obs"], *infos["reward_terms"].values()):
+        assert torch.isfinite(x).all()
+    assert env.t[1].item() == 0  # restarted
+    assert torch.equal(obs[[0, 2]], obs_c[[0, 2]]) and torch.equal(reward[[0, 2]], reward_c[[0, 2]])
+    obs, reward, *_ = env.step(actions[steps_before + 1])
+    assert torch.isfinite(obs).all() and torch.isfinite(reward).all()
+
+
+def test_nan_mid_episode_resets_only_that_env():
+    _check_recovery("qvel", steps_before=3)
+
+
+@pytest.mark.parametrize("how", ["qvel", "qpos"])
+def test_bug_nan_in_the_first_step_of_an_episode_is_detected(how):
+    """Fails today: MuJoCo's own auto-reset (mjWARN_BADQVEL/BADQPOS resets the MjData to qpos0) hides the
+    divergence from CpuPhysics.step, whose clock check needs time_before > 0; see the report."""
+    _check_recovery(how, steps_before=0)
+
+
+# ---------------------------------------------------------------------------------------------------
+# the scripted stacker
+# ---------------------------------------------------------------------------------------------------
+def first_episodes(env):
+    """Each env's first episode under the scripted stacker: success [N] and length [N]. Counting one
+    episode per env keeps short (successful) episodes from being over-represented."""
+    env.reset()
+    stacker = ScriptedStacker(env)
+    success = torch.full((env.num_envs,), -1.0)
+    length = torch.zeros(env.num_envs)
+    while (success < 0).any():
+        _, _, terminated, truncated, infos = env.step(stacker.act())
+        done = terminated | truncated
+        new = done & (success < 0)
+        success[new], length[new] = infos["episode"]["success"][new], infos["episode"]["l"][new]
+        for i in (new & terminated).nonzero().flatten().tolist():  # a success is a real tower
+            final = infos["final_obs"][i]
+            pos = final[OBJ0:OBJ0 + 13 * env.num_objects].reshape(-1, 13)[:, :3]
+            goal = final[-4:-1]
+            for k in range(int(infos["episode"]["stage"][i])):
+                slot = goal + torch.tensor([0.0, 0.0, k * SLOT_H])
+                assert ((pos - slot).abs() <= TOL).all(1).any(), f"env {i}: no object in slot {k}"
+        stacker.reset(done)
+    return success, length
+
+
+def test_stacker_single_object_stage():
+    env = StackEnv(8, 3, seed=0, episode_length=150, air_goal_single=False)
+    env.set_active_objects(1)
+    success, length = first_episodes(env)
+    print(f"single object: success {success.mean():.2f}, lengths {length.tolist()}")
+    assert success.mean() >= STACKER_SINGLE_THRESHOLD, (success.tolist(), length.tolist())
+
+
+def test_stacker_three_cube_tower():
+    env = StackEnv(8, 3, seed=0, episode_length=STACKER_EPISODE_LENGTH)
+    success, length = first_episodes(env)
+    print(f"3-cube tower: success {success.mean():.2f}, lengths {length.tolist()}")
+    assert success.mean() >= STACKER_TOWER_THRESHOLD, (success.tolist(), length.tolist())
+
+
+class _FixedOutcomeEnv:
+    """Two envs without physics: env 0 succeeds on every step, env 1 fails at the episode limit (5)."""
+
+    num_envs = 2
+
+    def __init__(self):
+        self.t = torch.zeros(2)
+
+    def reset(self):
+        self.t[:] = 0
+        return torch.zeros(2, 1), {}
+
+    def step(self, actions):
+        self.t += 1
+        terminated = torch.tensor([True, False])
+        truncated = ~terminated & (self.t >= 5)
+        infos = {"episode": {"success": terminated.float(), "l": self.t.clone()}}
+        self.t[terminated | truncated] = 0
+        return torch.zeros(2, 1), torch.zeros(2), terminated, truncated, infos
+
+
+class _IdleStacker:
+    def __init__(self, env):
+        self.n = env.num_envs
+
+    def act(self):
+        return torch.zeros(self.n, 9)
+
+    def reset(self, done=None):
+        pass
+
+
+def test_bug_run_stacker_rate_is_not_biased_towards_short_episodes(monkeypatch):
+    """Half of the episode starts succeed, so the success rate is 0.5; run_stacker counts episodes in the
+    order they finish, so an env with short (successful) episodes contributes more of them. Fails today."""
+    monkeypatch.setattr(stack_env, "ScriptedStacker", _IdleStacker)
+    result = run_stacker(_FixedOutcomeEnv(), episodes=4, progress=False)
+    assert result["success_rate"] == pytest.approx(0.5)
+
+
+def test_bug_grasp_indicator_is_on_while_the_stacker_carries_the_object():
+    """The grasp term (lambda 2 for tetrominoes) should fire when the hand holds the current object.
+    Fails today: the finger sites are at the finger bodies' origins, ~4.9 cm above a held cube's centre."""
+    env = StackEnv(4, 3, seed=1, episode_length=150, air_goal_single=False, grasp_scale=2.0)
+    env.set_active_objects(1)
+    env.reset()
+    stacker = ScriptedStacker(env)
+    carried, grasp = 0, 0
+    rows = torch.arange(4)
+    for _ in range(100):
+        _, _, terminated, truncated, infos = env.step(stacker.act())
+        done = terminated | truncated
+        obj_z = env.physics.qpos[:, env._obj_q_adr[:, 2]][rows, env.order[:, 0]]
+        lifted = ~done & (obj_z > TABLE_TOP + HALF + 0.02)  # on a table-top goal only a held cube is up
+        carried += int(lifted.sum())
+        grasp += int((infos["reward_terms"]["grasp"][lifted] == 2.0).sum())
+        stacker.reset(done)
+    assert carried >= 20, "test set-up: the stacker did not lift the cube"
+    assert grasp >= 0.8 * carried, f"grasp indicator on in {grasp} of {carried} carried steps"
+
+
+# ---------------------------------------------------------------------------------------------------
+# bad arguments
+# ---------------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("kwargs,name,bad,allowed", [
+    ({"num_objects": 0}, "num_objects", "0", "6"),
+    ({"num_objects": 7}, "num_objects", "7", "6"),
+    ({"num_envs": 0}, "num_envs", "0", "1"),
+    ({"shape": "spheres"}, "shape", "spheres", "tetrominoes"),
+    ({"reward_mode": "x"}, "reward_mode", "'x'", "gated"),
+    ({"order": "x"}, "order", "'x'", "permute"),
+    ({"stop_on": "x"}, "stop_on", "'x'", "active"),
+    ({"distance": "x"}, "distance", "'x'", "l2sq"),
+    ({"start_noise": "x"}, "start_noise", "'x'", "paper"),
+    ({"episode_length": 0}, "episode_length", "0", "1"),
+    ({"backend": "x"}, "backend", "'x'", "cpu"),
+    ({"grasp_scale": -1.0}, "grasp_scale", "-1", "0"),
+])
+def test_bad_constructor_arguments_raise(kwargs, name, bad, allowed):
+    args = {"num_envs": 2, "num_objects": 3, "seed": 0}
+    args.update(kwargs)
+    with pytest.raises(ValueError) as e:
+        StackEnv(args.pop("num_envs"), args.pop("num_objects"), **args)
+    msg = str(e.value)
+    assert name in msg and bad in msg and allowed in msg, msg
+
+
+@pytest.fixture(scope="module")
+def small_env():
+    return StackEnv(2, 3, seed=0)
+
+
+@pytest.mark.parametrize("stage", [0, 4])
+def test_bad_stage_raises(small_env, stage):
+    with pytest.raises(ValueError, match=f"active_objects={stage}") as e:
+        small_env.set_active_objects(stage)
+    assert "3" in str(e.value).split("allowed")[-1]
+
+
+@pytest.mark.parametrize("shape", [(2, 8), (9,), (3, 9), (2, 9, 1)])
+def test_actions_of_the_wrong_shape_raise(small_env, shape):
+    with pytest.raises(ValueError) as e:
+        small_env.step(np.zeros(shape))
+    assert str(tuple(shape)) in str(e.value) and "(2, 9)" in str(e.value)
+
+
+@pytest.mark.parametrize("stage", [[1, 2, 3], [[1, 2]], 1.5])
+def test_bug_set_active_objects_rejects_wrong_length_or_fractional_stages(small_env, stage):
+    """Fails today: a per-env list of the wrong length raises torch's RuntimeError, and 1.5 is silently
+    truncated to 1 (COMMON.md standards: ValueError naming the value; nothing silently changed)."""
+    with pytest.raises(ValueError, match="active_objects"):
+        small_env.set_active_objects(stage)
