@@ -27,6 +27,7 @@ import os
 import random
 import signal
 import sys
+import threading
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -659,7 +660,7 @@ class GracefulStop:
 
     def __init__(self):
         self.requested, self._old = False, {}
-        if threading_main():
+        if threading.current_thread() is threading.main_thread():
             for sig in (signal.SIGINT, signal.SIGTERM):
                 self._old[sig] = signal.signal(sig, self._handler)
 
@@ -672,12 +673,6 @@ class GracefulStop:
     def restore(self):
         for sig, old in self._old.items():
             signal.signal(sig, old)
-
-
-def threading_main() -> bool:
-    import threading
-
-    return threading.current_thread() is threading.main_thread()
 
 
 class Timer:
@@ -718,7 +713,7 @@ def collect_rollout(agent: Agent, env, obs: torch.Tensor, horizon: int, args: Ar
     for k in ("logprobs", "values", "rewards", "dones"):
         buf[k] = torch.zeros(horizon, n, device=dev)
     ep_mask = torch.zeros(horizon, n, dtype=torch.bool, device=dev)
-    ep_buf: dict[str, torch.Tensor] = {}
+    ep_buf: dict[str, torch.Tensor] = {}  # one [H, N] tensor per infos["episode"] key
     sim_resets = 0
     for t in range(horizon):
         with timer("inference"), torch.no_grad():
@@ -733,11 +728,11 @@ def collect_rollout(agent: Agent, env, obs: torch.Tensor, horizon: int, args: Ar
                 reward[bootstrap] += args.gamma * agent.get_value(infos["final_obs"][bootstrap])
         buf["rewards"][t], buf["dones"][t] = reward, (terminated | truncated).float()
         if "episode" in infos:
+            if not ep_buf:  # "_t": the step, to order episodes in time across ranks
+                ep_buf = {k: torch.zeros(horizon, n, device=dev) for k in [*infos["episode"], "_t"]}
             for k, v in infos["episode"].items():
-                if k not in ep_buf:
-                    ep_buf[k] = torch.zeros(horizon, n, device=dev)
                 ep_buf[k][t] = v
-            ep_buf.setdefault("_t", torch.zeros(horizon, n, device=dev))[t] = t  # for time order across ranks
+            ep_buf["_t"][t] = t
             ep_mask[t] = infos["_episode"]
         sim_resets += int(infos.get("sim_resets", 0))
     keys = sorted(ep_buf)
@@ -942,7 +937,7 @@ def train(args: Args, env_fn: EnvFn = make_env) -> dict:
             r = {"update": run.update, "global_step": run.global_step, "horizon": horizon,
                  "episode_length_limit": episode_length_for(args, run.curriculum.stage), "sim_resets": sim_resets,
                  "sps": (run.global_step - step0) / max(time.time() - start, 1e-9),
-                 "env_sps": horizon * args.num_envs / max(env_time, 1e-9) / world,
+                 "env_sps": horizon * args.num_envs / max(env_time, 1e-9),  # ranks step concurrently
                  **record_episodes(run.curriculum, episodes, keys), **stats, **episode_summary(episodes, keys)}
             if not args.bench and r["window_full"] and (r["stage"], r["success_window"]) > run.best_score:
                 run.best_score = (r["stage"], r["success_window"])  # best by success at the highest stage

@@ -412,7 +412,8 @@ def test_bad_arguments_raise_value_error(argv, message):
 
 
 def test_unknown_choices_are_refused(capsys):
-    with pytest.raises(ValueError, match="--curriculum 'bogus': must be one of absolute, padded, fixed, staggered, permute"):
+    allowed = "absolute, padded, fixed, staggered, permute"
+    with pytest.raises(ValueError, match=f"--curriculum 'bogus': must be one of {allowed}"):
         ppo_stack.validate(Args(curriculum="bogus"))
     with pytest.raises(SystemExit) as e:  # on the command line tyro refuses it, listing the choices
         ppo_stack.parse_args(["--curriculum", "bogus"])
