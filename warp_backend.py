@@ -155,6 +155,8 @@ class WarpPhysics:
         self._step_graph = self._capture(self._record_step)
         self._refresh_graph = self._capture(self._record_refresh)
         self._raw_graphs: dict[int, wp.Graph] = {}
+        wp.synchronize_device(self._wp_device)  # put_data's copies ran on Warp's stream, graphs run on torch's
+        self._launch(self._refresh_graph)  # site_xquat of the initial state
 
     # Recorded sequences (captured once, replayed every call).
     def _record_refresh(self):

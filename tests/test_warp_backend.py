@@ -110,6 +110,7 @@ def test_surface_shares_warp_memory(warp_physics, model):
                         ("site_xpos", (N, model.nsite, 3)), ("site_xquat", (N, model.nsite, 4))):
         t = getattr(p, name)
         assert t.dtype == torch.float32 and tuple(t.shape) == shape, name
+    assert (p.site_xquat.norm(dim=-1) - 1).abs().amax() < 1e-5  # current from construction on
     ptrs = (p.qpos.data_ptr(), p.qvel.data_ptr(), p.site_xpos.data_ptr())
     assert ptrs == (p.d.qpos.ptr, p.d.qvel.ptr, p.d.site_xpos.ptr)  # views of Warp's arrays, no copies
     unstable = p.step(p.qpos[:, :9].clone())
