@@ -101,6 +101,8 @@ class Args:
     """absolute | padded (1a) | fixed (1b) | staggered | permute (1c); see CURRICULA"""
     start_stage: Optional[int] = None
     """first stage S (active objects) of the staged curricula (default 1); absolute and staggered use all"""
+    max_stage: Optional[int] = None
+    """last stage of the staged curricula (default --num-objects; Table 4 trains up to 2 active objects)"""
     stage_threshold: float = 0.9
     """advance S when the success over the last num_envs episodes of stage S reaches this (paper: 90 %)"""
     horizon: int = 150
@@ -194,6 +196,13 @@ def validate(args: Args) -> None:
                              f"all objects active")
         if not 1 <= args.start_stage <= args.num_objects:
             raise ValueError(f"--start-stage {args.start_stage}: must be 1 to --num-objects ({args.num_objects})")
+    if args.max_stage is not None:
+        if args.curriculum not in STAGED_CURRICULA:
+            raise ValueError(f"--max-stage {args.max_stage} with --curriculum {args.curriculum}: only the staged "
+                             f"curricula ({', '.join(STAGED_CURRICULA)}) have stages")
+        if not first_stage(args) <= args.max_stage <= args.num_objects:
+            raise ValueError(f"--max-stage {args.max_stage}: must be from the start stage ({first_stage(args)}) "
+                             f"to --num-objects ({args.num_objects})")
     for name in ("num_envs", "horizon", "episode_length", "minibatch_size", "update_epochs", "total_timesteps",
                  "episodes", "bench_updates", "save_interval"):
         if getattr(args, name) < 1:
@@ -207,7 +216,7 @@ def validate(args: Args) -> None:
         raise ValueError(f"--hidden {args.hidden}: must be one or more positive layer widths")
     if args.fixed_episode_length and args.horizon_curriculum == 0:
         raise ValueError("--fixed-episode-length needs --horizon-curriculum > 0")
-    for stage in range(first_stage(args), args.num_objects + 1):
+    for stage in range(first_stage(args), last_stage(args) + 1):
         h, e = horizon_for(args, stage), episode_length_for(args, stage)
         if h > e:  # paper, Types of curriculum: "H must be smaller than the episode length"
             what = f"--horizon-curriculum {args.horizon_curriculum} gives H = {h} at stage {stage}" \
@@ -247,6 +256,10 @@ def first_stage(args: Args) -> int:
     if args.curriculum not in STAGED_CURRICULA:
         return args.num_objects
     return 1 if args.start_stage is None else args.start_stage
+
+
+def last_stage(args: Args) -> int:
+    return args.num_objects if args.max_stage is None else args.max_stage
 
 
 def parse_args(argv: Optional[list[str]] = None) -> Args:
@@ -803,7 +816,7 @@ def make_run(args: Args, env_fn: EnvFn, rank: int, world: int, local_rank: int) 
                   normalize_obs=args.normalize_obs, normalize_value=args.normalize_value).to(device)
     optimizer = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-8)
     torch.manual_seed(args.seed + rank)  # per-rank action sampling from here on
-    curriculum = StageCurriculum(first_stage(args), args.num_objects, window=args.num_envs,
+    curriculum = StageCurriculum(first_stage(args), last_stage(args), window=args.num_envs,
                                  threshold=args.stage_threshold, enabled=args.curriculum in STAGED_CURRICULA)
     run = Run(args, env, agent, optimizer, curriculum, obs=torch.zeros(0, device=device), rank=rank, world=world)
     ckpt = torch.load(args.resume, map_location="cpu", weights_only=False) if args.resume else None

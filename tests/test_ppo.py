@@ -267,6 +267,12 @@ def test_stage_advance_driven_by_stub_env(tmp_path):
     assert 0.2 < out["history"][-1]["success_window"] < 0.8
 
 
+def test_max_stage_ends_the_curriculum(tmp_path):
+    args = tiny_args(tmp_path, num_envs=8, minibatch_size=32, total_timesteps=3 * 8 * 8, max_stage=2)
+    out = train(args, env_fn=fake_env_fn({1: 1.0, 2: 1.0, 3: 1.0}))
+    assert [r["stage"] for r in out["history"]] == [1, 2, 2]
+
+
 def test_horizon_curriculum_scales_h_and_episode_length(tmp_path):
     args = tiny_args(tmp_path, num_envs=8, minibatch_size=32, horizon_curriculum=4, num_objects=2,
                      total_timesteps=4 * 8 + 3 * 8 * 8)
@@ -398,6 +404,7 @@ def test_stop_request_saves_last_checkpoint(tmp_path, monkeypatch):
     (["--num-objects", "0"], "--num-objects 0: must be 1 to 6"),
     (["--start-stage", "4"], "--start-stage 4: must be 1 to --num-objects (3)"),
     (["--curriculum", "absolute", "--start-stage", "2"], "only the staged curricula"),
+    (["--start-stage", "2", "--max-stage", "1"], "--max-stage 1: must be from the start stage (2)"),
     (["--horizon-curriculum", "60", "--fixed-episode-length"], "gives H = 180 at stage 3"),
     (["--minibatch-size", "100000"], "--minibatch-size 100000 exceeds the rollout"),
     (["--stage-threshold", "1.5"], "--stage-threshold 1.5: must be in (0, 1]"),
