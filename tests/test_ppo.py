@@ -322,6 +322,14 @@ def test_tiny_run_with_stack_env_writes_events_and_checkpoint(tmp_path):
     assert torch.equal(agent.actor_logstd, out["agent"].actor_logstd)
 
 
+@pytest.mark.skipif(not HAVE_STACK_ENV, reason="stack_env.py not written yet")
+def test_seeded_runs_are_reproducible_with_stack_env(tmp_path):
+    runs = [train(tiny_args(tmp_path, run_name=f"r{i}", seed=seed, hidden=(16,)))["agent"]
+            for i, seed in enumerate((5, 5, 6))]
+    assert torch.equal(flat_state(runs[0]), flat_state(runs[1]))
+    assert not torch.equal(flat_state(runs[0]), flat_state(runs[2]))
+
+
 def test_tiny_run_with_stub_env_logs_reward_terms(tmp_path):
     out = train(tiny_args(tmp_path), env_fn=fake_env_fn({1: 1.0, 2: 0.0, 3: 0.0}))
     scalars = read_scalars(out["run_dir"])
