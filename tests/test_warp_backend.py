@@ -228,3 +228,20 @@ def test_stack_env_same_observations_and_rewards(model):
         assert (out_w[1] - out_c[1]).abs().amax() < 1e-2, "rewards"
         assert torch.equal(out_w[2], out_c[2]) and torch.equal(out_w[3], out_c[3])
         assert out_w[4].keys() == out_c[4].keys()
+
+
+def test_scripted_stacker_builds_towers_on_warp():
+    """Each env's first episode of the scripted stacker, 3-cube tower (issue 5: it succeeds on Warp too).
+    C MuJoCo and Warp both built 7 of these 8 towers."""
+    env = stack_env.StackEnv(8, 3, seed=0, episode_length=400, air_goal_single=False, backend="warp", device="cpu")
+    env.reset()
+    stacker = stack_env.ScriptedStacker(env)
+    success = torch.full((env.num_envs,), -1.0)
+    while (success < 0).any():
+        _, _, terminated, truncated, infos = env.step(stacker.act())
+        done = terminated | truncated
+        new = done & (success < 0)
+        success[new] = infos["episode"]["success"][new]
+        assert infos["sim_resets"] == 0
+        stacker.reset(done)
+    assert success.mean() >= 0.5, success.tolist()
