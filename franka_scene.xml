@@ -20,20 +20,25 @@
     lifted cube slides, at 1/240 s a grasped cube holds and a 3-cube tower stands still for 10 s.
   - implicitfast integrator: the position actuators' damping (kv) is integrated implicitly, so the
     release's drive gains (stiffness 400, damping 80) are stable at this timestep.
-  - elliptic friction cones with impratio 10: pyramidal cones let a pinched cube creep downwards
-    under gravity; elliptic cones with a higher impratio make static friction hold.
+  - pyramidal friction cones (MuJoCo's default): with elliptic cones and impratio 10 a pinched cube
+    was squeezed out of the grip the moment the hand started to lift (measured: 0 of 16 lifts held,
+    16 of 16 with pyramidal cones).
+  - finger pads: contact stiffness set directly (solref="-50000 -300": N/m and N s/m), not as a time
+    constant: MuJoCo's mass-scaled default let a 30 N pinch push the pads 7 mm into a 0.2 kg cube and
+    shoot it out; with this stiffness a pinched cube is penetrated by 0.3 mm.
   - finger pads: condim 4 (torsional friction) so a cube held off-centre does not spin in the grip;
     friction 1.5 on the pads, 1.0 on cubes and table (MuJoCo takes the larger of the pair).
   - the robot links carry gravcomp="1": the release disabled gravity on the Franka, which is what a
     real Panda's controller does too, so the position drives only track targets.
   - fingers: position actuators with kp 1000 (the release's 1e6 would need a far smaller timestep)
-    and force limit 100 N, enough to pinch a 0.22 kg cube with margin.
+    and force limit 30 N, enough to pinch a 0.22 kg cube with margin (50 N squeezed cubes out).
 -->
 <mujoco model="franka_stack">
   <compiler angle="radian" autolimits="true"/>
   <option timestep="0.0041666667" integrator="implicitfast" cone="pyramidal" impratio="1"
           iterations="30" ls_iterations="10">
-    <flag warmstart="enable"/>
+    <!-- No silent MuJoCo auto-reset: a diverged env keeps its NaN, stack_env detects and resets it. -->
+    <flag warmstart="enable" autoreset="disable"/>
   </option>
 
   <visual>

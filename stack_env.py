@@ -49,6 +49,7 @@ SINGLE_OBJECT_GOAL_ZMAX = 0.45  # release: with one active object the goal may b
 SUCCESS_TOL = 0.03  # per axis (REFERENCE "success of an object")
 TOUCH_TABLE_MARGIN = 0.08  # release: penalty when finger midpoint z <= table top + 0.08
 GRASP_TOL = 0.03  # grasp indicator: hand within 0.03 per axis of the current object
+GRASP_DROP = 0.04  # release (Tetris task): the grasp test uses the finger midpoint lowered by 4 cm
 TETROMINO_UNIT = CUBE_SIZE / 4 ** (1 / 3)  # 4 unit cubes with the volume of one 6 cm cube
 TETROMINO_STEP = 0.01  # tetromino success: each piece higher than the one before by > 0.01 m
 # Unit-cube cells (x, y) of each piece lying flat; their centre of mass is the body origin.
@@ -335,9 +336,13 @@ class StackEnv:
     # -- curriculum -----------------------------------------------------------------------------------
     def set_active_objects(self, active_objects) -> None:
         """The stage S (active objects), per env or for all; takes effect at each env's next reset."""
-        s = torch.as_tensor(active_objects, device=self.device).long().expand(self.num_envs)
+        s = torch.as_tensor(active_objects, device=self.device)
+        allowed = f"use whole numbers from 1 to {self.num_objects}, one for all or one per env ({self.num_envs})"
+        if s.ndim > 1 or (s.ndim == 1 and len(s) != self.num_envs) or s.is_floating_point() and (s != s.round()).any():
+            raise ValueError(f"active_objects={active_objects!r} is not allowed; {allowed}")
+        s = s.long().expand(self.num_envs)
         if ((s < 1) | (s > self.num_objects)).any():
-            raise ValueError(f"active_objects={active_objects!r} is not allowed; use 1 to {self.num_objects}")
+            raise ValueError(f"active_objects={active_objects!r} is not allowed; {allowed}")
         self._pending_active = s.clone()
 
     # -- state read-out -------------------------------------------------------------------------------
@@ -409,7 +414,8 @@ class StackEnv:
             c = self._current_position(active)  # before this step's sub-goals, as in the release
             box_to_goal = self._dist(ordered[rows, c] - slots[rows, c])
             ee_to_box = self._dist(st["ee"] - ordered[rows, c])
-            near_current = ((st["ee"] - ordered[rows, c]).abs() <= GRASP_TOL).all(-1)
+            grasp_point = st["ee"] - st["ee"].new_tensor([0.0, 0.0, GRASP_DROP])
+            near_current = ((grasp_point - ordered[rows, c]).abs() <= GRASP_TOL).all(-1)
         new_sub_goals = placed & ~self.ever_placed
         if self.stop_on == "all":
             success = in_place.all(1)
@@ -733,19 +739,24 @@ def run_stacker(env: StackEnv, episodes: int, video: str | None = None, progress
     """Run the scripted stacker until `episodes` episodes have finished; success rate and lengths."""
     env.reset()
     stacker = ScriptedStacker(env)
+    # The first `rounds` episodes of every env (counting in finishing order would favour short ones).
+    rounds = -(-episodes // env.num_envs)
+    taken = torch.zeros(env.num_envs, dtype=torch.long, device=env.device)
     successes, lengths, frames = [], [], []
     renderer = mujoco.Renderer(env.model, 480, 480) if video else None
-    while len(successes) < episodes:
+    while (taken < rounds).any():
         obs, reward, terminated, truncated, infos = env.step(stacker.act())
         done = terminated | truncated
         if done.any():
+            take = done & (taken < rounds)
             ep = infos["episode"]
-            successes += ep["success"][done].tolist()
-            lengths += ep["l"][done].tolist()
+            successes += ep["success"][take].tolist()
+            lengths += ep["l"][take].tolist()
+            taken += take.long()
             stacker.reset(done)
             if progress:
-                print(f"episodes {min(len(successes), episodes)}/{episodes}  success {np.mean(successes):.2f}", end="\r")
-        if renderer is not None and len(successes) < 3:
+                print(f"episodes {len(successes)}/{rounds * env.num_envs}  success {np.mean(successes):.2f}", end="\r")
+        if renderer is not None and taken[0] < min(rounds, 3):
             frames.append(env.render(0, "front", renderer=renderer))
     if progress:
         print()

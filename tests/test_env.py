@@ -4,7 +4,7 @@ Expected values are recomputed here from the MuJoCo state (an MjData of one envi
 from REFERENCE.md's numbers, not from the environment's own helpers. States are set up by writing
 positions into the physics through env.physics.reset (the CPU backend's bound arrays).
 
-Tests named `test_bug_*` fail on purpose until the environment bug they describe is fixed.
+Tests named `test_bug_*` pin environment bugs found (and fixed) while this suite was written.
 """
 
 from __future__ import annotations
@@ -327,7 +327,8 @@ def expected_terms(env, actions, ever, distance, grasp_scale, q_ref=None):
                "objects_on_target": float(placed.sum()), "box_to_goal": -dist(pos[c] - slots[c]),
                "ee_to_box": -dist(ee - pos[c]), "action_penalty": -((a[i] ** 2).sum() + ((q - ref) ** 2).sum()),
                "touching_table": -float(ee[2] <= TABLE_TOP + 0.08), "orientation": -np.abs(err[1:]).sum(),
-               "grasp": float((np.abs(ee - pos[c]) <= 0.03).all())}
+               # release (Tetris task): the grasp test point is the finger midpoint lowered by 4 cm
+               "grasp": float((np.abs(ee - (0, 0, 0.04) - pos[c]) <= 0.03).all())}
         for k, v in raw.items():
             out[k][i] = v * (grasp_scale if k == "grasp" else LAMBDA[k])
         ever[i] |= placed
@@ -350,7 +351,7 @@ def _prepare_reward_cases(env):
     ee = 0.5 * (d.site("left_finger").xpos + d.site("right_finger").xpos)
     axis = d.body("hand").xmat.reshape(3, 3)[:, 2]
     cube = ee + 0.034 * axis  # clear of the palm, between the open pads
-    assert np.abs(cube - ee).max() < 0.027, "test set-up: the tilted gripper no longer tilts enough"
+    assert np.abs(cube - (ee - (0, 0, 0.04))).max() < 0.027, "test set-up: the cube is not at the grasp point"
     first = env.order[3, 0].item()
     teleport(env, 3, {**parked(3, (first,)), first: cube}, quats={first: d.body("hand").xquat.copy()},
              robot_q=TILTED_ARM)
@@ -560,7 +561,7 @@ def test_nan_mid_episode_resets_only_that_env():
 
 @pytest.mark.parametrize("how", ["qvel", "qpos"])
 def test_bug_nan_in_the_first_step_of_an_episode_is_detected(how):
-    """Fails today: MuJoCo's own auto-reset (mjWARN_BADQVEL/BADQPOS resets the MjData to qpos0) hides the
+    """Was broken: MuJoCo's own auto-reset (mjWARN_BADQVEL/BADQPOS resets the MjData to qpos0) hides the
     divergence from CpuPhysics.step, whose clock check needs time_before > 0; see the report."""
     _check_recovery(how, steps_before=0)
 
@@ -610,6 +611,7 @@ class _FixedOutcomeEnv:
     """Two envs without physics: env 0 succeeds on every step, env 1 fails at the episode limit (5)."""
 
     num_envs = 2
+    device = torch.device("cpu")
 
     def __init__(self):
         self.t = torch.zeros(2)
@@ -640,7 +642,7 @@ class _IdleStacker:
 
 def test_bug_run_stacker_rate_is_not_biased_towards_short_episodes(monkeypatch):
     """Half of the episode starts succeed, so the success rate is 0.5; run_stacker counts episodes in the
-    order they finish, so an env with short (successful) episodes contributes more of them. Fails today."""
+    order they finish, so an env with short (successful) episodes contributes more of them. (Fixed.)"""
     monkeypatch.setattr(stack_env, "ScriptedStacker", _IdleStacker)
     result = run_stacker(_FixedOutcomeEnv(), episodes=4, progress=False)
     assert result["success_rate"] == pytest.approx(0.5)
@@ -648,7 +650,7 @@ def test_bug_run_stacker_rate_is_not_biased_towards_short_episodes(monkeypatch):
 
 def test_bug_grasp_indicator_is_on_while_the_stacker_carries_the_object():
     """The grasp term (lambda 2 for tetrominoes) should fire when the hand holds the current object.
-    Fails today: the finger sites are at the finger bodies' origins, ~4.9 cm above a held cube's centre."""
+    Was broken: the finger sites are at the finger bodies' origins, ~4.9 cm above a held cube's centre."""
     env = StackEnv(4, 3, seed=1, episode_length=150, air_goal_single=False, grasp_scale=2.0)
     env.set_active_objects(1)
     env.reset()
@@ -714,7 +716,7 @@ def test_actions_of_the_wrong_shape_raise(small_env, shape):
 
 @pytest.mark.parametrize("stage", [[1, 2, 3], [[1, 2]], 1.5])
 def test_bug_set_active_objects_rejects_wrong_length_or_fractional_stages(small_env, stage):
-    """Fails today: a per-env list of the wrong length raises torch's RuntimeError, and 1.5 is silently
+    """Was broken: a per-env list of the wrong length raises torch's RuntimeError, and 1.5 is silently
     truncated to 1 (COMMON.md standards: ValueError naming the value; nothing silently changed)."""
     with pytest.raises(ValueError, match="active_objects"):
         small_env.set_active_objects(stage)
