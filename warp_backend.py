@@ -14,6 +14,8 @@ drift apart like two float rounding orders do on a contact-rich scene: see tests
 
 from __future__ import annotations
 
+import copy
+
 import mujoco
 import numpy as np
 import torch
@@ -80,6 +82,17 @@ def default_sizes(model: mujoco.MjModel) -> tuple[int, int]:
     return nconmax, njmax
 
 
+def _without_autoreset_flag(model: mujoco.MjModel) -> mujoco.MjModel:
+    """mujoco_warp rejects mjDSBL_AUTORESET, yet never auto-resets: a diverged world keeps its state and
+    is flagged by step(), which is what the flag asks of C MuJoCo. Clear it on a copy."""
+    bit = int(mujoco.mjtDisableBit.mjDSBL_AUTORESET)
+    if not model.opt.disableflags & bit:
+        return model
+    model = copy.copy(model)
+    model.opt.disableflags &= ~bit
+    return model
+
+
 def _resolve_device(device) -> tuple[torch.device, str]:
     try:
         dev = torch.device(device)
@@ -132,7 +145,7 @@ class WarpPhysics:
         mjd = mujoco.MjData(model)
         mujoco.mj_forward(model, mjd)
         with wp.ScopedDevice(self._wp_device):
-            self.m = mjw.put_model(model)
+            self.m = mjw.put_model(_without_autoreset_flag(model))
             if deterministic:
                 self.m.opt.deterministic = int(mjw.DeterminismType.ALL)
             self.d = mjw.put_data(model, mjd, nworld=self.num_envs, nconmax=self.nconmax, njmax=self.njmax)
