@@ -225,17 +225,21 @@ class TrainArgs:
     """fraction of a perfect maze's inner walls removed to make loops"""
     num_envs: int = 256
     """parallel environments; also the moving-average window (in finished episodes), as for the curriculum"""
-    budget: int = 4_000_000
+    budget: int = 1_500_000
     """environment steps per run; a run that has not solved by then is reported as unsolved"""
     solve_threshold: float = 0.9
     """moving-average success rate that counts as solved (the curriculum's stage threshold)"""
-    learning_rate: float = 1e-3
+    learning_rate: float = 5e-3
     gamma: float = 0.99
     gae_lambda: float = 0.95
-    update_epochs: int = 4
+    update_epochs: int = 2
     num_minibatches: int = 4
     ent_coef: float = 0.0
     """the paper's PPO uses 0"""
+    norm_adv: bool = False
+    """Off here: before the first success every advantage is critic noise, and normalising it to unit
+    variance turns that noise into policy updates that collapse the entropy before the goal is ever seen
+    (seen at H = 60: entropy 1.39 -> 0.4 in 0.5M steps without a success; with it off entropy stays 1.36)"""
     hidden: tuple[int, ...] = (64, 64)
     torch_threads: int = 1
     track: bool = True
@@ -364,7 +368,8 @@ def train_run(args: TrainArgs, log_dir: str | None = None) -> RunResult:
         batch = {"obs": obs_buf.reshape(T * N, -1), "actions": actions.reshape(-1), "logprobs": logprobs.reshape(-1),
                  "values": values.reshape(-1), "advantages": advantages.reshape(-1), "returns": returns.reshape(-1)}
         stats = ppo_update(agent, optimizer, batch, update_epochs=args.update_epochs,
-                           minibatch_size=T * N // args.num_minibatches, ent_coef=args.ent_coef, bounds_loss_coef=0.0)
+                           minibatch_size=T * N // args.num_minibatches, ent_coef=args.ent_coef, norm_adv=args.norm_adv,
+                           bounds_loss_coef=0.0)
         update += 1
         episode_len = float(lengths[dones].mean()) if bool(dones.any()) else float("nan")
         if writer is not None:
@@ -376,7 +381,7 @@ def train_run(args: TrainArgs, log_dir: str | None = None) -> RunResult:
         if args.progress and (time.time() - last_print > 1.0 or global_step >= args.budget):
             last_print = time.time()
             print(f"H={T} seed={args.seed} step {global_step:>9,}/{args.budget:,}  success(avg) {window.rate:.3f}  "
-                  f"ep.len {episode_len:5.1f}  SPS {global_step / (time.time() - start):,.0f}", flush=True)
+                  f"ep.len {episode_len:5.1f}  entropy {stats['entropy']:.2f}  SPS {global_step / (time.time() - start):,.0f}", flush=True)
     path, reaches = greedy_path(agent, maze, T)
     if writer is not None:
         writer.add_scalar("charts/success_rate", window.rate, global_step)
@@ -391,11 +396,11 @@ def train_run(args: TrainArgs, log_dir: str | None = None) -> RunResult:
 # ----------------------------------------------------------------------------------------------
 @dataclass
 class SweepArgs:
-    horizons: tuple[int, ...] = (10, 15, 18, 20, 25, 30, 40, 60, 80, 120)
+    horizons: tuple[int, ...] = (12, 17, 18, 24, 30, 40, 50, 60, 80, 120, 160, 240, 480)
     """H values; the default maze has L = 18, so this runs from below L to well above it"""
-    seeds: int = 4
+    seeds: int = 3
     """runs per H, seeds 0..seeds-1"""
-    budget: int = 4_000_000
+    budget: int = 1_500_000
     """environment steps per run"""
     num_envs: int = 256
     out: str = "runs/maze_sweep"
@@ -551,6 +556,19 @@ def draw_maze(ax, maze: Maze, path: list[int] | None = None) -> None:
     ax.axis("off")
 
 
+def _run_to_show(rows: list[dict], table: list[dict]) -> dict | None:
+    """The run whose greedy path the figure draws: a solved run whose greedy (argmax) policy reaches the goal,
+    at the H with the fewest mean steps to solve. With a generous H the sampled policy can solve the maze while
+    its argmax bumps a wall forever (a wasted step costs little there), hence the fallbacks."""
+    solved = [r for r in rows if r["solved"]]
+    if not solved:
+        return None
+    mean = {t["horizon"]: t["mean"] for t in table if t["solved"]}
+    key = (lambda r: (mean[r["horizon"]], r["seed"]))
+    reaching = [r for r in solved if r["greedy_reaches_goal"]]
+    return min(reaching or solved, key=key)
+
+
 def plot_sweep(rows: list[dict], maze: Maze, png_path: Path) -> None:
     import matplotlib
     matplotlib.use("Agg")
@@ -559,16 +577,12 @@ def plot_sweep(rows: list[dict], maze: Maze, png_path: Path) -> None:
     table = summarize(rows)
     L = maze.shortest_path_length()
     budget = max(r["budget"] for r in rows)
-    solved_h = [t for t in table if t["solved"] == t["runs"]] or [t for t in table if t["solved"]]
-    shown = None
-    if solved_h:
-        best_h = min(solved_h, key=lambda t: t["mean"])["horizon"]
-        shown = next((r for r in rows if r["horizon"] == best_h and r["greedy_reaches_goal"]), None)
+    shown = _run_to_show(rows, table)
     fig, (ax_maze, ax) = plt.subplots(1, 2, figsize=(10, 4.2), gridspec_kw={"width_ratios": [1, 1.5]})
     draw_maze(ax_maze, maze, shown["greedy_path"] if shown else None)
-    ax_maze.set_title(f"{maze.size}x{maze.size} maze, L = {L}" +
-                      (f"\ngreedy path after training, H = {shown['horizon']}, seed {shown['seed']}" if shown else ""),
-                      fontsize=9)
+    caption = "" if shown is None else (f"\ngreedy path after training, H = {shown['horizon']}, seed {shown['seed']}"
+                                        + ("" if shown["greedy_reaches_goal"] else " (does not reach the goal)"))
+    ax_maze.set_title(f"{maze.size}x{maze.size} maze, L = {L}{caption}", fontsize=9)
     solved = [r for r in rows if r["solved"]]
     unsolved = [r for r in rows if not r["solved"]]
     ax.scatter([r["horizon"] for r in solved], [r["steps_to_solve"] for r in solved], s=12, color="tab:blue",
@@ -583,13 +597,16 @@ def plot_sweep(rows: list[dict], maze: Maze, png_path: Path) -> None:
                     ha="center", fontsize=7)
     ax.axvline(L, color="gray", ls="--", lw=1, label=f"H = L = {L}")
     ax.axhline(budget, color="tab:red", ls=":", lw=1)
+    ax.set_xscale("log")
+    ax.set_xticks([t["horizon"] for t in table], [str(t["horizon"]) for t in table], fontsize=8)
+    ax.minorticks_off()
     ax.set_xlabel("horizon length H (= episode length)")
     ax.set_ylabel("environment steps to solve (success ≥ 0.9)")
     ax.set_ylim(0, budget * 1.12)
-    ax.legend(fontsize=7, loc="center right")
+    ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.55, 0.9))
     ax.grid(alpha=0.3)
     fig.tight_layout()
-    fig.savefig(png_path, dpi=90)
+    fig.savefig(png_path, dpi=90, bbox_inches="tight")
     plt.close(fig)
 
 

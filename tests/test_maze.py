@@ -156,25 +156,25 @@ def test_success_window_finds_first_step_with_full_window_at_threshold():
 
 @needs_ppo
 def test_short_training_solves_at_generous_horizon():
-    result = train_run(TrainArgs(horizon=60, seed=0, num_envs=256, budget=1_500_000, track=False, progress=False))
+    result = train_run(TrainArgs(horizon=120, seed=0, budget=1_000_000, track=False, progress=False))
     assert result.solved, result
-    assert result.final_success >= 0.9
-    assert result.greedy_reaches_goal
-    assert len(result.greedy_path) - 1 <= 60
+    assert result.final_success >= 0.9 and result.steps_to_solve <= 1_000_000
+    assert result.steps_run == result.steps_to_solve  # stops once solved
 
 
 @needs_ppo
 def test_training_cannot_solve_below_shortest_path():
     L = generate_maze(seed=0).shortest_path_length()
-    result = train_run(TrainArgs(horizon=L - 1, seed=0, num_envs=256, budget=200_000, track=False, progress=False))
+    result = train_run(TrainArgs(horizon=L - 1, seed=0, budget=100_000, track=False, progress=False))
     assert not result.solved and result.steps_to_solve is None
     assert result.final_success == 0.0
-    assert result.steps_run >= 200_000
+    assert result.steps_run >= 100_000
+    assert not result.greedy_reaches_goal
 
 
 @needs_ppo
 def test_tiny_sweep_writes_csv_and_png(tmp_path, capsys):
-    args = SweepArgs(horizons=(10, 30), seeds=2, budget=30_000, num_envs=64, out=str(tmp_path), workers=1)
+    args = SweepArgs(horizons=(10, 30), seeds=2, budget=10_000, num_envs=64, out=str(tmp_path), workers=1)
     rows = main_sweep(args)
     with open(tmp_path / "sweep.csv", newline="") as f:
         reader = csv.DictReader(f)
