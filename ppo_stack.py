@@ -12,6 +12,7 @@ and the horizon curriculum of Table 4 (Horizon length).
     python ppo_stack.py --resume runs/<run>/last.pt                  # continue exactly where it stopped
     python ppo_stack.py --eval runs/<run>/best.pt --episodes 100 [--video eval.mp4]
     python ppo_stack.py --bench                                      # where the time goes
+    python ppo_stack.py --plot runs/<run>                            # runs/<run>/curves.png
 
 Importing this module has no side effects: maze_toy.py reuses Agent, compute_gae and ppo_update.
 """
