@@ -186,6 +186,18 @@ class CpuPhysics:
         """Bare physics stepping, nothing else: the benchmark's reference rate."""
         self.batch.step(nstep=nstep)
 
+    STATE_FIELDS = ("time", "qpos", "qvel", "ctrl", "qacc_warmstart")
+
+    def state_dict(self) -> dict:
+        """Everything the next step depends on (with the warm start, resumed runs are bit-identical)."""
+        return {f: torch.from_numpy(self.batch.bind(f).copy()) for f in self.STATE_FIELDS}
+
+    def load_state_dict(self, state: dict) -> None:
+        for f in self.STATE_FIELDS:
+            self.batch.bind(f)[:] = state[f].numpy()
+        self.batch.forward(stage=mujoco.mjtStage.mjSTAGE_VEL)
+        self._refresh()
+
     def mjdata(self, env_id: int) -> mujoco.MjData:
         """One environment's MjData (positions current), for rendering."""
         d = mujoco.MjData(self.model)
@@ -409,7 +421,8 @@ class StackEnv:
             ee_to_box = self._dist(st["obj_pos"] - st["ee"][:, None]).mean(1)
             near_current = torch.zeros(N, dtype=torch.bool, device=self.device)
         else:
-            in_place = self._in_slot((ordered - slots).abs(), slots[..., 2], ordered[..., 2])
+            in_place = (self._in_slot((ordered - slots).abs(), slots[..., 2], ordered[..., 2])
+                        if self.shape == "cubes" else self._tetrominoes_in_place(ordered))
             placed = in_place & active
             c = self._current_position(active)  # before this step's sub-goals, as in the release
             box_to_goal = self._dist(ordered[rows, c] - slots[rows, c])
@@ -440,11 +453,22 @@ class StackEnv:
     def _dist(self, d: torch.Tensor) -> torch.Tensor:
         return d.abs().sum(-1) if self.distance == "l1" else (d ** 2).sum(-1)
 
+    def _tetrominoes_in_place(self, ordered: torch.Tensor) -> torch.Tensor:
+        """The release's tetromino rule, by tower position: xy within 0.03 of the goal, and each piece
+        placed on top of a placed one, higher by > 0.01 m; a single active piece must reach the goal in 3D
+        (its goal may be in the air)."""
+        xy_ok = ((ordered[..., :2] - self.goal[:, None, :2]).abs() <= SUCCESS_TOL).all(-1)
+        first_3d = ((ordered[:, 0] - self.goal).abs() <= SUCCESS_TOL).all(-1)
+        xy_ok[:, 0] &= torch.where(self.active_objects == 1, first_3d, True)
+        higher = ordered[:, 1:, 2] > ordered[:, :-1, 2] + TETROMINO_STEP
+        step_ok = torch.cat((xy_ok[:, :1], xy_ok[:, 1:] & higher), 1)
+        return step_ok.long().cumprod(1).bool()
+
     def _in_slot(self, err: torch.Tensor, slot_z: torch.Tensor, obj_z: torch.Tensor) -> torch.Tensor:
         if self.shape == "cubes":
             return (err <= SUCCESS_TOL).all(-1)
-        # Tetrominoes (REFERENCE): xy within 0.03 of the goal, each piece higher than the one below by
-        # > 0.01 m; the slot's own height stands in for "the one below" (slot 0: on the table).
+        # Tetrominoes, absolute reward (any piece in any slot): xy within 0.03 of the goal and higher
+        # than the slot below by > 0.01 m (the slot's own height stands in for "the piece below").
         xy_ok = (err[..., :2] <= SUCCESS_TOL).all(-1)
         return xy_ok & (obj_z > slot_z - self._slot_height + TETROMINO_STEP) & (err[..., 2] <= self._slot_height)
 
@@ -561,6 +585,27 @@ class StackEnv:
         r = renderer or mujoco.Renderer(self.model, height, width)
         r.update_scene(d, camera=camera)
         return r.render()
+
+    # -- checkpointing: resuming a run continues the very same episodes ------------------------------
+    _STATE = ("targets", "goal", "order", "ever_placed", "q_initial", "t", "active_objects", "_pending_active",
+              "_episode_return", "_last_action", "_obs")
+
+    def state_dict(self) -> dict:
+        return {"physics": self.physics.state_dict(), "rng": self._rng.get_state(),
+                "episode_length": self.episode_length,
+                "episode_terms": {k: v.clone() for k, v in self._episode_terms.items()},
+                **{k: getattr(self, k).clone() for k in self._STATE}}
+
+    def load_state_dict(self, state: dict) -> None:
+        for k in self._STATE:
+            if state[k].shape != getattr(self, k).shape:
+                raise ValueError(f"state {k!r} has shape {tuple(state[k].shape)}; this env needs "
+                                 f"{tuple(getattr(self, k).shape)} (num_envs and num_objects must match)")
+            setattr(self, k, state[k].to(self.device).clone())
+        self._episode_terms = {k: v.to(self.device).clone() for k, v in state["episode_terms"].items()}
+        self.episode_length = state["episode_length"]
+        self._rng.set_state(state["rng"])
+        self.physics.load_state_dict(state["physics"])
 
     def close(self):
         pass

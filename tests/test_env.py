@@ -720,3 +720,22 @@ def test_bug_set_active_objects_rejects_wrong_length_or_fractional_stages(small_
     truncated to 1 (COMMON.md standards: ValueError naming the value; nothing silently changed)."""
     with pytest.raises(ValueError, match="active_objects"):
         small_env.set_active_objects(stage)
+
+
+def test_state_dict_resumes_the_same_episodes():
+    """A second env loaded from the first's state_dict continues bit-identically (checkpoint resume)."""
+    a = StackEnv(4, 3, seed=0)
+    a.reset()
+    actions = 2 * torch.rand(30, 4, 9, generator=torch.Generator().manual_seed(0)) - 1
+    for x in actions[:10]:
+        a.step(x)
+    b = StackEnv(4, 3, seed=123)
+    b.reset()
+    b.load_state_dict(a.state_dict())
+    for x in actions[10:]:
+        obs_a, rew_a, term_a, trunc_a, _ = a.step(x)
+        obs_b, rew_b, term_b, trunc_b, _ = b.step(x)
+        assert torch.equal(obs_a, obs_b) and torch.equal(rew_a, rew_b)
+        assert torch.equal(term_a, term_b) and torch.equal(trunc_a, trunc_b)
+    with pytest.raises(ValueError, match="num_envs"):
+        StackEnv(2, 3, seed=0).load_state_dict(a.state_dict())
