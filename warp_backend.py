@@ -8,8 +8,9 @@ Warp graph and replayed: a CUDA graph on a GPU, a Warp CPU graph on the CPU (War
 graphs too, which removes the Python launch overhead there: ~10 ms -> ~0.1 ms per step for a toy model).
 
 Warp computes in float32 where C MuJoCo uses float64, and its solver is a batched re-implementation
-(same formulation, its own tolerances), so trajectories agree closely for a control step or so and then
-drift apart like two float rounding orders do on a contact-rich scene: see tests/test_warp_backend.py.
+(same formulation, its own tolerances). On this scene the two agree to ~1e-7 after a control step and
+~1e-5 after 2 s of resting, sliding, stacked and pinched cubes; contact that starts with an impact is
+chaotic in both and parts at the 0.1-1 mm level within a few steps (tests/test_warp_backend.py).
 """
 
 from __future__ import annotations
@@ -82,14 +83,19 @@ def default_sizes(model: mujoco.MjModel) -> tuple[int, int]:
     return nconmax, njmax
 
 
-def _without_autoreset_flag(model: mujoco.MjModel) -> mujoco.MjModel:
-    """mujoco_warp rejects mjDSBL_AUTORESET, yet never auto-resets: a diverged world keeps its state and
-    is flagged by step(), which is what the flag asks of C MuJoCo. Clear it on a copy."""
-    bit = int(mujoco.mjtDisableBit.mjDSBL_AUTORESET)
-    if not model.opt.disableflags & bit:
-        return model
+def _warp_model(model: mujoco.MjModel) -> mujoco.MjModel:
+    """The MjModel given to mujoco_warp: a copy with two disable flags adjusted.
+
+    - mjDSBL_AUTORESET is rejected by mujoco_warp, which never auto-resets: a diverged world keeps its
+      state and step() flags it, which is what the flag asks of C MuJoCo. Cleared.
+    - mjDSBL_NATIVECCD is set: in mujoco_warp it only switches box-box pairs from its GJK/EPA path to the
+      analytic box-box collider, the one C MuJoCo always uses for boxes. The GJK path drops face-face
+      contacts of stacked cubes now and then (mujoco_warp issue #1526): a resting tower sinks ~1 mm and
+      pops back; with the analytic collider it rests like C's.
+    """
     model = copy.copy(model)
-    model.opt.disableflags &= ~bit
+    model.opt.disableflags &= ~int(mujoco.mjtDisableBit.mjDSBL_AUTORESET)
+    model.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_NATIVECCD)
     return model
 
 
@@ -145,7 +151,7 @@ class WarpPhysics:
         mjd = mujoco.MjData(model)
         mujoco.mj_forward(model, mjd)
         with wp.ScopedDevice(self._wp_device):
-            self.m = mjw.put_model(_without_autoreset_flag(model))
+            self.m = mjw.put_model(_warp_model(model))
             if deterministic:
                 self.m.opt.deterministic = int(mjw.DeterminismType.ALL)
             self.d = mjw.put_data(model, mjd, nworld=self.num_envs, nconmax=self.nconmax, njmax=self.njmax)

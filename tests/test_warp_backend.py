@@ -4,12 +4,14 @@ Warp compiles its kernels for a model the first time it steps one (~1.5 min cold
 in ~/.cache/warp): every test here shares one module-scoped WarpPhysics of build_model(3, "cubes"), and the
 StackEnv tests build that same model, so they hit the cache.
 
-Tolerances, measured on this scene (see warp_backend.py): Warp is float32, C MuJoCo float64, and the two
-solvers are separate implementations of the same formulation. After one control step (4 physics steps)
-joint and object positions agree to ~1e-5 (the C state rounded to float32 is already 1e-7 off); quiet
-worlds (resting or settling cubes, a free arm) stay within ~1e-5 for seconds. Contact-rich motion
-(a pinch, a sliding cube) is chaotic in both engines and separates at the millimetre level within a few
-control steps, so it is checked for one step only.
+Tolerances, measured on these scenarios: Warp is float32, C MuJoCo float64, and the two solvers are
+separate implementations of the same formulation (WarpPhysics gives box pairs Warp's analytic box-box
+collider, as C uses; see warp_backend._warp_model). After one control step (4 physics steps) positions
+agree to 2.4e-7 (float32 rounding of values near 1) and velocities to 6e-6 in every world; after 2 s,
+positions to 1.2e-5 (the pinch) and below 1e-6 elsewhere. The tolerances leave a margin of 10x or more.
+Contact that starts with an impact (fingers slamming shut on a cube, a cube tumbling onto an edge) is
+not compared: there the engines part at the 0.1-1 mm level within a few control steps, as any two float
+orderings of a chaotic contact event do.
 """
 
 import numpy as np
@@ -24,9 +26,10 @@ from warp_backend import WarpPhysics  # noqa: E402
 
 pytestmark = pytest.mark.warp
 
-N, SUBSTEPS = 4, 4
-STEP_TOL = 1e-4  # rad or m, after one control step, every world
-QUIET_TOL = 1e-3  # rad or m, after 30 control steps (0.5 s), worlds 0-2 (nothing touches the arm)
+N, SUBSTEPS = 5, 4
+ON_TABLE = [0, 1, 2, 4]  # worlds whose cubes all end on the table (world 3 holds one up)
+STEP_TOL = 1e-5  # rad or m, after one control step, every world
+TRACK_TOL = 2e-4  # rad or m, after 2 s (120 control steps), every world
 H = stack_env.CUBE_SIZE / 2
 
 
@@ -46,8 +49,8 @@ def _adr(model, joint):
 
 
 def _scenarios(model, seed=0):
-    """Four start states: 0 cubes resting (random yaw), 1 cubes dropped from 1-2 cm, 2 a 3-cube tower,
-    3 cube 0 between the open fingers as they close. Arm at Q_HOME (+ noise in 1 and 2)."""
+    """Five start states: 0 cubes resting (random yaw), 1 cubes dropped from 1-2 cm, 2 a 3-cube tower,
+    3 cube 0 pinched between the pads, 4 cubes sliding (qvel from _qvel). Arm at Q_HOME (+ noise in 1, 2)."""
     rng = np.random.default_rng(seed)
     qpos = np.zeros((N, model.nq))
     ctrl = np.zeros((N, model.nu))
@@ -64,7 +67,8 @@ def _scenarios(model, seed=0):
             yaw = rng.uniform(-np.pi, np.pi)
             z = stack_env.TABLE_TOP + H + (rng.uniform(0.01, 0.02) if w == 1 else 1e-3)
             if w == 2:
-                x, y, z, yaw = 0.55, 0.1 + 0.004 * k, stack_env.TABLE_TOP + H + 2 * H * k + 1e-3 * (k + 1), 0.0
+                # 0.2 mm into the one below: in contact from the start (exactly touching is ill-conditioned)
+                x, y, z, yaw = 0.45, 0.25 + 0.004 * k, stack_env.TABLE_TOP + H + 2 * H * k - 2e-4 * (k + 1), 0.0
             a = _adr(model, f"object{k}")
             qpos[w, a:a + 7] = [x, y, z, np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)]
     d = mujoco.MjData(model)
@@ -93,10 +97,19 @@ def _ctrl_sequence(ctrl0, steps, seed=1):
     return torch.tensor(ctrl0 + walk, dtype=torch.float32)
 
 
+def _qvel(model):
+    """World 4's cubes slide at 0.3 m/s in different directions; everything else starts at rest."""
+    qvel = torch.zeros(N, model.nv)
+    for k, (vx, vy) in enumerate(((0.3, 0.0), (-0.2, 0.2), (0.0, -0.3))):
+        a = model.joint(f"object{k}").dofadr[0]
+        qvel[4, a:a + 2] = torch.tensor([vx, vy])
+    return qvel
+
+
 def _reset_both(phys_list, qpos, ctrl, model):
     ids = torch.arange(N)
     for p in phys_list:
-        p.reset(ids, torch.tensor(qpos, dtype=torch.float32), torch.zeros(N, model.nv), torch.tensor(ctrl, dtype=torch.float32))
+        p.reset(ids, torch.tensor(qpos, dtype=torch.float32), _qvel(model), torch.tensor(ctrl, dtype=torch.float32))
 
 
 def _c_physics(model):
@@ -120,22 +133,23 @@ def test_surface_shares_warp_memory(warp_physics, model):
 
 def test_tracks_c_mujoco(warp_physics, model):
     qpos, ctrl = _scenarios(model)
-    ctrls = _ctrl_sequence(ctrl, 30)
+    steps = int(2.0 / stack_env.CONTROL_DT)
+    ctrls = _ctrl_sequence(ctrl, steps)
     c = _c_physics(model)
     _reset_both([warp_physics, c], qpos, ctrl, model)
     # reset already computed kinematics: sites agree with C before any step
     assert torch.allclose(warp_physics.site_xpos, c.site_xpos, atol=1e-5)
     assert torch.allclose(warp_physics.site_xquat, c.site_xquat, atol=1e-5)
-    for t in range(30):
+    for t in range(steps):
         assert not warp_physics.step(ctrls[t]).any() and not c.step(ctrls[t]).any()
         if t == 0:
             err = (warp_physics.qpos - c.qpos).abs().amax(1)
             assert (err < STEP_TOL).all(), f"qpos after one control step differs by {err.tolist()}"
-            assert (warp_physics.qvel - c.qvel).abs().amax() < 1e-2  # velocities: contact impulses
+            assert (warp_physics.qvel - c.qvel).abs().amax() < 2e-4  # rad/s or m/s
             assert (warp_physics.site_xpos - c.site_xpos).abs().amax() < STEP_TOL
             assert (warp_physics.site_xquat - c.site_xquat).abs().amax() < STEP_TOL
-    err = (warp_physics.qpos[:3] - c.qpos[:3]).abs().amax(1)
-    assert (err < QUIET_TOL).all(), f"quiet worlds drifted by {err.tolist()} after 0.5 s"
+    err = (warp_physics.qpos - c.qpos).abs().amax(1)
+    assert (err < TRACK_TOL).all(), f"qpos after 2 s differs by {err.tolist()}"
 
 
 def test_stays_sane_for_two_seconds(warp_physics, model):
@@ -150,8 +164,8 @@ def test_stays_sane_for_two_seconds(warp_physics, model):
     assert torch.isfinite(q).all() and torch.isfinite(warp_physics.qvel).all()
     assert warp_physics.qvel.abs().amax() < 0.5  # settled: nothing is shaking or flying
     pos = q[:, obj]  # [N, 3 objects, xyz]
-    on_table = pos[:3, :, 2].amin() > stack_env.TABLE_TOP + H - 3e-3
-    assert on_table and (pos[:3, :, 0] - 0.55).abs().amax() < 0.44 and pos[:3, :, 1].abs().amax() < 0.5
+    on_table = pos[ON_TABLE, :, 2].amin() > stack_env.TABLE_TOP + H - 3e-3
+    assert on_table and (pos[ON_TABLE, :, 0] - 0.55).abs().amax() < 0.44 and pos[ON_TABLE, :, 1].abs().amax() < 0.5
     tower = pos[2]
     assert (tower[:, :2] - tower[0, :2]).norm(dim=1).amax() < 0.01, "the tower fell"
     assert (tower[:, 2] - (stack_env.TABLE_TOP + H + 2 * H * torch.arange(3))).abs().amax() < 3e-3
@@ -193,7 +207,7 @@ def test_unstable_flags_only_the_diverged_env_and_reset_recovers(warp_physics, m
     qvel[1, 0] = float("nan")
     qvel[2, 9] = 5e3  # an object flying at 5 km/s
     warp_physics.reset(torch.arange(N), torch.tensor(qpos, dtype=torch.float32), qvel, ctrl_t)
-    assert warp_physics.step(ctrl_t).tolist() == [False, True, True, False]
+    assert warp_physics.step(ctrl_t).tolist() == [False, True, True, False, False]
     warp_physics.reset(torch.tensor([1, 2]), torch.tensor(qpos[[1, 2]], dtype=torch.float32),
                        torch.zeros(2, model.nv), ctrl_t[[1, 2]])
     assert not warp_physics.step(ctrl_t).any()
