@@ -256,6 +256,21 @@ class WarpPhysics:
             self._raw_graphs[nstep] = self._capture(lambda: [mjw.step(self.m, self.d) for _ in range(nstep)])
         self._launch(self._raw_graphs[nstep])
 
+    STATE_FIELDS = ("time", "qpos", "qvel", "ctrl", "qacc_warmstart")  # as CpuPhysics.STATE_FIELDS
+
+    def state_dict(self) -> dict:
+        """Everything the next step depends on (with the warm start, a resumed run repeats exactly), on the CPU."""
+        return {f: wp.to_torch(getattr(self.d, f)).cpu().clone() for f in self.STATE_FIELDS}
+
+    def load_state_dict(self, state: dict) -> None:
+        for f in self.STATE_FIELDS:
+            target = wp.to_torch(getattr(self.d, f))
+            if tuple(state[f].shape) != tuple(target.shape):
+                raise ValueError(f"state[{f!r}] has shape {tuple(state[f].shape)}; expected {tuple(target.shape)}")
+            target.copy_(state[f])
+        wp.to_torch(self.d.overflow).zero_()
+        self._launch(self._refresh_graph)
+
     def synchronize(self) -> None:
         """Wait for queued device work (a GPU runs ahead of Python): call before reading a timer."""
         if self.device.type == "cuda":

@@ -214,6 +214,24 @@ def test_unstable_flags_only_the_diverged_env_and_reset_recovers(warp_physics, m
     assert torch.isfinite(warp_physics.qpos).all()
 
 
+def test_state_dict_resumes_exactly(warp_physics, model):
+    qpos, ctrl = _scenarios(model)
+    ctrls = _ctrl_sequence(ctrl, 6)
+    _reset_both([warp_physics], qpos, ctrl, model)
+    for t in range(3):
+        warp_physics.step(ctrls[t])
+    state = warp_physics.state_dict()
+    assert state["qacc_warmstart"].abs().amax() > 0  # the warm start is part of what is saved
+    runs = []
+    for _ in range(2):
+        warp_physics.load_state_dict(state)
+        for t in range(3, 6):
+            warp_physics.step(ctrls[t])
+        runs.append((warp_physics.qpos.clone(), warp_physics.site_xquat.clone()))
+    assert torch.equal(runs[0][0], runs[1][0]) and torch.equal(runs[0][1], runs[1][1])
+    assert not torch.equal(runs[0][0], state["qpos"])
+
+
 def test_bad_input_raises(warp_physics, model):
     with pytest.raises(ValueError, match="ctrl"):
         warp_physics.step(torch.zeros(N, model.nu + 1))
