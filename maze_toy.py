@@ -258,6 +258,7 @@ class RunResult:
     final_success: float
     greedy_path: list[int]
     greedy_reaches_goal: bool
+    sampled_path: list[int]
     wall_s: float
 
 
@@ -317,6 +318,30 @@ def greedy_path(agent, env_maze: Maze, max_steps: int) -> tuple[list[int], bool]
             if bool(terminated[0] | truncated[0]):
                 return path, bool(terminated[0])
     return path, False
+
+
+def sampled_path(agent, maze: Maze, max_steps: int, episodes: int = 64) -> list[int]:
+    """Cells of a successful episode of the stochastic policy: the median-length one of `episodes` sampled
+    episodes (median, not shortest, so that the picture is typical); [] if none reached the goal."""
+    env = MazeEnv(maze, episodes, max_steps)
+    obs, _ = env.reset()
+    cells = [env.pos.clone()]
+    ended = torch.zeros(episodes, dtype=torch.bool)
+    success = torch.zeros(episodes, dtype=torch.bool)
+    with torch.no_grad():
+        for _ in range(max_steps):
+            obs, _, terminated, truncated, infos = env.step(agent.get_action_and_value(obs)[0])
+            cells.append(infos["final_obs"].argmax(1))
+            success |= terminated & ~ended
+            ended |= terminated | truncated
+    if not bool(success.any()):
+        return []
+    cells = torch.stack(cells)  # [max_steps + 1, episodes]
+    lengths = (cells == maze.goal_cell).int().argmax(0)  # first arrival at the goal
+    winners = success.nonzero()[:, 0]
+    order = winners[lengths[winners].argsort()]
+    pick = int(order[len(order) // 2])
+    return cells[: int(lengths[pick]) + 1, pick].tolist()
 
 
 def train_run(args: TrainArgs, log_dir: str | None = None) -> RunResult:
@@ -383,12 +408,13 @@ def train_run(args: TrainArgs, log_dir: str | None = None) -> RunResult:
             print(f"H={T} seed={args.seed} step {global_step:>9,}/{args.budget:,}  success(avg) {window.rate:.3f}  "
                   f"ep.len {episode_len:5.1f}  entropy {stats['entropy']:.2f}  SPS {global_step / (time.time() - start):,.0f}", flush=True)
     path, reaches = greedy_path(agent, maze, T)
+    sample = sampled_path(agent, maze, T)
     if writer is not None:
         writer.add_scalar("charts/success_rate", window.rate, global_step)
         writer.close()
     return RunResult(horizon=T, seed=args.seed, solved=steps_to_solve is not None, steps_to_solve=steps_to_solve,
                      shortest_path=L, steps_run=global_step, final_success=window.rate, greedy_path=path,
-                     greedy_reaches_goal=reaches, wall_s=time.time() - start)
+                     greedy_reaches_goal=reaches, sampled_path=sample, wall_s=time.time() - start)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -396,7 +422,7 @@ def train_run(args: TrainArgs, log_dir: str | None = None) -> RunResult:
 # ----------------------------------------------------------------------------------------------
 @dataclass
 class SweepArgs:
-    horizons: tuple[int, ...] = (12, 17, 18, 24, 30, 40, 50, 60, 80, 120, 160, 240, 480)
+    horizons: tuple[int, ...] = (12, 18, 24, 30, 40, 50, 60, 80, 120, 160, 240, 480)
     """H values; the default maze has L = 18, so this runs from below L to well above it"""
     seeds: int = 3
     """runs per H, seeds 0..seeds-1"""
@@ -414,14 +440,16 @@ class SweepArgs:
 
 
 CSV_FIELDS = ["horizon", "seed", "solved", "steps_to_solve", "shortest_path", "steps_run", "final_success",
-              "greedy_reaches_goal", "greedy_path", "wall_s", "budget", "num_envs", "maze_seed", "loop_fraction"]
+              "greedy_reaches_goal", "greedy_path", "sampled_path", "wall_s",
+              "budget", "num_envs", "maze_seed", "loop_fraction"]
 CONFIG_FIELDS = ("budget", "num_envs", "maze_seed", "loop_fraction")
 
 
 def _result_row(result: RunResult, args: TrainArgs) -> dict:
     row = {k: v for k, v in asdict(result).items() if k in CSV_FIELDS}
     row.update(steps_to_solve="" if result.steps_to_solve is None else result.steps_to_solve,
-               greedy_path=" ".join(map(str, result.greedy_path)), final_success=round(result.final_success, 4),
+               greedy_path=" ".join(map(str, result.greedy_path)),
+               sampled_path=" ".join(map(str, result.sampled_path)), final_success=round(result.final_success, 4),
                wall_s=round(result.wall_s, 2), **{k: getattr(args, k) for k in CONFIG_FIELDS})
     return row
 
@@ -443,7 +471,8 @@ def _parse_row(raw: dict) -> dict:
         row[k] = str(row[k]) == "True"
     for k in ("final_success", "wall_s", "loop_fraction"):
         row[k] = float(row[k])
-    row["greedy_path"] = [int(c) for c in str(row["greedy_path"]).split()]
+    for k in ("greedy_path", "sampled_path"):
+        row[k] = [int(c) for c in str(row[k]).split()]
     return row
 
 
@@ -451,7 +480,12 @@ def _load_rows(csv_path: Path, config: dict) -> list[dict]:
     if not csv_path.exists():
         return []
     with open(csv_path, newline="") as f:
-        rows = [_parse_row(r) for r in csv.DictReader(f)]
+        reader = csv.DictReader(f)
+        missing = set(CSV_FIELDS) - set(reader.fieldnames or ())
+        if missing:
+            raise ValueError(f"{csv_path} lacks columns {sorted(missing)} (written by another version?); "
+                             "use another --out, delete the file, or pass --no-resume")
+        rows = [_parse_row(r) for r in reader]
     for row in rows:
         theirs = {k: row[k] for k in CONFIG_FIELDS}
         if theirs != config:
@@ -488,7 +522,7 @@ def run_sweep(args: SweepArgs) -> list[dict]:
     with open(csv_path, "w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=CSV_FIELDS)
         writer.writeheader()
-        writer.writerows({**r, "greedy_path": " ".join(map(str, r["greedy_path"]))} for r in rows)
+        writer.writerows({**r, **{k: " ".join(map(str, r[k])) for k in ("greedy_path", "sampled_path")}} for r in rows)
     print(f"sweep: {len(jobs)} runs to do ({len(done)} already in {csv_path}), {args.workers} worker(s)", flush=True)
     start = time.time()
 
@@ -556,17 +590,25 @@ def draw_maze(ax, maze: Maze, path: list[int] | None = None) -> None:
     ax.axis("off")
 
 
-def _run_to_show(rows: list[dict], table: list[dict]) -> dict | None:
-    """The run whose greedy path the figure draws: a solved run whose greedy (argmax) policy reaches the goal,
-    at the H with the fewest mean steps to solve. With a generous H the sampled policy can solve the maze while
-    its argmax bumps a wall forever (a wasted step costs little there), hence the fallbacks."""
+def _path_to_show(rows: list[dict], table: list[dict]) -> tuple[dict, list[int], str] | None:
+    """(run, path, caption) for the maze panel, from the solved runs at the H with the fewest mean steps to
+    solve: the greedy (argmax) path where one reaches the goal, else a sampled successful episode. When the
+    moving-average success first reaches 0.9 the policy is still stochastic, and with slack in H its argmax
+    can bump a wall for ever (a wasted step costs little), so the sampled path is the usual case."""
     solved = [r for r in rows if r["solved"]]
     if not solved:
         return None
     mean = {t["horizon"]: t["mean"] for t in table if t["solved"]}
-    key = (lambda r: (mean[r["horizon"]], r["seed"]))
-    reaching = [r for r in solved if r["greedy_reaches_goal"]]
-    return min(reaching or solved, key=key)
+    best = min(mean, key=mean.get)
+    at_best = sorted((r for r in solved if r["horizon"] == best), key=lambda r: r["seed"])
+    for r in at_best:
+        if r["greedy_reaches_goal"]:
+            return r, r["greedy_path"], f"greedy path after training, H = {best}, seed {r['seed']}"
+    for r in at_best:
+        if r["sampled_path"]:
+            return r, r["sampled_path"], (f"sampled episode after training, H = {best}, seed {r['seed']}\n"
+                                          "(the argmax policy does not reach the goal)")
+    return None
 
 
 def plot_sweep(rows: list[dict], maze: Maze, png_path: Path) -> None:
@@ -577,12 +619,10 @@ def plot_sweep(rows: list[dict], maze: Maze, png_path: Path) -> None:
     table = summarize(rows)
     L = maze.shortest_path_length()
     budget = max(r["budget"] for r in rows)
-    shown = _run_to_show(rows, table)
+    shown = _path_to_show(rows, table)
     fig, (ax_maze, ax) = plt.subplots(1, 2, figsize=(10, 4.2), gridspec_kw={"width_ratios": [1, 1.5]})
-    draw_maze(ax_maze, maze, shown["greedy_path"] if shown else None)
-    caption = "" if shown is None else (f"\ngreedy path after training, H = {shown['horizon']}, seed {shown['seed']}"
-                                        + ("" if shown["greedy_reaches_goal"] else " (does not reach the goal)"))
-    ax_maze.set_title(f"{maze.size}x{maze.size} maze, L = {L}{caption}", fontsize=9)
+    draw_maze(ax_maze, maze, shown[1] if shown else None)
+    ax_maze.set_title(f"{maze.size}x{maze.size} maze, L = {L}" + (f"\n{shown[2]}" if shown else ""), fontsize=9)
     solved = [r for r in rows if r["solved"]]
     unsolved = [r for r in rows if not r["solved"]]
     ax.scatter([r["horizon"] for r in solved], [r["steps_to_solve"] for r in solved], s=12, color="tab:blue",
@@ -603,7 +643,7 @@ def plot_sweep(rows: list[dict], maze: Maze, png_path: Path) -> None:
     ax.set_xlabel("horizon length H (= episode length)")
     ax.set_ylabel("environment steps to solve (success ≥ 0.9)")
     ax.set_ylim(0, budget * 1.12)
-    ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.55, 0.9))
+    ax.legend(fontsize=7, loc="upper right", bbox_to_anchor=(1.0, 0.9))
     ax.grid(alpha=0.3)
     fig.tight_layout()
     fig.savefig(png_path, dpi=90, bbox_inches="tight")
@@ -624,6 +664,9 @@ def main_train(args: TrainArgs) -> RunResult:
     print(f"greedy policy {'reaches' if result.greedy_reaches_goal else 'does not reach'} the goal "
           f"in {len(result.greedy_path) - 1} steps:")
     print(maze.render(result.greedy_path))
+    if result.sampled_path:
+        print(f"a sampled successful episode of the stochastic policy ({len(result.sampled_path) - 1} steps):")
+        print(maze.render(result.sampled_path))
     if log_dir:
         print(f"TensorBoard logs: {log_dir}")
     return result

@@ -155,11 +155,19 @@ def test_success_window_finds_first_step_with_full_window_at_threshold():
 
 
 @needs_ppo
-def test_short_training_solves_at_generous_horizon():
-    result = train_run(TrainArgs(horizon=120, seed=0, budget=1_000_000, track=False, progress=False))
+def test_short_training_solves_at_generous_horizon_reproducibly():
+    args = TrainArgs(horizon=120, seed=0, budget=1_000_000, track=False, progress=False)
+    result = train_run(args)
     assert result.solved, result
     assert result.final_success >= 0.9 and result.steps_to_solve <= 1_000_000
     assert result.steps_run == result.steps_to_solve  # stops once solved
+    maze = generate_maze(seed=0)
+    path, table = result.sampled_path, maze.next_cell_table()
+    assert path[0] == maze.start_cell and path[-1] == maze.goal_cell and len(path) - 1 <= 120
+    assert all(b in table[a] for a, b in zip(path, path[1:]))  # each step is a legal move (or a bump)
+    assert len(path) - 1 >= maze.shortest_path_length()
+    again = train_run(args)  # same seed, CPU: the same run
+    assert (again.steps_to_solve, again.greedy_path, again.sampled_path) == (result.steps_to_solve, result.greedy_path, path)
 
 
 @needs_ppo
@@ -188,3 +196,5 @@ def test_tiny_sweep_writes_csv_and_png(tmp_path, capsys):
     main_sweep(args)  # resume: nothing left to run, same rows
     assert "0 runs to do (4 already" in capsys.readouterr().out
     assert len(rows) == 4
+    with pytest.raises(ValueError, match="budget"):  # resuming with another budget would mix configurations
+        main_sweep(SweepArgs(horizons=(10,), seeds=1, budget=20_000, num_envs=64, out=str(tmp_path), workers=1))
