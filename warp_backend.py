@@ -27,6 +27,7 @@ import mujoco_warp as mjw
 # A joint or object moving faster than this (rad/s or m/s) has blown up: the Panda's joints top out
 # near 2.6 rad/s and nothing in the scene is thrown. C MuJoCo's own auto-reset only fires at 1e10.
 MAX_QVEL = 1e3
+_CONVERGENCE = mjw.OverflowType.ITERATIONS | mjw.OverflowType.LS_ITERATIONS  # solver notes, not overflows
 
 
 @wp.kernel
@@ -52,11 +53,12 @@ def _unstable_kernel(
     qpos: wp.array2d(dtype=float),
     qvel: wp.array2d(dtype=float),
     overflow: wp.array(dtype=int),
+    overflow_mask: int,
     max_qvel: float,
     unstable: wp.array(dtype=wp.bool),
 ):
     w = wp.tid()
-    bad = overflow[w] != 0  # contacts or constraint rows dropped: the step is not trustworthy
+    bad = (overflow[w] & overflow_mask) != 0  # contacts or constraint rows dropped: not trustworthy
     for i in range(qpos.shape[1]):
         if not wp.isfinite(qpos[w, i]):
             bad = True
@@ -70,16 +72,18 @@ def _unstable_kernel(
 def default_sizes(model: mujoco.MjModel) -> tuple[int, int]:
     """(nconmax, njmax) for a tabletop scene: contacts per world and constraint rows per world.
 
-    A resting or stacked box makes 4 contacts with what it lies on, a pinched one 4 per finger pad;
-    the 3-cube scene peaked at 21 contacts and 84 rows under random arm motion (C MuJoCo, 20 x 300 steps).
-    Rows per contact: condim for elliptic cones, 2 (condim - 1) for pyramidal ones.
+    Measured with C MuJoCo under random arm motion: the 3-cube scene peaked at 21 contacts (120 rows),
+    three resting tetrominoes (12 boxes) make 60 contacts (360 rows). So ~10 contacts per box of a free
+    body, plus 16 for the fingers and arm. Rows per contact: condim for elliptic cones, 2 (condim - 1)
+    for pyramidal ones; njmax is the worst case for nconmax contacts plus the joint limits.
     """
-    nfree = int(np.sum(model.jnt_type == int(mujoco.mjtJoint.mjJNT_FREE)))
-    nconmax = 16 + 12 * nfree
+    free_bodies = model.jnt_bodyid[model.jnt_type == int(mujoco.mjtJoint.mjJNT_FREE)]
+    free_geoms = int(np.isin(model.geom_bodyid, free_bodies).sum())
+    nconmax = 16 + 10 * free_geoms
     condim = int(model.geom_condim.max()) if model.ngeom else 1
     elliptic = model.opt.cone == int(mujoco.mjtCone.mjCONE_ELLIPTIC)
     rows = condim if elliptic else max(1, 2 * (condim - 1))
-    njmax = rows * nconmax + int(model.jnt_limited.sum()) + model.neq * 6
+    njmax = rows * nconmax + int(model.jnt_limited.sum()) + 6 * model.neq
     return nconmax, njmax
 
 
@@ -154,6 +158,9 @@ class WarpPhysics:
             self.m = mjw.put_model(_warp_model(model))
             if deterministic:
                 self.m.opt.deterministic = int(mjw.DeterminismType.ALL)
+            # Hitting the solver's (line search) iteration cap is routine, as in C MuJoCo, which is silent
+            # about it: no printf from the kernels, and it does not make a world unstable.
+            self.m.opt.warn_overflow = int(mjw.OverflowType.ALL & ~_CONVERGENCE)
             self.d = mjw.put_data(model, mjd, nworld=self.num_envs, nconmax=self.nconmax, njmax=self.njmax)
             self._site_xquat_wp = wp.zeros((self.num_envs, max(self.nsite, 1), 4), dtype=float)
             self._unstable_wp = wp.zeros(self.num_envs, dtype=wp.bool)
@@ -191,7 +198,8 @@ class WarpPhysics:
         # mj_step leaves positions/contacts at the start of its last step; refresh them at the new state.
         self._record_refresh()
         wp.launch(_unstable_kernel, dim=self.num_envs,
-                  inputs=[self.d.qpos, self.d.qvel, self.d.overflow, self.max_qvel], outputs=[self._unstable_wp])
+                  inputs=[self.d.qpos, self.d.qvel, self.d.overflow, int(mjw.OverflowType.ALL & ~_CONVERGENCE),
+                          self.max_qvel], outputs=[self._unstable_wp])
 
     def _capture(self, record):
         with wp.ScopedDevice(self._wp_device):

@@ -277,3 +277,18 @@ def test_scripted_stacker_builds_towers_on_warp():
         assert infos["sim_resets"] == 0
         stacker.reset(done)
     assert success.mean() >= 0.5, success.tolist()
+
+
+def test_tetrominoes_rest_the_same_on_both_backends():
+    """Three tetrominoes (12 boxes, ~60 contacts) at rest for 1 s: Warp's solver hits its line-search cap
+    here now and then, which is routine (C MuJoCo is silent about it) and must not reset environments."""
+    kw = dict(num_objects=3, seed=0, shape="tetrominoes", order="fixed", device="cpu", nthread=1)
+    env_c, env_w = stack_env.StackEnv(N, backend="cpu", **kw), stack_env.StackEnv(N, backend="warp", **kw)
+    env_c.reset(), env_w.reset()
+    hold = torch.zeros(N, 9)
+    for _ in range(int(1.0 / stack_env.CONTROL_DT)):
+        out_c, out_w = env_c.step(hold), env_w.step(hold)
+        assert out_w[4]["sim_resets"] == 0 and out_c[4]["sim_resets"] == 0
+    # measured: up to 1.3e-4 (one env of five), 1e-5 or less in the others
+    assert (out_w[0] - out_c[0]).abs().amax() < 1e-3, "observations"
+    assert (env_w.physics.qpos - env_c.physics.qpos).abs().amax() < 1e-3
