@@ -4,7 +4,7 @@ Every world is one environment. The state lives in mujoco_warp's Data arrays; `q
 and `site_xquat` are torch views of them (wp.to_torch shares the memory), so observation and reward code
 reads them on the device with no copy and no host round trip. One control step (write ctrl, `substeps`
 physics steps, kinematics at the new state, site quaternions, divergence flags) is recorded once as a
-Warp graph and replayed: a CUDA graph on a GPU, a Warp CPU graph on the CPU (Warp >= 1.19 records CPU
+Warp graph and replayed: a CUDA graph on a GPU, a Warp CPU graph on the CPU (Warp 1.19 records CPU
 graphs too, which removes the Python launch overhead there: ~10 ms -> ~0.1 ms per step for a toy model).
 
 Warp computes in float32 where C MuJoCo uses float64, and its solver is a batched re-implementation
