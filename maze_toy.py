@@ -14,11 +14,10 @@ from __future__ import annotations
 
 import csv
 import math
-import os
 import time
 from collections import deque
 from concurrent.futures import ProcessPoolExecutor, as_completed
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, replace
 from multiprocessing import get_context
 from pathlib import Path
 
@@ -143,7 +142,8 @@ def generate_maze(size: int = 10, seed: int = 0, loop_fraction: float = 0.3) -> 
             open_v[min(r, nr), c] = True
         visited[nr, nc] = True
         stack.append((nr, nc))
-    walls = [(open_h, r, c) for r, c in zip(*np.nonzero(~open_h))] + [(open_v, r, c) for r, c in zip(*np.nonzero(~open_v))]
+    walls = ([(open_h, r, c) for r, c in zip(*np.nonzero(~open_h))]
+             + [(open_v, r, c) for r, c in zip(*np.nonzero(~open_v))])
     for k in rng.choice(len(walls), size=int(round(loop_fraction * len(walls))), replace=False):
         grid, r, c = walls[k]
         grid[r, c] = True
@@ -195,7 +195,8 @@ class MazeEnv:
         if actions.shape[0] != self.num_envs:
             raise ValueError(f"expected {self.num_envs} actions, got {actions.shape[0]}")
         if bool(((actions < 0) | (actions >= len(ACTIONS))).any()):
-            raise ValueError(f"actions must be in 0..{len(ACTIONS) - 1} ({', '.join(ACTION_NAMES)}), got {actions.unique().tolist()}")
+            raise ValueError(f"actions must be in 0..{len(ACTIONS) - 1} ({', '.join(ACTION_NAMES)}), "
+                             f"got {actions.unique().tolist()}")
         self.pos = self.next_cell[self.pos, actions]
         self.length += 1
         terminated = self.pos == self.maze.goal_cell
@@ -231,6 +232,7 @@ class TrainArgs:
     """moving-average success rate that counts as solved (the curriculum's stage threshold)"""
     learning_rate: float = 5e-3
     gamma: float = 0.99
+    """gamma and GAE lambda as in the paper's PPO (REFERENCE.md, PPO)"""
     gae_lambda: float = 0.95
     update_epochs: int = 2
     num_minibatches: int = 4
@@ -301,15 +303,20 @@ def validate(args: TrainArgs) -> None:
     if args.num_minibatches > args.horizon * args.num_envs:
         raise ValueError(f"--num-minibatches {args.num_minibatches} exceeds the batch size horizon*num_envs "
                          f"= {args.horizon * args.num_envs}")
+    for name in ("gamma", "gae_lambda"):
+        if not 0.0 <= getattr(args, name) <= 1.0:
+            raise ValueError(f"--{name.replace('_', '-')} must be in [0, 1], got {getattr(args, name)}")
+    if not args.learning_rate > 0:
+        raise ValueError(f"--learning-rate must be > 0, got {args.learning_rate}")
     if not args.hidden or min(args.hidden) < 1:
         raise ValueError(f"--hidden must be one or more positive layer widths, got {args.hidden}")
 
 
-def greedy_path(agent, env_maze: Maze, max_steps: int) -> tuple[list[int], bool]:
+def greedy_path(agent, maze: Maze, max_steps: int) -> tuple[list[int], bool]:
     """Cells visited by the deterministic (argmax) policy from the start, for at most max_steps steps."""
-    env = MazeEnv(env_maze, 1, max_steps)
+    env = MazeEnv(maze, 1, max_steps)
     obs, _ = env.reset()
-    path = [env_maze.start_cell]
+    path = [maze.start_cell]
     with torch.no_grad():
         for _ in range(max_steps):
             action = agent.get_action_and_value(obs, deterministic=True)[0]
@@ -355,13 +362,15 @@ def train_run(args: TrainArgs, log_dir: str | None = None) -> RunResult:
     L = maze.shortest_path_length()
     T, N = args.horizon, args.num_envs
     env = MazeEnv(maze, N, episode_length=T)
+    # One-hot inputs are already on a unit scale: no observation normaliser.
     agent = Agent(env.obs_dim, env.single_action_space, hidden=args.hidden, normalize_obs=False)
     optimizer = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5)
     writer = None
     if log_dir is not None:
         from torch.utils.tensorboard import SummaryWriter
         writer = SummaryWriter(log_dir)
-        writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in asdict(args).items()))
+        table = "\n".join(f"|{k}|{v}|" for k, v in asdict(args).items())
+        writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + table)
 
     obs_buf = torch.zeros(T, N, env.obs_dim)
     actions, logprobs, values, rewards = (torch.zeros(T, N) for _ in range(4))
@@ -370,7 +379,7 @@ def train_run(args: TrainArgs, log_dir: str | None = None) -> RunResult:
     window = SuccessWindow(N, args.solve_threshold)
     obs, _ = env.reset()
     start, last_print = time.time(), 0.0
-    global_step, steps_to_solve, update = 0, None, 0
+    global_step, steps_to_solve = 0, None
     while global_step < args.budget:
         with torch.no_grad():
             for t in range(T):
@@ -393,9 +402,8 @@ def train_run(args: TrainArgs, log_dir: str | None = None) -> RunResult:
         batch = {"obs": obs_buf.reshape(T * N, -1), "actions": actions.reshape(-1), "logprobs": logprobs.reshape(-1),
                  "values": values.reshape(-1), "advantages": advantages.reshape(-1), "returns": returns.reshape(-1)}
         stats = ppo_update(agent, optimizer, batch, update_epochs=args.update_epochs,
-                           minibatch_size=T * N // args.num_minibatches, ent_coef=args.ent_coef, norm_adv=args.norm_adv,
-                           bounds_loss_coef=0.0)
-        update += 1
+                           minibatch_size=T * N // args.num_minibatches, ent_coef=args.ent_coef,
+                           norm_adv=args.norm_adv, bounds_loss_coef=0.0)  # no action bounds for a categorical
         episode_len = float(lengths[dones].mean()) if bool(dones.any()) else float("nan")
         if writer is not None:
             writer.add_scalar("charts/success_rate", window.rate, global_step)
@@ -405,8 +413,9 @@ def train_run(args: TrainArgs, log_dir: str | None = None) -> RunResult:
                 writer.add_scalar(f"losses/{k}", v, global_step)
         if args.progress and (time.time() - last_print > 1.0 or global_step >= args.budget):
             last_print = time.time()
+            sps = global_step / (time.time() - start)
             print(f"H={T} seed={args.seed} step {global_step:>9,}/{args.budget:,}  success(avg) {window.rate:.3f}  "
-                  f"ep.len {episode_len:5.1f}  entropy {stats['entropy']:.2f}  SPS {global_step / (time.time() - start):,.0f}", flush=True)
+                  f"ep.len {episode_len:5.1f}  entropy {stats['entropy']:.2f}  SPS {sps:,.0f}", flush=True)
     path, reaches = greedy_path(agent, maze, T)
     sample = sampled_path(agent, maze, T)
     if writer is not None:
@@ -504,8 +513,9 @@ def validate_sweep(args: SweepArgs) -> None:
             raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
 
 
-def run_sweep(args: SweepArgs) -> list[dict]:
-    """Train every (H, seed) not yet in OUT/sweep.csv, appending each run as it finishes; returns all rows."""
+def run_sweep(args: SweepArgs) -> tuple[list[dict], int]:
+    """Train every (H, seed) not yet in OUT/sweep.csv, appending each run as it finishes.
+    Returns the rows of the requested (H, seed) pairs and how many of them were trained now."""
     validate_sweep(args)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -530,7 +540,8 @@ def run_sweep(args: SweepArgs) -> list[dict]:
         with open(csv_path, "a", newline="") as f:
             csv.DictWriter(f, fieldnames=CSV_FIELDS).writerow(row)
         rows.append(_parse_row(row))
-        result = f"solved in {row['steps_to_solve']:,} steps" if row["solved"] else f"unsolved after {row['steps_run']:,}"
+        result = (f"solved in {row['steps_to_solve']:,} steps" if row["solved"]
+                  else f"unsolved after {row['steps_run']:,}")
         print(f"[{k}/{len(jobs)} {time.time() - start:6.0f}s] H={row['horizon']:<4} seed={row['seed']}  {result}  "
               f"(success {row['final_success']:.2f}, {row['wall_s']:.0f}s)", flush=True)
 
@@ -543,7 +554,8 @@ def run_sweep(args: SweepArgs) -> list[dict]:
             for k, future in enumerate(as_completed(futures), 1):
                 record(future.result(), k)
     wanted = {(h, s) for h in args.horizons for s in range(args.seeds)}
-    return sorted((r for r in rows if (r["horizon"], r["seed"]) in wanted), key=lambda r: (r["horizon"], r["seed"]))
+    rows = sorted((r for r in rows if (r["horizon"], r["seed"]) in wanted), key=lambda r: (r["horizon"], r["seed"]))
+    return rows, len(jobs)
 
 
 def summarize(rows: list[dict]) -> list[dict]:
@@ -603,10 +615,12 @@ def _path_to_show(rows: list[dict], table: list[dict]) -> tuple[dict, list[int],
     at_best = sorted((r for r in solved if r["horizon"] == best), key=lambda r: r["seed"])
     for r in at_best:
         if r["greedy_reaches_goal"]:
-            return r, r["greedy_path"], f"greedy path after training, H = {best}, seed {r['seed']}"
+            return r, r["greedy_path"], (f"greedy path after training ({len(r['greedy_path']) - 1} steps), "
+                                         f"H = {best}, seed {r['seed']}")
     for r in at_best:
         if r["sampled_path"]:
-            return r, r["sampled_path"], (f"sampled episode after training, H = {best}, seed {r['seed']}\n"
+            return r, r["sampled_path"], (f"sampled episode after training ({len(r['sampled_path']) - 1} steps), "
+                                          f"H = {best}, seed {r['seed']}\n"
                                           "(the argmax policy does not reach the goal)")
     return None
 
@@ -659,7 +673,8 @@ def main_train(args: TrainArgs) -> RunResult:
     print(f"shortest path L = {maze.shortest_path_length()} (BFS); horizon H = {args.horizon}")
     log_dir = f"runs/maze_H{args.horizon}_s{args.seed}_{int(time.time())}" if args.track else None
     result = train_run(args, log_dir)
-    verdict = f"solved after {result.steps_to_solve:,} env steps" if result.solved else f"unsolved within {args.budget:,} steps"
+    verdict = (f"solved after {result.steps_to_solve:,} env steps" if result.solved
+               else f"unsolved within {args.budget:,} steps")
     print(f"{verdict}; moving-average success {result.final_success:.3f}; {result.wall_s:.1f}s")
     print(f"greedy policy {'reaches' if result.greedy_reaches_goal else 'does not reach'} the goal "
           f"in {len(result.greedy_path) - 1} steps:")
@@ -678,13 +693,13 @@ def main_sweep(args: SweepArgs) -> list[dict]:
     print(maze.render())
     print(f"shortest path L = {L} (BFS); horizons {list(args.horizons)}; seeds {args.seeds}; budget {args.budget:,}")
     start = time.time()
-    rows = run_sweep(args)
+    rows, trained = run_sweep(args)
     wall = time.time() - start
     print(format_table(summarize(rows), L))
     png = Path(args.out) / "sweep.png"
     plot_sweep(rows, maze, png)
     print(f"wrote {Path(args.out) / 'sweep.csv'} and {png}")
-    print(f"sweep wall time: {wall:.1f}s ({len(rows)} runs, {args.workers} worker(s))")
+    print(f"sweep wall time: {wall:.1f}s ({trained} of the {len(rows)} runs trained now, {args.workers} worker(s))")
     return rows
 
 

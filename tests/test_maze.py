@@ -167,7 +167,8 @@ def test_short_training_solves_at_generous_horizon_reproducibly():
     assert all(b in table[a] for a, b in zip(path, path[1:]))  # each step is a legal move (or a bump)
     assert len(path) - 1 >= maze.shortest_path_length()
     again = train_run(args)  # same seed, CPU: the same run
-    assert (again.steps_to_solve, again.greedy_path, again.sampled_path) == (result.steps_to_solve, result.greedy_path, path)
+    assert again.steps_to_solve == result.steps_to_solve
+    assert (again.greedy_path, again.sampled_path) == (result.greedy_path, path)
 
 
 @needs_ppo
