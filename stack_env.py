@@ -124,6 +124,8 @@ def build_model(num_objects: int = 3, shape: str = "cubes") -> mujoco.MjModel:
                 body.add_geom(name=f"object{i}_{j}", default=object_class, type=mujoco.mjtGeom.mjGEOM_BOX,
                               size=[h, h, h], pos=[(u - cu) * 2 * h, (v - cv) * 2 * h, 0], rgba=OBJECT_COLORS[i])
     spec.delete(spec.key("home"))  # its qpos was written for three cubes
+    # Arena per MjData: ~20x what random flailing with these objects used (CpuPhysics keeps one per env).
+    spec.memory = (512 + 256 * num_objects if shape == "cubes" else 1024 * num_objects) * 1024
     return spec.compile()
 
 
@@ -144,18 +146,13 @@ class CpuPhysics:
         self.batch = mj_batch.Batch(model, nsim=num_envs, nthread=nthread or (os.cpu_count() or 1))
         b = self.batch
         self._qpos, self._qvel, self._ctrl = b.bind("qpos"), b.bind("qvel"), b.bind("ctrl")
-        self._time = b.bind("time")
-        self._site_xpos, self._site_xquat = b.bind("site_xpos"), b.bind("site_xquat")
-        b.bind("ncon")  # MUJOCO_NOTES: bind derived counters before stepping
         b.reset()
         self._refresh()
 
     def _refresh(self):
-        # One copy of the small state arrays per step; the float64 rows stay MuJoCo's.
+        # One float32 copy of the state per step; the float64 rows stay MuJoCo's.
         self.qpos = torch.from_numpy(self._qpos.astype(np.float32))
         self.qvel = torch.from_numpy(self._qvel.astype(np.float32))
-        self.site_xpos = torch.from_numpy(self._site_xpos.astype(np.float32))
-        self.site_xquat = torch.from_numpy(self._site_xquat.astype(np.float32))
 
     def reset(self, env_ids: torch.Tensor, qpos: torch.Tensor, qvel: torch.Tensor, ctrl: torch.Tensor) -> None:
         ids = env_ids.cpu().numpy()
@@ -163,27 +160,25 @@ class CpuPhysics:
         self._qpos[ids] = qpos.cpu().numpy()
         self._qvel[ids] = qvel.cpu().numpy()
         self._ctrl[ids] = ctrl.cpu().numpy()
-        self.batch.forward(ids, stage=mujoco.mjtStage.mjSTAGE_VEL)
         self._refresh()
 
     def step(self, ctrl: torch.Tensor) -> torch.Tensor:
         self._ctrl[:] = ctrl.cpu().numpy()
-        time_before = self._time.copy()
-        try:
-            self.batch.step(nstep=self.substeps, stage=mujoco.mjtStage.mjSTAGE_VEL)
-            failed = np.zeros(self.num_envs, bool)
+        failed = np.zeros(self.num_envs, bool)
+        try:  # bare steps: the environment computes the poses it needs from qpos itself
+            self.batch.step(nstep=self.substeps)
         except mujoco.batch.SimulationError as e:  # those sims kept their state; flag them
-            failed = np.zeros(self.num_envs, bool)
             failed[np.asarray(e.ids)] = True
         self._refresh()
-        # MuJoCo resets a simulation whose accelerations blow up (mjWARN_BADQACC): its clock restarts.
-        auto_reset = self._time < time_before + 0.5 * self.substeps * self.model.opt.timestep
+        # The scene disables MuJoCo's own auto-reset, so a diverged env keeps its NaN and shows here.
         bad_state = ~(torch.isfinite(self.qpos).all(1) & torch.isfinite(self.qvel).all(1))
         bad_state |= self.qvel.abs().amax(1) > self.MAX_QVEL
-        return bad_state | torch.from_numpy(auto_reset | failed)
+        return bad_state | torch.from_numpy(failed)
 
-    def raw_step(self, nstep: int) -> None:
-        """Bare physics stepping, nothing else: the benchmark's reference rate."""
+    def raw_step(self, nstep: int, ctrl: torch.Tensor | None = None) -> None:
+        """Bare physics stepping (holding `ctrl`), nothing else: the benchmark's reference rate."""
+        if ctrl is not None:
+            self._ctrl[:] = ctrl.numpy()
         self.batch.step(nstep=nstep)
 
     STATE_FIELDS = ("time", "qpos", "qvel", "ctrl", "qacc_warmstart")
@@ -195,7 +190,6 @@ class CpuPhysics:
     def load_state_dict(self, state: dict) -> None:
         for f in self.STATE_FIELDS:
             self.batch.bind(f)[:] = state[f].numpy()
-        self.batch.forward(stage=mujoco.mjtStage.mjSTAGE_VEL)
         self._refresh()
 
     def mjdata(self, env_id: int) -> mujoco.MjData:
@@ -243,6 +237,74 @@ def orientation_error(desired: torch.Tensor, current: torch.Tensor) -> torch.Ten
     """Vector part of desired * conj(current), sign-fixed so that it is the short rotation."""
     q = quat_mul(desired, quat_conj(current))
     return q[..., 1:] * torch.where(q[..., :1] < 0, -1.0, 1.0)
+
+
+def quat_to_mat(q: torch.Tensor) -> torch.Tensor:
+    w, x, y, z = q.unbind(-1)
+    return torch.stack((1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
+                        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
+                        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)), -1).reshape(q.shape[:-1] + (3, 3))
+
+
+def mat_to_quat(R: torch.Tensor) -> torch.Tensor:
+    """Rotation matrices [..., 3, 3] -> unit quaternions (w, x, y, z) with w >= 0 (Shepperd's method)."""
+    r = R.flatten(-2)
+    r00, r01, r02, r10, r11, r12, r20, r21, r22 = r.unbind(-1)
+    t = torch.stack((1 + r00 + r11 + r22, 1 + r00 - r11 - r22, 1 - r00 + r11 - r22, 1 - r00 - r11 + r22), -1)
+    candidates = torch.stack((  # row k: 4 * q_k * q, the best conditioned for the largest t_k
+        torch.stack((t[..., 0], r21 - r12, r02 - r20, r10 - r01), -1),
+        torch.stack((r21 - r12, t[..., 1], r10 + r01, r02 + r20), -1),
+        torch.stack((r02 - r20, r10 + r01, t[..., 2], r21 + r12), -1),
+        torch.stack((r10 - r01, r02 + r20, r21 + r12, t[..., 3]), -1)), -2)
+    k = t.argmax(-1, keepdim=True)
+    q = candidates.gather(-2, k[..., None].expand(*k.shape, 4)).squeeze(-2)
+    q = q / q.norm(dim=-1, keepdim=True)
+    return q * torch.where(q[..., :1] < 0, -1.0, 1.0)
+
+
+class PandaKinematics:
+    """Forward kinematics of the Panda in torch, from the MjModel's body frames: hand (link7) pose,
+    finger midpoint, grip point (the pads' centre) and the grip point's Jacobian.
+
+    The environment reads the robot's poses from qpos with this rather than from MuJoCo's derived
+    fields, so physics steps bare (a forward pass per control step would cost 20 % of the physics).
+    """
+
+    def __init__(self, model: mujoco.MjModel, device):
+        chain = [f"link{i}" for i in range(1, 8)] + ["hand"]
+        f = lambda a: torch.tensor(np.asarray(a), dtype=torch.float32, device=device)  # noqa: E731
+        self.base_pos, self.base_rot = f(model.body("link0").pos), quat_to_mat(f(model.body("link0").quat))
+        self.offsets = f([model.body(b).pos for b in chain])[..., None]  # [8, 3, 1]
+        self.rotations = quat_to_mat(f([model.body(b).quat for b in chain]))  # [8, 3, 3]
+        self.finger_base = f(model.body("left_finger").pos)  # both fingers' origins, in the hand frame
+        self.grip_offset = f(model.body("left_finger").pos + model.geom("left_pad").pos * [0, 0, 1])[:, None]
+
+    def __call__(self, q: torch.Tensor, jacobian: bool = False) -> dict:
+        """q [N, 9] (7 arm joints, 2 fingers) -> positions [N, 3], link7 quaternion [N, 4] (w >= 0)."""
+        n = q.shape[0]
+        c, s, o, i = torch.cos(q[:, :7]), torch.sin(q[:, :7]), torch.zeros_like(q[:, :7]), torch.ones_like(q[:, :7])
+        joint = torch.stack((c, -s, o, s, c, o, o, o, i), -1).reshape(n, 7, 3, 3)  # about each local z
+        link = self.rotations[:7] @ joint  # body frame, then its joint: [N, 7, 3, 3]
+        R, p = self.base_rot.expand(n, 3, 3), self.base_pos.expand(n, 3)
+        axes, origins = [], []
+        for k in range(7):
+            p = p + (R @ self.offsets[k]).squeeze(-1)
+            if jacobian:
+                axes.append((R @ self.rotations[k])[:, :, 2])
+                origins.append(p)
+            R = R @ link[:, k]
+        out = {"link7_pos": p, "link7_quat": mat_to_quat(R)}
+        hand_pos = p + (R @ self.offsets[7]).squeeze(-1)
+        hand_rot = R @ self.rotations[7]
+        # Fingers slide along the hand's y, the right one mirrored (rotated 180 degrees about z).
+        mid = self.finger_base + torch.stack((0 * q[:, 7], 0.5 * (q[:, 7] - q[:, 8]), 0 * q[:, 7]), -1)
+        out["finger_mid"] = hand_pos + (hand_rot @ mid[..., None]).squeeze(-1)
+        out["grip"] = hand_pos + (hand_rot @ self.grip_offset).squeeze(-1)
+        if jacobian:
+            z, o = torch.stack(axes, -1), torch.stack(origins, -1)  # [N, 3, 7]
+            out["jac"] = torch.cat((torch.linalg.cross(z, out["grip"][:, :, None] - o, dim=1), z), 1)
+            out["hand_rot"] = hand_rot
+        return out
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -331,7 +393,7 @@ class StackEnv:
         obj_v = [m.joint(f"object{i}").dofadr[0] for i in range(self.num_objects)]
         self._obj_q_adr = torch.tensor(obj_q, device=dev)[:, None] + torch.arange(7, device=dev)
         self._obj_v_adr = torch.tensor(obj_v, device=dev)[:, None] + torch.arange(6, device=dev)
-        self._site = {n: m.site(n).id for n in ("hand", "left_finger", "right_finger")}
+        self.kinematics = PandaKinematics(m, dev)
         lo, hi = m.jnt_range[[m.joint(n).id for n in ROBOT_JOINTS]].T
         self.q_low = torch.tensor(lo, dtype=torch.float32, device=dev)
         self.q_high = torch.tensor(hi, dtype=torch.float32, device=dev)
@@ -360,14 +422,15 @@ class StackEnv:
     # -- state read-out -------------------------------------------------------------------------------
     def _read_state(self) -> dict:
         p = self.physics
+        q = p.qpos[:, self._q_adr]
+        kin = self.kinematics(q)
         obj_q = p.qpos[:, self._obj_q_adr]  # [N, K, 7]
         obj_v = p.qvel[:, self._obj_v_adr]  # [N, K, 6]: world linear, body-frame angular velocity
         obj_quat = obj_q[..., 3:]
         return {
-            "q": p.qpos[:, self._q_adr], "dq": p.qvel[:, self._dq_adr],
-            "hand_pos": p.site_xpos[:, self._site["hand"]], "hand_quat": p.site_xquat[:, self._site["hand"]],
-            # "finger midpoint" of the release: the mean of the two finger bodies' origins
-            "ee": 0.5 * (p.site_xpos[:, self._site["left_finger"]] + p.site_xpos[:, self._site["right_finger"]]),
+            "q": q, "dq": p.qvel[:, self._dq_adr],
+            # release: observed "hand" = link7; "finger midpoint" = the mean of the finger bodies' origins
+            "hand_pos": kin["link7_pos"], "hand_quat": kin["link7_quat"], "ee": kin["finger_mid"],
             "obj_pos": obj_q[..., :3], "obj_quat": obj_quat,
             "obj_linvel": obj_v[..., :3], "obj_angvel": quat_rotate(obj_quat, obj_v[..., 3:]),
         }
@@ -614,48 +677,9 @@ class StackEnv:
 # ---------------------------------------------------------------------------------------------------
 # 5. The scripted stacker: proof that the world is solvable and that success detection is right
 # ---------------------------------------------------------------------------------------------------
-def _quat_to_mat(q: torch.Tensor) -> torch.Tensor:
-    w, x, y, z = q.unbind(-1)
-    return torch.stack((1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-                        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-                        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)), -1).reshape(q.shape[:-1] + (3, 3))
-
-
 def _rot_z(a: torch.Tensor) -> torch.Tensor:
     c, s, o, i = torch.cos(a), torch.sin(a), torch.zeros_like(a), torch.ones_like(a)
     return torch.stack((c, -s, o, s, c, o, o, o, i), -1).reshape(a.shape + (3, 3))
-
-
-class PandaKinematics:
-    """Forward kinematics and the grip-point Jacobian of the arm, in torch, read from the MjModel."""
-
-    GRIP_OFFSET = 0.0584 + 0.0415  # hand origin to the finger pads' centre (franka_scene.xml)
-
-    def __init__(self, model: mujoco.MjModel, device):
-        chain = [f"link{i}" for i in range(1, 8)] + ["hand"]
-        f = lambda a: torch.tensor(np.asarray(a), dtype=torch.float32, device=device)  # noqa: E731
-        self.base = f(model.body("link0").pos)
-        self.offsets = f([model.body(b).pos for b in chain])
-        self.rotations = _quat_to_mat(f([model.body(b).quat for b in chain]))
-
-    def __call__(self, q_arm: torch.Tensor):
-        """q_arm [N, 7] -> grip point [N, 3], hand rotation [N, 3, 3], Jacobian [N, 6, 7]."""
-        n = q_arm.shape[0]
-        R = torch.eye(3, device=q_arm.device).expand(n, 3, 3)
-        p = self.base.expand(n, 3)
-        axes, origins = [], []
-        for i in range(7):
-            p = p + (R @ self.offsets[i])
-            R = R @ self.rotations[i]
-            axes.append(R[:, :, 2])
-            origins.append(p)
-            R = R @ _rot_z(q_arm[:, i])
-        p = p + R @ self.offsets[7]
-        R = R @ self.rotations[7]
-        grip = p + R[:, :, 2] * self.GRIP_OFFSET
-        z, o = torch.stack(axes, -1), torch.stack(origins, -1)  # [N, 3, 7]
-        jac = torch.cat((torch.linalg.cross(z, grip[:, :, None] - o, dim=1), z), 1)
-        return grip, R, jac
 
 
 class ScriptedStacker:
@@ -676,7 +700,6 @@ class ScriptedStacker:
 
     def __init__(self, env: StackEnv):
         self.env, dev = env, env.device
-        self.kin = PandaKinematics(env.model, dev)
         self.phase = torch.zeros(env.num_envs, dtype=torch.long, device=dev)
         self.k = torch.zeros_like(self.phase)  # tower position being built
         self.timer = torch.zeros_like(self.phase)
@@ -697,7 +720,8 @@ class ScriptedStacker:
         obj_id = env.order[rows, k]
         obj = st["obj_pos"][rows, obj_id]
         slot = env._slots()[rows, k]
-        grip, R, jac = self.kin(st["q"][:, :7])
+        kin = env.kinematics(st["q"], jacobian=True)
+        grip, R, jac = kin["grip"], kin["hand_rot"], kin["jac"]
         up = torch.tensor([0.0, 0.0, 1.0], device=env.device)
         ph = self.phase
         self.timer += 1
@@ -836,8 +860,11 @@ class Bench:
     """Environment steps per second (random actions, full observation and reward) against the bare
     physics rate of the same model, same substeps and threads, measured in the same run."""
 
-    num_envs: list[int] = (64, 256, 1024)
+    num_envs: tuple[int, ...] = (64, 256, 1024)
     steps: int = 100
+    """control steps per measurement (below the episode length: no resets inside)"""
+    repeats: int = 3
+    """alternating env / raw measurements from the same state; the best of each is kept"""
     backend: Literal["cpu", "warp"] = "cpu"
     device: str = "cpu"
     nthread: int = 0
@@ -857,21 +884,32 @@ def bench(args: Bench) -> None:
     print(f"{'num_envs':>9} {'env steps/s':>12} {'raw physics env-steps/s':>24} {'ratio':>6}")
     ratios = {}
     for n in args.num_envs:
-        env = StackEnv(n, 3, seed=0, backend=args.backend, device=args.device, nthread=args.nthread)
+        env = StackEnv(n, 3, seed=0, backend=args.backend, device=args.device, nthread=args.nthread,
+                       episode_length=args.steps + 1)
         env.reset()
         actions = 2 * torch.rand(args.steps, n, 9, device=env.device) - 1
         env.step(actions[0])  # warm-up (and Warp's kernel compilation)
-        t0 = time.perf_counter()
-        for a in actions:
-            env.step(a)
-        _sync(env.device)
-        env_rate = n * args.steps / (time.perf_counter() - t0)
-        substeps = env.physics.substeps
-        t0 = time.perf_counter()
-        for _ in range(args.steps):
-            env.physics.raw_step(substeps)
-        _sync(env.device)
-        raw_rate = n * args.steps / (time.perf_counter() - t0)
+        start = env.state_dict()
+        controls = [None] * args.steps
+
+        def run_env():
+            for i, a in enumerate(actions):
+                env.step(a)
+                controls[i] = env.targets  # a new tensor each step, no copy
+
+        def run_raw():  # the same physics from the same state with the same controls, nothing else
+            for ctrl in controls:
+                env.physics.raw_step(env.physics.substeps, ctrl)
+
+        best = {run_env: math.inf, run_raw: math.inf}
+        for _ in range(args.repeats):  # alternate, keep the best of each: the machines here are noisy
+            for fn in (run_env, run_raw):
+                env.load_state_dict(start)
+                t0 = time.perf_counter()
+                fn()
+                _sync(env.device)
+                best[fn] = min(best[fn], time.perf_counter() - t0)
+        env_rate, raw_rate = n * args.steps / best[run_env], n * args.steps / best[run_raw]
         ratios[n] = env_rate / raw_rate
         print(f"{n:>9} {env_rate:>12,.0f} {raw_rate:>24,.0f} {ratios[n]:>6.2f}")
     key = 256 if 256 in ratios else args.num_envs[-1]

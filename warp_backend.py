@@ -258,8 +258,10 @@ class WarpPhysics:
         self._launch(self._step_graph)
         return self._unstable.clone()
 
-    def raw_step(self, nstep: int) -> None:
-        """Bare physics stepping (`nstep` mjw.step calls, the last ctrl held), for the benchmark."""
+    def raw_step(self, nstep: int, ctrl: torch.Tensor | None = None) -> None:
+        """Bare physics stepping (`nstep` mjw.step calls holding `ctrl`, or the last ctrl), for the benchmark."""
+        if ctrl is not None:
+            self._ctrl.copy_(ctrl)
         if nstep not in self._raw_graphs:
             self._raw_graphs[nstep] = self._capture(lambda: [mjw.step(self.m, self.d) for _ in range(nstep)])
         self._launch(self._raw_graphs[nstep])
