@@ -863,8 +863,8 @@ class Bench:
     num_envs: tuple[int, ...] = (64, 256, 1024)
     steps: int = 100
     """control steps per measurement (below the episode length: no resets inside)"""
-    repeats: int = 3
-    """alternating env / raw measurements from the same state; the best of each is kept"""
+    repeats: int = 5
+    """env / raw measurement pairs from the same state; rates and the ratio are medians over pairs"""
     backend: Literal["cpu", "warp"] = "cpu"
     device: str = "cpu"
     nthread: int = 0
@@ -901,16 +901,16 @@ def bench(args: Bench) -> None:
             for ctrl in controls:
                 env.physics.raw_step(env.physics.substeps, ctrl)
 
-        best = {run_env: math.inf, run_raw: math.inf}
-        for _ in range(args.repeats):  # alternate, keep the best of each: the machines here are noisy
+        seconds = {run_env: [], run_raw: []}
+        for _ in range(args.repeats):  # back-to-back pairs: the machines here drift by 2x within a minute
             for fn in (run_env, run_raw):
                 env.load_state_dict(start)
                 t0 = time.perf_counter()
                 fn()
                 _sync(env.device)
-                best[fn] = min(best[fn], time.perf_counter() - t0)
-        env_rate, raw_rate = n * args.steps / best[run_env], n * args.steps / best[run_raw]
-        ratios[n] = env_rate / raw_rate
+                seconds[fn].append(time.perf_counter() - t0)
+        env_rate, raw_rate = (n * args.steps / float(np.median(seconds[f])) for f in (run_env, run_raw))
+        ratios[n] = float(np.median(np.array(seconds[run_raw]) / np.array(seconds[run_env])))  # median of pairs
         print(f"{n:>9} {env_rate:>12,.0f} {raw_rate:>24,.0f} {ratios[n]:>6.2f}")
     key = 256 if 256 in ratios else args.num_envs[-1]
     print(f"env/raw physics ratio at {key} envs: {ratios[key]:.2f}")
