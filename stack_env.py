@@ -737,7 +737,7 @@ class ScriptedStacker:
         way = {
             self.APPROACH: funnel(obj[:, :2], obj[:, 2] + 0.006, obj[:, 2] + self.HOVER),
             self.DESCEND: obj + 0.006 * up,
-            self.CLOSE: self.hold_at,
+            self.CLOSE: obj + 0.006 * up,
             self.LIFT: torch.cat((self.hold_at[:, :2], carry_z[:, None]), 1),
             self.CARRY: funnel(slot[:, :2] + self.grip_to_object[:, :2], slot[:, 2] + self.grip_to_object[:, 2] + 0.004, carry_z),
             self.LOWER: slot + self.grip_to_object + 0.004 * up,
@@ -755,14 +755,14 @@ class ScriptedStacker:
         slow = st["dq"][:, :7].abs().amax(1) < 0.3
         fingers = st["q"][:, 7:].sum(1)
         nxt = ph.clone()
-        nxt = torch.where((ph == self.APPROACH) & near(0.006, 0.008), self.CLOSE, nxt)
+        nxt = torch.where((ph == self.APPROACH) & near(0.006, 0.012), self.CLOSE, nxt)
         nxt = torch.where((ph == self.DESCEND) & (near(0.006, 0.006) | (self.timer > 30)), self.CLOSE, nxt)
-        nxt = torch.where((ph == self.CLOSE) & (self.timer > 4) & (fingers < 2 * env._h + 0.004), self.LIFT, nxt)
+        nxt = torch.where((ph == self.CLOSE) & (self.timer > 2) & (fingers < 2 * env._h + 0.004), self.LIFT, nxt)
         clear = obj[:, 2] > TABLE_TOP + 3 * env._h  # above the objects standing on the table
         nxt = torch.where((ph == self.LIFT) & clear, self.CARRY, nxt)
         nxt = torch.where((ph == self.CARRY) & near(0.006, 0.01), self.LOWER, nxt)
         nxt = torch.where((ph == self.LOWER) & ((near(0.005, 0.005) & slow) | (self.timer > 8)), self.RELEASE, nxt)
-        nxt = torch.where((ph == self.RELEASE) & (self.timer > 2) & (fingers > 2 * env._h + 0.008), self.RETREAT, nxt)
+        nxt = torch.where((ph == self.RELEASE) & (fingers > 2 * env._h + 0.012), self.RETREAT, nxt)
         retreated = (ph == self.RETREAT) & (grip[:, 2] > obj[:, 2] + env._h + 0.025)
         last = self.k + 1 >= env.active_objects
         nxt = torch.where(retreated & last, self.DONE, nxt)
