@@ -216,27 +216,20 @@ def make_physics(backend: str, model, num_envs: int, substeps: int, nthread: int
 # ---------------------------------------------------------------------------------------------------
 # Small quaternion helpers (MuJoCo's (w, x, y, z) convention), batched over leading dimensions.
 # ---------------------------------------------------------------------------------------------------
-def quat_mul(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    aw, ax, ay, az = a.unbind(-1)
-    bw, bx, by, bz = b.unbind(-1)
-    return torch.stack((aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
-                        aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw), -1)
-
-
-def quat_conj(q: torch.Tensor) -> torch.Tensor:
-    return q * q.new_tensor([1.0, -1.0, -1.0, -1.0])
-
-
 def quat_rotate(q: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
     w, xyz = q[..., :1], q[..., 1:]
     t = 2.0 * torch.linalg.cross(xyz, v, dim=-1)
     return v + w * t + torch.linalg.cross(xyz, t, dim=-1)
 
 
-def orientation_error(desired: torch.Tensor, current: torch.Tensor) -> torch.Tensor:
-    """Vector part of desired * conj(current), sign-fixed so that it is the short rotation."""
-    q = quat_mul(desired, quat_conj(current))
-    return q[..., 1:] * torch.where(q[..., :1] < 0, -1.0, 1.0)
+def pointing_down_error(R: torch.Tensor) -> torch.Tensor:
+    """The release's orientation error of the hand, L1 of the vector part of q_down * conj(q), where
+    q_down = (0, 1, 0, 0) is 180 degrees about x (link7 pointing straight down) and q = (w, x, y, z) is
+    the hand's orientation. That vector part is (w, z, -y) up to sign, so the L1 is |w| + |y| + |z|,
+    read here from the rotation matrix's diagonal (4 w^2 = 1 + r00 + r11 + r22, and so on)."""
+    r00, r11, r22 = R[..., 0, 0], R[..., 1, 1], R[..., 2, 2]
+    squares = torch.stack((1 + r00 + r11 + r22, 1 - r00 + r11 - r22, 1 - r00 - r11 + r22), -1)
+    return 0.5 * squares.clamp(min=0).sqrt().sum(-1)
 
 
 def quat_to_mat(q: torch.Tensor) -> torch.Tensor:
@@ -273,43 +266,53 @@ class PandaKinematics:
     def __init__(self, model: mujoco.MjModel, device):
         chain = [f"link{i}" for i in range(1, 8)] + ["hand"]
         f = lambda a: torch.tensor(np.asarray(a), dtype=torch.float32, device=device)  # noqa: E731
-        self.base_pos, self.base_rot = f(model.body("link0").pos), quat_to_mat(f(model.body("link0").quat))
-        self.offsets = f([model.body(b).pos for b in chain])[..., None]  # [8, 3, 1]
-        self.rotations = quat_to_mat(f([model.body(b).quat for b in chain]))  # [8, 3, 3]
+        frames = torch.zeros(9, 4, 4, device=device)  # homogeneous body frames: base (link0), link1..7, hand
+        frames[:, 3, 3] = 1
+        frames[:, :3, :3] = quat_to_mat(f([model.body(b).quat for b in ["link0"] + chain]))
+        frames[:, :3, 3] = f([model.body(b).pos for b in ["link0"] + chain])
+        self.base, self.links, self.hand = frames[0], frames[1:8], frames[8]
         self.finger_base = f(model.body("left_finger").pos)  # both fingers' origins, in the hand frame
-        self.grip_offset = f(model.body("left_finger").pos + model.geom("left_pad").pos * [0, 0, 1])[:, None]
+        grip = f(model.body("left_finger").pos + model.geom("left_pad").pos * [0, 0, 1])
+        self.grip_offset = torch.cat((grip, grip.new_ones(1)))[:, None]
 
     def __call__(self, q: torch.Tensor, jacobian: bool = False) -> dict:
-        """q [N, 9] (7 arm joints, 2 fingers) -> positions [N, 3], link7 quaternion [N, 4] (w >= 0)."""
+        """q [N, 9] (7 arm joints, 2 fingers) -> positions [N, 3], link7 rotation [N, 3, 3], and with
+        `jacobian` the hand rotation and the grip point's Jacobian [N, 6, 7]."""
         n = q.shape[0]
         c, s, o, i = torch.cos(q[:, :7]), torch.sin(q[:, :7]), torch.zeros_like(q[:, :7]), torch.ones_like(q[:, :7])
-        joint = torch.stack((c, -s, o, s, c, o, o, o, i), -1).reshape(n, 7, 3, 3)  # about each local z
-        link = self.rotations[:7] @ joint  # body frame, then its joint: [N, 7, 3, 3]
-        R, p = self.base_rot.expand(n, 3, 3), self.base_pos.expand(n, 3)
-        axes, origins = [], []
+        joint = torch.stack((c, -s, o, o, s, c, o, o, o, o, i, o, o, o, o, i), -1).reshape(n, 7, 4, 4)  # about z
+        link = self.links @ joint  # each body frame, then its joint: [N, 7, 4, 4]
+        T = self.base.expand(n, 4, 4)
+        frames = []
         for k in range(7):
-            p = p + (R @ self.offsets[k]).squeeze(-1)
-            if jacobian:
-                axes.append((R @ self.rotations[k])[:, :, 2])
-                origins.append(p)
-            R = R @ link[:, k]
-        out = {"link7_pos": p, "link7_quat": mat_to_quat(R)}
-        hand_pos = p + (R @ self.offsets[7]).squeeze(-1)
-        hand_rot = R @ self.rotations[7]
+            T = T @ link[:, k]
+            frames.append(T)  # joint k's axis is this frame's z, through its origin
+        out = {"link7_pos": T[:, :3, 3], "link7_rot": T[:, :3, :3]}
+        hand = T @ self.hand
         # Fingers slide along the hand's y, the right one mirrored (rotated 180 degrees about z).
         mid = self.finger_base + torch.stack((0 * q[:, 7], 0.5 * (q[:, 7] - q[:, 8]), 0 * q[:, 7]), -1)
-        out["finger_mid"] = hand_pos + (hand_rot @ mid[..., None]).squeeze(-1)
-        out["grip"] = hand_pos + (hand_rot @ self.grip_offset).squeeze(-1)
+        out["finger_mid"] = hand[:, :3, 3] + (hand[:, :3, :3] @ mid[..., None]).squeeze(-1)
+        out["grip"] = (hand @ self.grip_offset)[:, :3, 0]
         if jacobian:
-            z, o = torch.stack(axes, -1), torch.stack(origins, -1)  # [N, 3, 7]
+            F = torch.stack(frames, 1)  # [N, 7, 4, 4]
+            z, o = F[:, :, :3, 2].transpose(1, 2), F[:, :, :3, 3].transpose(1, 2)  # [N, 3, 7]
             out["jac"] = torch.cat((torch.linalg.cross(z, out["grip"][:, :, None] - o, dim=1), z), 1)
-            out["hand_rot"] = hand_rot
+            out["hand_rot"] = hand[:, :3, :3]
         return out
 
 
 # ---------------------------------------------------------------------------------------------------
 # 4. The environment
 # ---------------------------------------------------------------------------------------------------
+def _reader(adr: torch.Tensor):
+    """x[:, adr] for [N, n] state rows; a slice (no gather) when the addresses are consecutive."""
+    flat = adr.flatten()
+    if len(flat) > 1 and bool((flat.diff() == 1).all()):
+        start, end = int(flat[0]), int(flat[-1]) + 1
+        return lambda x: x[:, start:end].reshape(x.shape[0], *adr.shape)
+    return lambda x: x[:, adr]
+
+
 class StackEnv:
     """`num_envs` stacking scenes with the gymnasium vector-env conventions and same-step autoreset.
 
@@ -394,6 +397,8 @@ class StackEnv:
         self._obj_q_adr = torch.tensor(obj_q, device=dev)[:, None] + torch.arange(7, device=dev)
         self._obj_v_adr = torch.tensor(obj_v, device=dev)[:, None] + torch.arange(6, device=dev)
         self.kinematics = PandaKinematics(m, dev)
+        self._read_q, self._read_dq = _reader(self._q_adr), _reader(self._dq_adr)
+        self._read_obj_q, self._read_obj_v = _reader(self._obj_q_adr), _reader(self._obj_v_adr)
         lo, hi = m.jnt_range[[m.joint(n).id for n in ROBOT_JOINTS]].T
         self.q_low = torch.tensor(lo, dtype=torch.float32, device=dev)
         self.q_high = torch.tensor(hi, dtype=torch.float32, device=dev)
@@ -404,8 +409,10 @@ class StackEnv:
         self._cells = torch.stack(torch.meshgrid(grid_x, grid_y, indexing="ij"), -1).reshape(25, 2)
         self._h = object_half_height(self.shape)
         self._slot_height = 2 * self._h
-        # Reference hand orientation: link7 pointing straight down (180 deg about x), as in the release.
-        self._down = torch.tensor([0.0, 1.0, 0.0, 0.0], device=dev)
+        self._positions = torch.arange(self.num_objects, device=dev)  # tower positions 0..K-1
+        self._slot_offsets = torch.zeros(self.num_objects, 3, device=dev)
+        self._slot_offsets[:, 2] = self._positions * self._slot_height
+        self._all_active = torch.ones(self.num_envs, self.num_objects, dtype=torch.bool, device=dev)
 
     # -- curriculum -----------------------------------------------------------------------------------
     def set_active_objects(self, active_objects) -> None:
@@ -422,30 +429,28 @@ class StackEnv:
     # -- state read-out -------------------------------------------------------------------------------
     def _read_state(self) -> dict:
         p = self.physics
-        q = p.qpos[:, self._q_adr]
+        q = self._read_q(p.qpos)
         kin = self.kinematics(q)
-        obj_q = p.qpos[:, self._obj_q_adr]  # [N, K, 7]
-        obj_v = p.qvel[:, self._obj_v_adr]  # [N, K, 6]: world linear, body-frame angular velocity
+        obj_q = self._read_obj_q(p.qpos)  # [N, K, 7]
+        obj_v = self._read_obj_v(p.qvel)  # [N, K, 6]: world linear, body-frame angular velocity
         obj_quat = obj_q[..., 3:]
         return {
-            "q": q, "dq": p.qvel[:, self._dq_adr],
+            "q": q, "dq": self._read_dq(p.qvel),
             # release: observed "hand" = link7; "finger midpoint" = the mean of the finger bodies' origins
-            "hand_pos": kin["link7_pos"], "hand_quat": kin["link7_quat"], "ee": kin["finger_mid"],
+            "hand_pos": kin["link7_pos"], "hand_rot": kin["link7_rot"], "ee": kin["finger_mid"],
             "obj_pos": obj_q[..., :3], "obj_quat": obj_quat,
             "obj_linvel": obj_v[..., :3], "obj_angvel": quat_rotate(obj_quat, obj_v[..., 3:]),
         }
 
     def _slots(self) -> torch.Tensor:
         """Tower slot k of each env: goal + (0, 0, k * object height). [N, K, 3]"""
-        k = torch.arange(self.num_objects, device=self.device, dtype=torch.float32)
-        return self.goal[:, None, :] + torch.stack((0 * k, 0 * k, k * self._slot_height), -1)
+        return self.goal[:, None, :] + self._slot_offsets
 
     def _active_mask(self) -> torch.Tensor:
         """[N, K] by tower position: which positions are active in this episode's stage."""
-        k = torch.arange(self.num_objects, device=self.device)
         if self.reward_mode == "absolute":
-            return torch.ones(self.num_envs, self.num_objects, dtype=torch.bool, device=self.device)
-        return k[None, :] < self.active_objects[:, None]
+            return self._all_active
+        return self._positions < self.active_objects[:, None]
 
     def _current_position(self, active: torch.Tensor) -> torch.Tensor:
         """Tower position of the current object: the first active one whose sub-goal is not yet achieved."""
@@ -464,7 +469,7 @@ class StackEnv:
         current = self.order.gather(1, self._current_position(self._active_mask())[:, None])
         parts = [q_scaled, 0.1 * st["dq"], st["hand_pos"], objects.flatten(1), self.goal, current.float()]
         if self.random_orientation:
-            parts.append(st["hand_quat"])
+            parts.append(mat_to_quat(st["hand_rot"]))
         return torch.cat(parts, -1)
 
     # -- the reward: every term of the paper's Table "Reward function set", named, gated or absolute ----
@@ -507,7 +512,7 @@ class StackEnv:
             "ee_to_box": -ee_to_box,
             "action_penalty": -((action ** 2).sum(1) + ((q - q_ref) ** 2).sum(1)),
             "touching_table": -(st["ee"][:, 2] <= TABLE_TOP + TOUCH_TABLE_MARGIN).float(),
-            "orientation": -orientation_error(self._down, st["hand_quat"]).abs().sum(1),
+            "orientation": -pointing_down_error(st["hand_rot"]),
             "grasp": near_current.float(),
         }
         terms = {k: self.reward_scales[k] * v for k, v in raw.items()}
