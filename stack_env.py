@@ -384,7 +384,6 @@ class StackEnv:
         self.set_active_objects(self.active_objects)
         self._episode_return = zeros(N)
         self._episode_terms = {k: zeros(N) for k in self.reward_scales}
-        self._last_action = zeros(N, 9)
         self._obs = zeros(N, self.obs_dim)
 
     # -- indices into the physics state ---------------------------------------------------------------
@@ -591,7 +590,8 @@ class StackEnv:
         a = torch.as_tensor(actions, dtype=torch.float32, device=self.device)
         if a.shape != (self.num_envs, 9):
             raise ValueError(f"actions have shape {tuple(a.shape)}; expected ({self.num_envs}, 9)")
-        a = torch.nan_to_num(a, nan=0.0).clamp(-1.0, 1.0)
+        bad_actions = ~torch.isfinite(a).all(1)  # a NaN action is zeroed, and counted in infos
+        a = torch.nan_to_num(a, nan=0.0, posinf=1.0, neginf=-1.0).clamp(-1.0, 1.0)
         self.targets = torch.minimum(torch.maximum(self.targets + self._speed * CONTROL_DT * ACTION_SCALE * a,
                                                    self.q_low), self.q_high)
         unstable = self.physics.step(self.targets)
@@ -618,6 +618,7 @@ class StackEnv:
         done = terminated | truncated
         infos = self._step_infos(st, terms, placed, done, success, unstable)
         infos["final_obs"] = obs
+        infos["nan_actions"] = int(bad_actions.sum())
         done_ids = done.nonzero().squeeze(1)
         if len(done_ids):
             self._reset_envs(done_ids)
@@ -656,7 +657,7 @@ class StackEnv:
 
     # -- checkpointing: resuming a run continues the very same episodes ------------------------------
     _STATE = ("targets", "goal", "order", "ever_placed", "q_initial", "t", "active_objects", "_pending_active",
-              "_episode_return", "_last_action", "_obs")
+              "_episode_return", "_obs")
 
     def state_dict(self) -> dict:
         return {"physics": self.physics.state_dict(), "rng": self._rng.get_state(),

@@ -739,3 +739,15 @@ def test_state_dict_resumes_the_same_episodes():
         assert torch.equal(term_a, term_b) and torch.equal(trunc_a, trunc_b)
     with pytest.raises(ValueError, match="num_envs"):
         StackEnv(2, 3, seed=0).load_state_dict(a.state_dict())
+
+
+def test_nan_actions_are_zeroed_and_counted():
+    env = StackEnv(2, 3, seed=0)
+    env.reset()
+    actions = torch.zeros(2, 9)
+    actions[1, 3] = float("nan")
+    before = env.targets.clone()
+    obs, reward, *_, infos = env.step(actions)
+    assert infos["nan_actions"] == 1
+    assert torch.isfinite(obs).all() and torch.isfinite(reward).all()
+    assert torch.equal(env.targets, before)  # the NaN moved nothing, like a zero action
