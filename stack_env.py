@@ -171,9 +171,9 @@ class CpuPhysics:
             failed[np.asarray(e.ids)] = True
         self._refresh()
         # The scene disables MuJoCo's own auto-reset, so a diverged env keeps its NaN and shows here.
-        bad_state = ~(torch.isfinite(self.qpos).all(1) & torch.isfinite(self.qvel).all(1))
-        bad_state |= self.qvel.abs().amax(1) > self.MAX_QVEL
-        return bad_state | torch.from_numpy(failed)
+        # One comparison catches NaN (compares false), inf and absurd speeds alike.
+        ok = (self.qvel.abs().amax(1) <= self.MAX_QVEL) & (self.qpos.abs().amax(1) < math.inf)
+        return ~ok | torch.from_numpy(failed)
 
     def raw_step(self, nstep: int, ctrl: torch.Tensor | None = None) -> None:
         """Bare physics stepping (holding `ctrl`), nothing else: the benchmark's reference rate."""
@@ -383,7 +383,7 @@ class StackEnv:
         self._pending_active = self.active_objects.clone()
         self.set_active_objects(self.active_objects)
         self._episode_return = zeros(N)
-        self._episode_terms = {k: zeros(N) for k in self.reward_scales}
+        self._episode_terms = zeros(N, len(self.reward_scales))  # per-term sums, columns as reward_scales
         self._obs = zeros(N, self.obs_dim)
 
     # -- indices into the physics state ---------------------------------------------------------------
@@ -514,8 +514,9 @@ class StackEnv:
             "orientation": -pointing_down_error(st["hand_rot"]),
             "grasp": near_current.float(),
         }
-        terms = {k: self.reward_scales[k] * v for k, v in raw.items()}
-        return terms, placed, new_sub_goals, success
+        scales = torch.tensor([self.reward_scales[k] for k in raw], device=self.device)  # edits take effect
+        weighted = torch.stack(tuple(raw.values()), 1) * scales  # [N, terms]: one op, not one per term
+        return dict(zip(raw, weighted.unbind(1))), placed, new_sub_goals, success
 
     def _dist(self, d: torch.Tensor) -> torch.Tensor:
         return d.abs().sum(-1) if self.distance == "l1" else (d ** 2).sum(-1)
@@ -575,8 +576,7 @@ class StackEnv:
         self.ever_placed[ids] = False
         self.t[ids] = 0
         self._episode_return[ids] = 0
-        for v in self._episode_terms.values():
-            v[ids] = 0
+        self._episode_terms[ids] = 0
 
     def reset(self, seed: int | None = None, options: dict | None = None):
         if seed is not None:
@@ -598,23 +598,24 @@ class StackEnv:
         self.t += 1
         st = self._read_state()
         terms, placed, new_sub_goals, success = self.compute_reward(st, a)
-        reward = sum(terms.values())
+        term_matrix = torch.stack(tuple(terms.values()), 1)
+        reward = term_matrix.sum(1)
         obs = self._observe(st)
-        unstable |= ~torch.isfinite(obs).all(1) | ~torch.isfinite(reward)
+        unstable |= ~(obs.abs().amax(1) + reward.abs() < math.inf)  # NaN compares false
         # A diverged simulation: this step is dropped (zero reward, the last good observation) and the
         # env restarts; it counts as a truncation so the trainer bootstraps rather than learns a crash.
         if unstable.any():
             obs = torch.where(unstable[:, None], self._obs, obs)
             reward = torch.where(unstable, 0.0, reward)
-            terms = {k: torch.where(unstable, 0.0, v) for k, v in terms.items()}
+            term_matrix = torch.where(unstable[:, None], 0.0, term_matrix)
+            terms = dict(zip(terms, term_matrix.unbind(1)))
             success &= ~unstable
             new_sub_goals &= ~unstable[:, None]
         self.ever_placed |= new_sub_goals
         terminated = success
         truncated = ~terminated & ((self.t >= self.episode_length) | unstable)
         self._episode_return += reward
-        for k, v in terms.items():
-            self._episode_terms[k] += v
+        self._episode_terms += term_matrix
         done = terminated | truncated
         infos = self._step_infos(st, terms, placed, done, success, unstable)
         infos["final_obs"] = obs
@@ -638,7 +639,7 @@ class StackEnv:
                    "placed": placed.sum(1).float()}
         episode = {"r": self._episode_return.clone(), "l": self.t.float(), "success": success.float(),
                    "stage": self.active_objects.float(), "ee_to_object": ee_to_object}
-        episode.update({f"reward/{k}": v.clone() for k, v in self._episode_terms.items()})
+        episode.update(zip((f"reward/{k}" for k in self.reward_scales), self._episode_terms.clone().unbind(1)))
         return {"_final_obs": done, "episode": episode, "_episode": done, "reward_terms": terms,
                 "sim_resets": int(unstable.sum()), "metrics": metrics}
 
@@ -662,7 +663,7 @@ class StackEnv:
     def state_dict(self) -> dict:
         return {"physics": self.physics.state_dict(), "rng": self._rng.get_state(),
                 "episode_length": self.episode_length,
-                "episode_terms": {k: v.clone() for k, v in self._episode_terms.items()},
+                "episode_terms": self._episode_terms.clone(),
                 **{k: getattr(self, k).clone() for k in self._STATE}}
 
     def load_state_dict(self, state: dict) -> None:
@@ -671,7 +672,7 @@ class StackEnv:
                 raise ValueError(f"state {k!r} has shape {tuple(state[k].shape)}; this env needs "
                                  f"{tuple(getattr(self, k).shape)} (num_envs and num_objects must match)")
             setattr(self, k, state[k].to(self.device).clone())
-        self._episode_terms = {k: v.to(self.device).clone() for k, v in state["episode_terms"].items()}
+        self._episode_terms = state["episode_terms"].to(self.device).clone()
         self.episode_length = state["episode_length"]
         self._rng.set_state(state["rng"])
         self.physics.load_state_dict(state["physics"])
