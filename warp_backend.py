@@ -2,8 +2,9 @@
 
 Every world is one environment. The state lives in mujoco_warp's Data arrays; `qpos`, `qvel`, `site_xpos`
 and `site_xquat` are torch views of them (wp.to_torch shares the memory), so observation and reward code
-reads them on the device with no copy and no host round trip. One control step (write ctrl, `substeps`
-physics steps, kinematics at the new state, site quaternions, divergence flags) is recorded once as a
+reads them on the device with no copy and no host round trip (StackEnv itself needs only qpos and qvel;
+the robot's poses come from its torch kinematics). One control step (write ctrl, `substeps` physics
+steps, divergence flags) is recorded once as a
 Warp graph and replayed: a CUDA graph on a GPU, a Warp CPU graph on the CPU (Warp 1.19 records CPU
 graphs too, which removes the Python launch overhead there: ~10 ms -> ~0.1 ms per step for a toy model).
 
@@ -195,8 +196,8 @@ class WarpPhysics:
         self.d.overflow.zero_()
         for _ in range(self.substeps):
             mjw.step(self.m, self.d)
-        # mj_step leaves positions/contacts at the start of its last step; refresh them at the new state.
-        self._record_refresh()
+        # No kinematics pass here: StackEnv computes the robot's poses from qpos itself, so site_xpos and
+        # site_xquat after a step are MuJoCo's, from the start of the last substep (current after reset()).
         wp.launch(_unstable_kernel, dim=self.num_envs,
                   inputs=[self.d.qpos, self.d.qvel, self.d.overflow, int(mjw.OverflowType.ALL & ~_CONVERGENCE),
                           self.max_qvel], outputs=[self._unstable_wp])
