@@ -68,6 +68,8 @@ class Args:
     """evaluate this checkpoint (deterministic actions) instead of training"""
     episodes: int = 100
     """episodes per number of active objects in --eval"""
+    eval_stages: Optional[tuple[int, ...]] = None
+    """with --eval: the numbers of active objects to evaluate (default: every one, 1 to --num-objects)"""
     video: Optional[str] = None
     """with --eval: write an mp4 of env 0 (front camera), one episode per number of active objects"""
     bench: bool = False
@@ -85,8 +87,12 @@ class Args:
     """object shapes (paper, Increasing complexity: L, T and I tetrominoes)"""
     random_orientation: bool = False
     """random initial yaw of the objects, with the hand quaternion in the observation (paper, RandOr row)"""
-    grasp_scale: Optional[float] = None
-    """lambda of the grasp reward term (None: the env's default, 0 for cubes, 2 for tetrominoes)"""
+    grasp_scale: Optional[float] = 5.0
+    """lambda of the grasp term; CPU preset 5 (None: the paper's, 0 for cubes and 2 for tetrominoes)"""
+    touching_table_scale: Optional[float] = 1.0
+    """lambda of the touching-table penalty; CPU preset 1 (None: the paper's 5)"""
+    reward_scales: dict[str, float] = dataclasses.field(default_factory=dict)
+    """other reward lambdas overridden by term name, e.g. --reward-scales ee_to_box 10 (default: the paper's)"""
     distance: Literal["l1", "l2sq"] = "l1"
     """distance in the dense terms: l1 (the release) or l2sq (the paper's text)"""
     start_noise: Literal["release", "paper"] = "release"
@@ -128,8 +134,8 @@ class Args:
     round(H * num_envs / minibatch_size) near-equal minibatches (256 x 150 / 3200 = 12)"""
     update_epochs: int = 8
     """mini-epochs over each rollout"""
-    gamma: float = 0.99
-    """discount factor (paper Table A2)"""
+    gamma: float = 0.95
+    """discount factor; CPU preset 0.95 (the release: 0.99, paper Table A2)"""
     gae_lambda: float = 0.95
     """GAE lambda (paper Table A2: GAE tau)"""
     reward_scale: float = 0.01
@@ -142,6 +148,8 @@ class Args:
     """critic coefficient (rl_games critic_coef)"""
     ent_coef: float = 0.0
     """entropy coefficient"""
+    init_logstd: float = 0.0
+    """initial log standard deviation of the Gaussian policy (the release: 0, i.e. std 1)"""
     bounds_loss_coef: float = 1e-4
     """penalty on action means outside [-1.1, 1.1] (rl_games bounds_loss_coef)"""
     max_grad_norm: float = 1.0
@@ -154,12 +162,16 @@ class Args:
     """running mean/std value normalisation (saved in checkpoints)"""
 
 
+# Where the CPU preset (the Args defaults) departs from the release's configuration; each departure was
+# measured at CPU scale (README, "CPU preset vs the paper"). The paper preset puts the release's values back.
+RELEASE_VALUES = dict(gamma=0.99, grasp_scale=None, touching_table_scale=None)  # None: the paper's lambdas
+
 # One source of truth for defaults: a preset is the Args above with a few fields replaced.
 PRESETS: dict[str, Args] = {
     "cpu": Args(),
-    # Paper scale (Table A2): 16384 envs, minibatch 32768, on a GPU physics backend.
+    # Paper scale (Table A2): 16384 envs, minibatch 32768, on a GPU physics backend, the release's PPO.
     "paper": dataclasses.replace(Args(), preset="paper", num_envs=16384, minibatch_size=32768,
-                                 backend="warp", total_timesteps=30_000_000_000),
+                                 backend="warp", total_timesteps=30_000_000_000, **RELEASE_VALUES),
 }
 
 # Paper Table 3 rows -> StackEnv keyword arguments (CONTRACTS.md).
@@ -215,6 +227,10 @@ def validate(args: Args) -> None:
         raise ValueError(f"--stage-threshold {args.stage_threshold}: must be in (0, 1]")
     if args.hidden is not None and (len(args.hidden) == 0 or min(args.hidden) < 1):
         raise ValueError(f"--hidden {args.hidden}: must be one or more positive layer widths")
+    for name in ("grasp", "touching_table"):
+        if name in args.reward_scales:
+            raise ValueError(f"--reward-scales {name} {args.reward_scales[name]}: set this lambda with "
+                             f"--{name.replace('_', '-')}-scale")
     if args.fixed_episode_length and args.horizon_curriculum == 0:
         raise ValueError("--fixed-episode-length needs --horizon-curriculum > 0")
     for stage in range(first_stage(args), last_stage(args) + 1):
@@ -229,8 +245,18 @@ def validate(args: Args) -> None:
                              f"{h} * {args.num_envs} = {h * args.num_envs} samples (stage {stage})")
     if args.eval is not None and args.resume is not None:
         raise ValueError("--eval and --resume exclude each other")
+    if args.eval_stages is not None:
+        allowed = range(1, args.num_objects + 1) if args.curriculum in STAGED_CURRICULA else [args.num_objects]
+        bad = [s for s in args.eval_stages if s not in allowed]
+        if args.eval is None or bad or not args.eval_stages:
+            raise ValueError(f"--eval-stages {' '.join(map(str, args.eval_stages))}: needs --eval PATH and numbers of "
+                             f"active objects from {', '.join(map(str, allowed))} (curriculum {args.curriculum})")
     if args.video is not None and args.eval is None:
         raise ValueError(f"--video {args.video} needs --eval PATH")
+    if args.video is not None:
+        video = Path(args.video)
+        if video.suffix.lower() not in (".mp4", ".gif") or not video.parent.resolve().is_dir():
+            raise ValueError(f"--video {args.video}: must end in .mp4 or .gif, in a folder that exists")
     if args.bench and (args.eval is not None or args.resume is not None):
         raise ValueError("--bench runs a fresh training; it excludes --eval and --resume")
     if args.plot is not None and not os.path.isdir(args.plot):
@@ -278,7 +304,11 @@ def parse_args(argv: Optional[list[str]] = None) -> Args:
     if checkpoint is not None:
         if not os.path.isfile(checkpoint):
             raise ValueError(f"checkpoint {checkpoint!r} does not exist")
-        saved = torch.load(checkpoint, map_location="cpu", weights_only=False)["args"]
+        ckpt = torch.load(checkpoint, map_location="cpu", weights_only=False)
+        if known.resume and ckpt.get("policy_only"):
+            raise ValueError(f"--resume {checkpoint}: a policy-only export (no optimiser or environment state) "
+                             f"can be evaluated with --eval, not resumed")
+        saved = ckpt["args"]
         saved = {k: v for k, v in saved.items() if k in {f.name for f in dataclasses.fields(Args)}}
         saved.update(resume=None, eval=None, video=None, bench=False)
         if saved.get("hidden") is not None:
@@ -381,7 +411,7 @@ class Agent(nn.Module):
     get_value and get_action_and_value return it denormalised. Normalisers are submodules (in state_dict)."""
 
     def __init__(self, obs_dim: int, action_space: gym.spaces.Space, hidden=(256, 256, 256),
-                 normalize_obs: bool = True, normalize_value: bool = True):
+                 normalize_obs: bool = True, normalize_value: bool = True, init_logstd: float = 0.0):
         super().__init__()
         layers, width = [], obs_dim
         for h in hidden:
@@ -393,7 +423,7 @@ class Agent(nn.Module):
         if self.continuous:
             act_dim = int(np.prod(action_space.shape))
             self.actor_mean = nn.Linear(width, act_dim)
-            self.actor_logstd = nn.Parameter(torch.zeros(act_dim))  # REFERENCE.md: log-std initialised at 0
+            self.actor_logstd = nn.Parameter(torch.full((act_dim,), float(init_logstd)))  # release: 0
         elif isinstance(action_space, gym.spaces.Discrete):
             self.actor_logits = nn.Linear(width, int(action_space.n))
         else:
@@ -608,8 +638,16 @@ def make_env(args: Args, num_envs: int, seed: int, device: str, nthread: int):
 
     return StackEnv(num_envs, num_objects=args.num_objects, seed=seed, shape=args.shapes,
                     random_orientation=args.random_orientation, episode_length=episode_length_for(args, 1),
-                    grasp_scale=args.grasp_scale, distance=args.distance, start_noise=args.start_noise,
+                    grasp_scale=args.grasp_scale, reward_scales=reward_overrides(args), distance=args.distance, start_noise=args.start_noise,
                     backend=args.backend, device=device, nthread=nthread, **CURRICULA[args.curriculum])
+
+
+def reward_overrides(args: Args) -> dict[str, float]:
+    """The lambdas that differ from the paper's (the grasp lambda travels as its own argument)."""
+    out = dict(args.reward_scales)
+    if args.touching_table_scale is not None:
+        out["touching_table"] = args.touching_table_scale
+    return out
 
 
 EnvFn = Callable[..., object]
@@ -804,6 +842,13 @@ class Run:
                          "best_score": list(self.best_score), "world_size": self.world, "ranks": ranks}, path)
 
 
+def save_policy(run: Run, path: Path, success_window: float) -> None:
+    """What --eval needs and nothing more (no optimiser, no env state): weights, normalisers, args, stage."""
+    save_atomic({"args": asdict(run.args), "agent": run.agent.state_dict(), "policy_only": True,
+                 "curriculum": {"stage": run.curriculum.stage, "successes": []}, "global_step": run.global_step,
+                 "elapsed": run.elapsed, "success_window": success_window}, path)
+
+
 def make_run(args: Args, env_fn: EnvFn, rank: int, world: int, local_rank: int) -> Run:
     """Seeded env, agent, optimiser and curriculum; restored from args.resume if given."""
     random.seed(args.seed + rank)
@@ -814,7 +859,8 @@ def make_run(args: Args, env_fn: EnvFn, rank: int, world: int, local_rank: int) 
                  nthread=cpu_share(args.env_threads))
     device = torch.device(env.device)
     agent = Agent(env.obs_dim, env.single_action_space, hidden=default_hidden(args),
-                  normalize_obs=args.normalize_obs, normalize_value=args.normalize_value).to(device)
+                  normalize_obs=args.normalize_obs, normalize_value=args.normalize_value,
+                  init_logstd=args.init_logstd).to(device)
     # fused: one kernel for the whole parameter update (about 10 % of the update's time on 2 CPU cores)
     optimizer = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-8, fused=True)
     torch.manual_seed(args.seed + rank)  # per-rank action sampling from here on
@@ -855,14 +901,36 @@ def restore_rank_state(ckpt: dict, rank: int, world: int, env, device: torch.dev
     return state["next_obs"].to(device)
 
 
+def run_dir_for(args: Args) -> Path:
+    """The checkpoint's directory when resuming; else runs/<run name> (automatic names are unique)."""
+    if args.resume:
+        return Path(args.resume).parent
+    if args.run_name:
+        return Path(args.runs_dir) / args.run_name
+    return Path(args.runs_dir) / f"{args.exp_name}__{args.curriculum}__{args.seed}__{time.strftime('%Y%m%d-%H%M%S')}_{os.getpid()}"
+
+
+def check_run_dir(args: Args) -> None:
+    """A run directory belongs to one run: refuse to start a new run in one that holds a run already."""
+    if args.resume or args.bench:
+        return
+    run_dir = run_dir_for(args)
+    if run_dir.exists() and not run_dir.is_dir():
+        raise ValueError(f"--runs-dir/--run-name: {run_dir} exists and is not a directory")
+    held = sorted(p.name for p in run_dir.glob("*") if p.suffix == ".pt" or p.name.startswith("events.out"))
+    if held:
+        raise ValueError(f"{run_dir} already holds a run ({', '.join(held[:3])}); choose another --run-name, or "
+                         f"continue it with --resume {run_dir / 'last.pt'}")
+
+
 def open_run_dir(args: Args, world: int, global_step: int):
     """runs/<run name>/ (the checkpoint's directory when resuming) and its TensorBoard writer."""
     from torch.utils.tensorboard import SummaryWriter
 
-    run_dir = Path(args.resume).parent if args.resume else Path(args.runs_dir) / (
-        args.run_name or f"{args.exp_name}__{args.curriculum}__{args.seed}__{int(time.time())}")
+    run_dir = run_dir_for(args)
     run_dir.mkdir(parents=True, exist_ok=True)
-    writer = SummaryWriter(str(run_dir), purge_step=global_step if args.resume else None)
+    # purge what a run logged after its checkpoint (the checkpoint's own step stays)
+    writer = SummaryWriter(str(run_dir), purge_step=global_step + 1 if args.resume else None)
     writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" +
                     "\n".join(f"|{k}|{v}|" for k, v in asdict(args).items()) + f"\n|world_size|{world}|")
     return run_dir, writer
@@ -924,9 +992,17 @@ def train(args: Args, env_fn: EnvFn = make_env) -> dict:
     if args.num_envs % world or args.minibatch_size % world:
         raise ValueError(f"--num-envs {args.num_envs} and --minibatch-size {args.minibatch_size} must be "
                          f"divisible by the number of processes ({world})")
+    if rank == 0:
+        check_run_dir(args)
     torch.set_num_threads(cpu_share(args.torch_threads))
     run = make_run(args, env_fn, rank, world, local_rank)
     device = run.obs.device
+    if args.resume and run.global_step >= args.total_timesteps:
+        if rank == 0:
+            print(f"[ppo] {args.resume} finished at {run.global_step:,} of --total-timesteps "
+                  f"{args.total_timesteps:,} steps: nothing to do; extend it with --resume {args.resume} "
+                  f"--total-timesteps N (N > {run.global_step:,})")
+        return {"agent": run.agent, "curriculum": run.curriculum, "history": [], "run_dir": None, "bench": None}
     run_dir, writer = open_run_dir(args, world, run.global_step) if rank == 0 and not args.bench else (None, None)
     total = args.total_timesteps
     if args.bench:  # one warm-up update, then bench_updates timed ones
@@ -957,6 +1033,8 @@ def train(args: Args, env_fn: EnvFn = make_env) -> dict:
             if not args.bench and r["window_full"] and (r["stage"], r["success_window"]) > run.best_score:
                 run.best_score = (r["stage"], r["success_window"])  # best by success at the highest stage
                 run.save(run_dir / "best.pt" if run_dir else None)  # before an advance: its stage is r["stage"]
+                if run_dir is not None:  # small policy-only copy of the best policy of each stage
+                    save_policy(run, run_dir / f"policy_stage{r['stage']}.pt", r["success_window"])
             r["next_stage"] = advance_curriculum(run)
             history.append(r)
             if writer is not None:
@@ -994,7 +1072,7 @@ TB_TAGS = {"stage": "curriculum/stage", "success_window": "curriculum/success_wi
            "episode_length_limit": "charts/episode_length_limit", "sps": "charts/SPS", "env_sps": "charts/env_SPS",
            "sim_resets": "charts/sim_resets", "episodes": "charts/episodes", "learning_rate": "charts/learning_rate",
            "r": "charts/episodic_return", "l": "charts/episodic_length", "success": "charts/success",
-           "ee_to_object": "charts/ee_to_object", "policy_loss": "losses/policy_loss",
+           "ee_to_object": "charts/ee_to_object", "object_lift": "charts/object_lift", "policy_loss": "losses/policy_loss",
            "value_loss": "losses/value_loss", "entropy": "losses/entropy", "approx_kl": "losses/approx_kl",
            "clipfrac": "losses/clipfrac", "explained_variance": "losses/explained_variance",
            "bounds_loss": "losses/bounds_loss"}
@@ -1083,13 +1161,17 @@ def evaluate(args: Args, env_fn: EnvFn = make_env) -> dict[int, tuple[int, int, 
     agent.load_state_dict(ckpt["agent"])
     agent.eval()
     stages = range(1, args.num_objects + 1) if args.curriculum in STAGED_CURRICULA else [args.num_objects]
+    if args.eval_stages is not None:
+        stages = sorted(set(args.eval_stages))
     frames: list[np.ndarray] = []
     render = None
     if args.video is not None:
         import mujoco
 
-        renderer = mujoco.Renderer(env.model, 480, 480)  # one renderer for the whole video
-        render = lambda: env.render(env_id=0, camera="front", renderer=renderer)  # noqa: E731
+        tiles = min(4, env.num_envs)  # the first envs' episodes side by side, 2 x 2
+        size = 480 if tiles == 1 else 240
+        renderer = mujoco.Renderer(env.model, size, size)  # one renderer for the whole video
+        render = lambda i: env.render(env_id=i, camera="front", renderer=renderer)  # noqa: E731
     results = {}
     print(f"[eval] {args.eval}: {args.episodes} episodes per stage, trained up to stage {trained_stage}")
     print(f"{'objects':>8}  {'success':>16}  {'mean_length':>11}")
@@ -1101,8 +1183,11 @@ def evaluate(args: Args, env_fn: EnvFn = make_env) -> dict[int, tuple[int, int, 
     if args.video is not None:
         import imageio
 
-        imageio.mimwrite(args.video, frames, fps=30)
-        print(f"[eval] wrote {args.video} ({len(frames)} frames)")
+        if args.video.lower().endswith(".gif"):  # every other frame at 30 fps: real time, half the size
+            imageio.mimwrite(args.video, frames[::2], duration=1000 / 30, loop=0)
+        else:
+            imageio.mimwrite(args.video, frames, fps=60)  # the control rate
+        print(f"[eval] wrote {args.video} ({len(frames)} frames of envs 0-{min(4, args.episodes) - 1})")
     s, n, length = results[trained_stage if trained_stage in results else stages[-1]]
     print(f"success_rate: {s / n:.2f} ({s}/{n}) mean_length: {length:.1f}")
     return results
@@ -1110,18 +1195,22 @@ def evaluate(args: Args, env_fn: EnvFn = make_env) -> dict[int, tuple[int, int, 
 
 @torch.no_grad()
 def run_episodes(agent: Agent, env, stage: int, episode_length: int, seed: int, frames: list,
-                 render: Optional[Callable[[], np.ndarray]] = None) -> tuple[int, int, float]:
+                 render: Optional[Callable[[int], np.ndarray]] = None) -> tuple[int, int, float]:
     """One episode per env at `stage` active objects; (successes, episodes, mean length).
-    With `render`, frames of env 0 are appended until its episode ends."""
+    With `render`, frames of the first (up to 4) envs, tiled 2 x 2, are appended until their episodes end
+    (an env that finished first shows its last frame)."""
     env.set_active_objects(stage)
     env.episode_length = episode_length
     obs, _ = env.reset(seed=seed)
     n = env.num_envs
     done = torch.zeros(n, dtype=torch.bool, device=obs.device)
     success, length = torch.zeros(n, device=obs.device), torch.zeros(n, device=obs.device)
+    shown = min(4, n) if render is not None else 0
+    last = [None] * shown
     for _ in range(episode_length + 1):
-        if render is not None and not bool(done[0]):
-            frames.append(np.asarray(render()))
+        if shown and not bool(done[:shown].all()):
+            last = [np.asarray(render(i)) if not done[i] else last[i] for i in range(shown)]
+            frames.append(last[0] if shown == 1 else tile(last))
         action = agent.get_action_and_value(obs, deterministic=True)[0]
         obs, _, terminated, truncated, infos = env.step(action)
         new = (terminated | truncated) & ~done
@@ -1131,6 +1220,13 @@ def run_episodes(agent: Agent, env, stage: int, episode_length: int, seed: int, 
         if bool(done.all()):
             return int(success.sum()), n, float(length.mean())
     raise RuntimeError(f"episodes did not end within the episode length {episode_length}")
+
+
+def tile(images: list[np.ndarray]) -> np.ndarray:
+    """Up to 4 equal images in a 2 x 2 grid (missing ones black)."""
+    blank = np.zeros_like(images[0])
+    images = images + [blank] * (4 - len(images))
+    return np.concatenate([np.concatenate(images[:2], 1), np.concatenate(images[2:], 1)], 0)
 
 
 def plot_run(run_dir: str, out: Optional[str] = None) -> Path:
@@ -1170,6 +1266,8 @@ def plot_run(run_dir: str, out: Optional[str] = None) -> Path:
 def main(argv: Optional[list[str]] = None) -> None:
     try:
         args = parse_args(argv)
+        if args.plot is None and args.eval is None:
+            check_run_dir(args)  # before any work
     except ValueError as e:
         raise SystemExit(f"ppo_stack.py: error: {e}")
     if args.plot is not None:

@@ -334,7 +334,7 @@ class StackEnv:
                  distance: Literal["l1", "l2sq"] = "l1", start_noise: Literal["release", "paper"] = "release",
                  joint_penalty: Literal["midrange", "initial"] = "midrange", air_goal_single: bool = True,
                  substeps: int = 4, backend: Literal["cpu", "warp"] = "cpu", device: str = "cpu",
-                 nthread: int = 0, active_objects: int | None = None):
+                 nthread: int = 0, active_objects: int | None = None, reward_scales: dict | None = None):
         if not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
             raise ValueError(f"num_envs={num_envs!r} is not allowed; use an integer >= 1")
         if not isinstance(episode_length, (int, np.integer)) or episode_length < 1:
@@ -358,6 +358,12 @@ class StackEnv:
         self.distance, self.start_noise, self.joint_penalty = distance, start_noise, joint_penalty
         self.air_goal_single = air_goal_single
         self.reward_scales = dict(REWARD_SCALES, grasp=float(grasp_scale))
+        for name, value in (reward_scales or {}).items():  # the paper's lambdas, overridden by name
+            if name not in REWARD_SCALES:
+                raise ValueError(f"reward_scales: {name!r} is not a reward term; use one of {', '.join(REWARD_SCALES)}")
+            if not math.isfinite(value) or value < 0:
+                raise ValueError(f"reward_scales[{name!r}]={value!r} is not allowed; use a finite value >= 0")
+            self.reward_scales[name] = float(value)
         self.physics = make_physics(backend, self.model, self.num_envs, substeps, nthread, device)
         self.device = dev = self.physics.device
         self._rng = torch.Generator(device=dev)
@@ -638,7 +644,8 @@ class StackEnv:
                    "object_to_slot": (current - self._slots()[rows, c]).norm(dim=-1),
                    "placed": placed.sum(1).float()}
         episode = {"r": self._episode_return.clone(), "l": self.t.float(), "success": success.float(),
-                   "stage": self.active_objects.float(), "ee_to_object": ee_to_object}
+                   "stage": self.active_objects.float(), "ee_to_object": ee_to_object,
+                   "object_lift": current[:, 2] - (TABLE_TOP + self._h)}
         episode.update(zip((f"reward/{k}" for k in self.reward_scales), self._episode_terms.clone().unbind(1)))
         return {"_final_obs": done, "episode": episode, "_episode": done, "reward_terms": terms,
                 "sim_resets": int(unstable.sum()), "metrics": metrics}

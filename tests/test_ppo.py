@@ -499,3 +499,56 @@ def test_two_process_torchrun_keeps_ranks_identical(tmp_path):
         assert res[0]["stages"] == res[1]["stages"] == expected[case], case
         assert not torch.equal(res[0]["state"]["actor_logstd"], torch.zeros(9))  # it trained (log-std starts at 0)
         assert res[0]["state"]["obs_rms.count"] > 4 * 8 * 8 - 1  # normaliser saw both ranks' samples
+
+
+# ----------------------------------------------------------------------------------------------
+# Run directories, policy exports, finished runs
+# ----------------------------------------------------------------------------------------------
+def test_policy_export_is_small_evaluates_and_cannot_be_resumed(tmp_path, capsys):
+    env_fn = fake_env_fn({1: 1.0, 2: 0.0, 3: 0.0})
+    out = train(tiny_args(tmp_path, num_envs=8, minibatch_size=32, total_timesteps=2 * 8 * 8), env_fn=env_fn)
+    policy = out["run_dir"] / "policy_stage1.pt"
+    assert policy.exists() and policy.stat().st_size < (out["run_dir"] / "best.pt").stat().st_size
+    saved = torch.load(policy, weights_only=False)
+    assert saved["policy_only"] and "optimizer" not in saved and "ranks" not in saved
+    args = ppo_stack.parse_args(["--eval", str(policy), "--episodes", "6", "--eval-stages", "1"])
+    assert ppo_stack.evaluate(args, env_fn=env_fn) == {1: (6, 6, 3.0)}
+    with pytest.raises(ValueError, match="policy-only"):
+        ppo_stack.parse_args(["--resume", str(policy)])
+
+
+def test_a_run_directory_holds_one_run(tmp_path):
+    args = tiny_args(tmp_path, total_timesteps=8 * 8)
+    train(args, env_fn=fake_env_fn())
+    with pytest.raises(ValueError, match="already holds a run.*--resume"):
+        train(args, env_fn=fake_env_fn())
+    auto = [ppo_stack.run_dir_for(dataclasses.replace(args, run_name=None)) for _ in range(2)]
+    assert auto[0].parent == Path(args.runs_dir) and str(os.getpid()) in auto[0].name
+
+
+def test_resuming_a_finished_run_changes_nothing(tmp_path, capsys):
+    out = train(tiny_args(tmp_path, total_timesteps=2 * 8 * 8), env_fn=fake_env_fn())
+    last = out["run_dir"] / "last.pt"
+    before = last.stat().st_mtime_ns
+    args = ppo_stack.parse_args(["--resume", str(last)])
+    again = train(args, env_fn=fake_env_fn())
+    assert again["history"] == [] and last.stat().st_mtime_ns == before
+    assert "nothing to do" in capsys.readouterr().out
+
+
+def test_paper_preset_keeps_the_release_values():
+    paper, cpu = ppo_stack.PRESETS["paper"], Args()
+    assert (paper.gamma, paper.reward_scales) == (0.99, {})  # the release's (REFERENCE: PPO, reward lambdas)
+    differs = {f.name for f in dataclasses.fields(Args) if getattr(paper, f.name) != getattr(cpu, f.name)}
+    assert differs <= {"preset", "num_envs", "minibatch_size", "backend", "total_timesteps", *ppo_stack.RELEASE_VALUES}
+
+
+@pytest.mark.parametrize("fields, message", [
+    (dict(eval_stages=(1,)), "--eval-stages 1: needs --eval"),
+    (dict(eval=__file__, eval_stages=(4,)), "--eval-stages 4: needs --eval PATH and numbers of active objects"),
+    (dict(eval=__file__, video="clip.avi"), "--video clip.avi: must end in .mp4 or .gif"),
+    (dict(eval=__file__, video="/no/such/dir/clip.mp4"), "in a folder that exists"),
+])
+def test_eval_flags_are_checked_before_work(fields, message):
+    with pytest.raises(ValueError, match=message.replace(".", r"\.")):
+        ppo_stack.validate(dataclasses.replace(Args(), **fields))
