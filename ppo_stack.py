@@ -129,9 +129,11 @@ class Args:
     """fixed (paper Table A2) or rl_games' adaptive-KL schedule (x/÷ 1.5 per epoch around --kl-threshold)"""
     kl_threshold: float = 0.008
     """KL target of the adaptive schedule (paper Table A2)"""
-    minibatch_size: int = 3200
-    """samples per gradient step over all ranks; a rollout of H * num_envs samples is cut into
-    round(H * num_envs / minibatch_size) near-equal minibatches (256 x 150 / 3200 = 12)"""
+    num_minibatches: int = 12
+    """minibatches per epoch: the rollout of H * num_envs samples is cut into this many (256 x 150 / 12 = 3200)"""
+    minibatch_size: Optional[int] = None
+    """samples per gradient step over all ranks, instead of --num-minibatches (the rollout is cut into
+    round(H * num_envs / minibatch_size) near-equal minibatches)"""
     update_epochs: int = 8
     """mini-epochs over each rollout"""
     gamma: float = 0.95
@@ -216,13 +218,28 @@ def validate(args: Args) -> None:
         if not first_stage(args) <= args.max_stage <= args.num_objects:
             raise ValueError(f"--max-stage {args.max_stage}: must be from the start stage ({first_stage(args)}) "
                              f"to --num-objects ({args.num_objects})")
-    for name in ("num_envs", "horizon", "episode_length", "minibatch_size", "update_epochs", "total_timesteps",
+    for name in ("num_envs", "horizon", "episode_length", "num_minibatches", "update_epochs", "total_timesteps",
                  "episodes", "bench_updates", "save_interval"):
         if getattr(args, name) < 1:
             raise ValueError(f"--{name.replace('_', '-')} {getattr(args, name)}: must be >= 1")
     for name in ("horizon_curriculum", "torch_threads", "env_threads"):
         if getattr(args, name) < 0:
             raise ValueError(f"--{name.replace('_', '-')} {getattr(args, name)}: must be >= 0")
+    ranges = {"gamma": (0, 1, "in (0, 1]"), "gae_lambda": (-1e-12, 1, "in [0, 1]"),
+              "learning_rate": (0, math.inf, "> 0"), "clip_coef": (0, math.inf, "> 0"),
+              "max_grad_norm": (0, math.inf, "> 0"), "reward_scale": (0, math.inf, "> 0"),
+              "kl_threshold": (0, math.inf, "> 0"), "vf_coef": (-1e-12, math.inf, ">= 0"),
+              "ent_coef": (-1e-12, math.inf, ">= 0"), "bounds_loss_coef": (-1e-12, math.inf, ">= 0")}
+    for name, (lo, hi, allowed) in ranges.items():
+        value = getattr(args, name)
+        if not (math.isfinite(value) and lo < value <= hi):
+            raise ValueError(f"--{name.replace('_', '-')} {value}: must be finite and {allowed}")
+    for name in ("grasp_scale", "touching_table_scale"):
+        value = getattr(args, name)
+        if value is not None and not (math.isfinite(value) and value >= 0):
+            raise ValueError(f"--{name.replace('_', '-')} {value}: must be finite and >= 0, or None (the paper's)")
+    if args.seed < 0:
+        raise ValueError(f"--seed {args.seed}: must be >= 0")
     if not 0.0 < args.stage_threshold <= 1.0:
         raise ValueError(f"--stage-threshold {args.stage_threshold}: must be in (0, 1]")
     if args.hidden is not None and (len(args.hidden) == 0 or min(args.hidden) < 1):
@@ -240,8 +257,8 @@ def validate(args: Args) -> None:
                 if args.horizon_curriculum else f"--horizon {h}"
             raise ValueError(f"{what}, which exceeds the episode length {e}: the rollout length H must not exceed "
                              f"the episode length; pass --episode-length >= {h} or a smaller horizon")
-        if args.minibatch_size > h * args.num_envs:
-            raise ValueError(f"--minibatch-size {args.minibatch_size} exceeds the rollout of H * num_envs = "
+        if args.minibatch_size is not None and not 1 <= args.minibatch_size <= h * args.num_envs:
+            raise ValueError(f"--minibatch-size {args.minibatch_size}: must be from 1 to the rollout of H * num_envs = "
                              f"{h} * {args.num_envs} = {h * args.num_envs} samples (stage {stage})")
     if args.eval is not None and args.resume is not None:
         raise ValueError("--eval and --resume exclude each other")
@@ -261,6 +278,25 @@ def validate(args: Args) -> None:
         raise ValueError("--bench runs a fresh training; it excludes --eval and --resume")
     if args.plot is not None and not os.path.isdir(args.plot):
         raise ValueError(f"--plot {args.plot!r}: not a run directory")
+
+
+def minibatch_for(args: Args, horizon: int) -> int:
+    """Samples per gradient step over all ranks."""
+    if args.minibatch_size is not None:
+        return args.minibatch_size
+    return max(1, math.ceil(horizon * args.num_envs / args.num_minibatches))
+
+
+def check_machine(args: Args) -> None:
+    """What this machine must have for the run (checked by main before any work): a GPU, the Warp extra."""
+    if resolve_device(args, 0).startswith("cuda") and not torch.cuda.is_available():
+        raise ValueError(f"--device {args.device} with --backend {args.backend}: no CUDA GPU is visible to torch "
+                         f"(--preset paper needs one); on a CPU use the default preset")
+    if args.backend == "warp":
+        import importlib.util
+
+        if importlib.util.find_spec("mujoco_warp") is None:
+            raise ValueError("--backend warp: mujoco_warp is not installed; pip install -e \".[warp]\"")
 
 
 def horizon_for(args: Args, stage: int) -> int:
@@ -289,6 +325,21 @@ def last_stage(args: Args) -> int:
     return args.num_objects if args.max_stage is None else args.max_stage
 
 
+def load_checkpoint(path: str, flag: str) -> dict:
+    """A checkpoint of this trainer, or a one-line ValueError saying what the path is instead."""
+    if os.path.isdir(path):
+        raise ValueError(f"{flag} {path}: is a directory; pass a checkpoint file such as {Path(path) / 'best.pt'}")
+    if not os.path.isfile(path):
+        raise ValueError(f"{flag} {path}: checkpoint does not exist")
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as e:  # truncated, corrupt, or not a torch file at all
+        raise ValueError(f"{flag} {path}: not a readable checkpoint ({type(e).__name__}: {str(e)[:80]})") from None
+    if not isinstance(ckpt, dict) or not {"args", "agent", "curriculum"} <= set(ckpt):
+        raise ValueError(f"{flag} {path}: not a checkpoint of ppo_stack.py (no args/agent/curriculum)")
+    return ckpt
+
+
 def parse_args(argv: Optional[list[str]] = None) -> Args:
     """tyro over Args. The defaults come from --preset, or from the checkpoint's Args with --resume/--eval
     (so a resumed run keeps its settings unless a flag overrides one)."""
@@ -302,9 +353,7 @@ def parse_args(argv: Optional[list[str]] = None) -> Args:
     if checkpoint is not None and known.preset is not None:
         raise ValueError("--preset cannot be combined with --resume/--eval: the checkpoint's settings are the defaults")
     if checkpoint is not None:
-        if not os.path.isfile(checkpoint):
-            raise ValueError(f"checkpoint {checkpoint!r} does not exist")
-        ckpt = torch.load(checkpoint, map_location="cpu", weights_only=False)
+        ckpt = load_checkpoint(checkpoint, "--resume" if known.resume else "--eval")
         if known.resume and ckpt.get("policy_only"):
             raise ValueError(f"--resume {checkpoint}: a policy-only export (no optimiser or environment state) "
                              f"can be evaluated with --eval, not resumed")
@@ -945,7 +994,7 @@ def learn(run: Run, roll: dict, horizon: int) -> dict[str, float]:
     batch = {k: b[k].flatten(0, 1) for k in ("obs", "actions", "logprobs", "values")}
     batch["advantages"], batch["returns"] = advantages.flatten(), returns.flatten()
     return ppo_update(agent, run.optimizer, batch, update_epochs=args.update_epochs,
-                      minibatch_size=args.minibatch_size // run.world, clip_coef=args.clip_coef,
+                      minibatch_size=max(1, minibatch_for(args, horizon) // run.world), clip_coef=args.clip_coef,
                       vf_coef=args.vf_coef, ent_coef=args.ent_coef, bounds_loss_coef=args.bounds_loss_coef,
                       max_grad_norm=args.max_grad_norm, clip_vloss=args.clip_vloss, norm_adv=args.norm_adv,
                       kl_threshold=args.kl_threshold if args.lr_schedule == "adaptive" else None)
@@ -977,8 +1026,22 @@ def advance_curriculum(run: Run) -> int:
     return run.curriculum.stage
 
 
+def start_banner(args: Args, run: Run, run_dir: Optional[Path], world: int) -> str:
+    h = horizon_for(args, run.curriculum.stage)
+    rollout = h * args.num_envs
+    mb = minibatch_for(args, h)
+    per_update = f"{rollout:,}" + (" (at this stage)" if args.horizon_curriculum else "")
+    updates = max(0, math.ceil((args.total_timesteps - run.global_step) / rollout))
+    return (f"[ppo] {'bench' if args.bench else run_dir} | device {run.obs.device}, torch threads "
+            f"{torch.get_num_threads()}, {world} process(es) | {args.num_envs} envs x H {h} = {per_update} "
+            f"samples per update, {max(1, round(rollout / mb))} minibatches of ~{mb:,}, {args.update_epochs} epochs | "
+            f"{'resuming at ' + format(run.global_step, ',') + ' steps, ' if run.global_step else ''}"
+            f"{updates:,} updates to {run.global_step + updates * rollout:,} steps (--total-timesteps "
+            f"{args.total_timesteps:,})")
+
+
 def progress_line(r: dict, total: int, num_objects: int, elapsed: float) -> str:
-    eta = (total - r["global_step"]) / max(r["sps"], 1e-9)
+    eta = max(0, total - r["global_step"]) / max(r["sps"], 1e-9)
     return (f"[ppo] step {r['global_step']:,}/{total:,} | SPS {r['sps']:,.0f} | stage {r['stage']}/{num_objects} | "
             f"success {r['success_window']:.2f} ({r['window_episodes']} ep) | ep_len {r.get('l', float('nan')):.1f}"
             f" | H {r['horizon']} | elapsed {fmt_time(elapsed)} | ETA {fmt_time(eta)}"
@@ -989,7 +1052,7 @@ def train(args: Args, env_fn: EnvFn = make_env) -> dict:
     """Train (or benchmark with args.bench). Returns {"agent", "curriculum", "history", "run_dir", "bench"}."""
     validate(args)
     rank, world, local_rank = setup_distributed(args)
-    if args.num_envs % world or args.minibatch_size % world:
+    if args.num_envs % world or (args.minibatch_size or 0) % world:
         raise ValueError(f"--num-envs {args.num_envs} and --minibatch-size {args.minibatch_size} must be "
                          f"divisible by the number of processes ({world})")
     if rank == 0:
@@ -1005,6 +1068,8 @@ def train(args: Args, env_fn: EnvFn = make_env) -> dict:
         return {"agent": run.agent, "curriculum": run.curriculum, "history": [], "run_dir": None, "bench": None}
     run_dir, writer = open_run_dir(args, world, run.global_step) if rank == 0 and not args.bench else (None, None)
     total = args.total_timesteps
+    if rank == 0:
+        print(start_banner(args, run, run_dir, world), flush=True)
     if args.bench:  # one warm-up update, then bench_updates timed ones
         total = (1 + args.bench_updates) * horizon_for(args, run.curriculum.stage) * args.num_envs
     timer, stopper, history = Timer(device), GracefulStop(), []
@@ -1025,7 +1090,7 @@ def train(args: Args, env_fn: EnvFn = make_env) -> dict:
             run.elapsed = elapsed0 + time.time() - start
             episodes, keys, sim_resets = gather_episodes(roll, device)
             env_time, env_time0 = timer.totals["env"] - env_time0, timer.totals["env"]
-            r = {"update": run.update, "global_step": run.global_step, "horizon": horizon,
+            r = {"update": run.update, "global_step": run.global_step, "horizon": horizon, "elapsed_s": run.elapsed,
                  "episode_length_limit": episode_length_for(args, run.curriculum.stage), "sim_resets": sim_resets,
                  "sps": (run.global_step - step0) / max(time.time() - start, 1e-9),
                  "env_sps": horizon * args.num_envs / max(env_time, 1e-9),  # ranks step concurrently
@@ -1054,6 +1119,10 @@ def train(args: Args, env_fn: EnvFn = make_env) -> dict:
             if not args.bench:
                 for name in ("final.pt", "last.pt"):
                     run.save(run_dir / name if run_dir else None)
+                if run_dir is not None:
+                    print(f"[ppo] done: {run.global_step:,} steps in {fmt_time(run.elapsed)}, stage "
+                          f"{run.curriculum.stage}; checkpoints in {run_dir} (final.pt, last.pt, best.pt, "
+                          f"policy_stage<S>.pt)", flush=True)
     finally:
         stopper.restore()
         if writer is not None:
@@ -1069,7 +1138,7 @@ def train(args: Args, env_fn: EnvFn = make_env) -> dict:
 
 # TensorBoard tag of each per-update record entry; reward/<term> and success_stage_<S> are added as they come.
 TB_TAGS = {"stage": "curriculum/stage", "success_window": "curriculum/success_window", "horizon": "charts/horizon",
-           "episode_length_limit": "charts/episode_length_limit", "sps": "charts/SPS", "env_sps": "charts/env_SPS",
+           "episode_length_limit": "charts/episode_length_limit", "sps": "charts/SPS", "elapsed_s": "charts/elapsed_s", "env_sps": "charts/env_SPS",
            "sim_resets": "charts/sim_resets", "episodes": "charts/episodes", "learning_rate": "charts/learning_rate",
            "r": "charts/episodic_return", "l": "charts/episodic_length", "success": "charts/success",
            "ee_to_object": "charts/ee_to_object", "object_lift": "charts/object_lift", "policy_loss": "losses/policy_loss",
@@ -1121,7 +1190,7 @@ def bench_report(args: Args, agent: Agent, timer: Timer, wall: float, steps: int
     update_flops = args.update_epochs * local_samples * (fwd + bwd)
     update_gflops = update_flops / max(t.get("update", 0), 1e-9) / 1e9
     width = default_hidden(args)[0]
-    mb = max(1, args.minibatch_size // world)
+    mb = max(1, minibatch_for(args, horizon_for(args, first_stage(args))) // world)
     ref = matmul_gflops(mb, width, width, device)
     out = {"sps": steps / wall, "wall": wall, "steps": steps, "times": t, "update_gflops": update_gflops,
            "matmul_gflops": ref}
@@ -1151,7 +1220,7 @@ def evaluate(args: Args, env_fn: EnvFn = make_env) -> dict[int, tuple[int, int, 
     torch.set_num_threads(cpu_share(args.torch_threads))
     if args.video is not None:
         os.environ.setdefault("MUJOCO_GL", "egl")  # offscreen rendering on a headless machine
-    ckpt = torch.load(args.eval, map_location="cpu", weights_only=False)
+    ckpt = load_checkpoint(args.eval, "--eval")
     trained_stage = int(ckpt["curriculum"]["stage"])
     env = env_fn(args, num_envs=args.episodes, seed=args.seed, device=resolve_device(args, 0),
                  nthread=cpu_share(args.env_threads))
@@ -1230,8 +1299,9 @@ def tile(images: list[np.ndarray]) -> np.ndarray:
 
 
 def plot_run(run_dir: str, out: Optional[str] = None) -> Path:
-    """The learning curves of a run (for the README): success of the current stage, final end-effector to
-    object distance and episode return against environment steps, with the stage changes marked."""
+    """The learning curves of a run (for the README), against environment steps and wall time: success per
+    stage and of the curriculum window, the stage, the end-effector to object distance, the return, the grasp
+    and touching-table terms; the stage changes are marked."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -1240,25 +1310,61 @@ def plot_run(run_dir: str, out: Optional[str] = None) -> Path:
 
     acc = EventAccumulator(run_dir, size_guidance={"scalars": 0})
     acc.Reload()
-    series = {t: ([e.step for e in acc.Scalars(t)], [e.value for e in acc.Scalars(t)]) for t in acc.Tags()["scalars"]}
-    panels = [("curriculum/success_window", "success (last num_envs episodes of the stage)"),
-              ("charts/ee_to_object", "end-effector to object at episode end (m)"),
-              ("charts/episodic_return", "episode return (unscaled)")]
-    fig, axes = plt.subplots(1, 3, figsize=(14, 3.8))
-    steps, stages = series.get("curriculum/stage", ([], []))
-    for ax, (tag, title) in zip(axes, panels):
-        if tag in series:
-            ax.plot(*series[tag], lw=1.2)
-        for i in range(1, len(stages)):
-            if stages[i] != stages[i - 1]:
-                ax.axvline(steps[i], color="grey", ls="--", lw=0.8)
-        ax.set_title(title, fontsize=10)
-        ax.set_xlabel("environment steps")
+    tags = acc.Tags()["scalars"]
+    if "curriculum/stage" not in tags:
+        raise ValueError(f"--plot {run_dir}: no training events there (TensorBoard files of a run)")
+    series = {t: (np.array([e.step for e in acc.Scalars(t)]), np.array([e.value for e in acc.Scalars(t)]))
+              for t in tags}
+    steps, stages = series["curriculum/stage"]
+    if "charts/elapsed_s" in series:
+        minutes = series["charts/elapsed_s"][1] / 60
+    else:  # older runs: the events' own clock (exact for a run that was never resumed)
+        wall = np.array([e.wall_time for e in acc.Scalars("curriculum/stage")])
+        minutes = (wall - wall[0]) / 60
+    to_minutes = lambda x: np.interp(x, steps, minutes)  # noqa: E731
+    fig, axes = plt.subplots(2, 3, figsize=(15, 7.5))
+    ax = axes[0, 0]
+    for t in sorted(t for t in tags if t.startswith("charts/success_stage_")):
+        ax.plot(*series[t], lw=0.6, alpha=0.5, label=f"stage {t.rsplit('_', 1)[1]}, per update")
+    ax.plot(*series["curriculum/success_window"], lw=1.5, color="k", label="window (stage rule)")
+    ax.axhline(0.9, color="red", lw=0.8, ls=":")
+    ax.set_title("success", fontsize=10)
+    ax.set_ylim(-0.02, 1.02)
+    ax.legend(fontsize=7)
+    axes[0, 1].step(steps, stages, where="post")
+    axes[0, 1].set_title("stage (active objects)", fontsize=10)
+    axes[0, 1].set_ylim(0.5, max(3, stages.max()) + 0.5)
+    axes[0, 1].set_yticks(range(1, int(max(3, stages.max())) + 1))
+    axes[0, 2].plot(*series.get("charts/ee_to_object", ([], [])), lw=1.2)
+    axes[0, 2].set_title("end-effector to current object at episode end (m)", fontsize=10)
+    axes[1, 0].plot(*series.get("charts/episodic_return", ([], [])), lw=1.2)
+    axes[1, 0].set_title("episode return (unscaled)", fontsize=10)
+    for t, label in (("reward/grasp", "grasp"), ("reward/touching_table", "touching table"),
+                     ("reward/sub_goal_bonus", "sub-goal bonus")):
+        if t in series:
+            axes[1, 1].plot(*series[t], lw=1.0, label=label)
+    axes[1, 1].set_title("reward terms per episode", fontsize=10)
+    if axes[1, 1].get_legend_handles_labels()[0]:
+        axes[1, 1].legend(fontsize=7)
+    ax = axes[1, 2]
+    ax.plot(minutes, series["curriculum/success_window"][1], color="k", lw=1.5)
+    ax.set_ylim(-0.02, 1.02)
+    ax.set_title("success (window) against wall time", fontsize=10)
+    ax.set_xlabel("wall time (minutes)")
+    for k, ax in enumerate(axes.flat):
+        if k != 5:
+            ax.set_xlabel("environment steps")
+            for i in range(1, len(stages)):
+                if stages[i] != stages[i - 1]:
+                    ax.axvline(steps[i], color="grey", ls="--", lw=0.8)
         ax.grid(alpha=0.3)
+    top = ax.secondary_xaxis("top", functions=(lambda m: np.interp(m, minutes, steps) / 1e6,
+                                               lambda x: to_minutes(x * 1e6)))
+    top.set_xlabel("million steps", fontsize=8)
     fig.suptitle(Path(run_dir).name, fontsize=10)
     fig.tight_layout()
     path = Path(out) if out else Path(run_dir) / "curves.png"
-    fig.savefig(path, dpi=120)
+    fig.savefig(path, dpi=100)
     plt.close(fig)
     return path
 
@@ -1266,8 +1372,10 @@ def plot_run(run_dir: str, out: Optional[str] = None) -> Path:
 def main(argv: Optional[list[str]] = None) -> None:
     try:
         args = parse_args(argv)
+        if args.plot is None:
+            check_machine(args)  # before any work
         if args.plot is None and args.eval is None:
-            check_run_dir(args)  # before any work
+            check_run_dir(args)
     except ValueError as e:
         raise SystemExit(f"ppo_stack.py: error: {e}")
     if args.plot is not None:

@@ -414,11 +414,23 @@ def test_stop_request_saves_last_checkpoint(tmp_path, monkeypatch):
     (["--curriculum", "absolute", "--start-stage", "2"], "only the staged curricula"),
     (["--start-stage", "2", "--max-stage", "1"], "--max-stage 1: must be from the start stage (2)"),
     (["--horizon-curriculum", "60", "--fixed-episode-length"], "gives H = 180 at stage 3"),
-    (["--minibatch-size", "100000"], "--minibatch-size 100000 exceeds the rollout"),
+    (["--minibatch-size", "100000"], "--minibatch-size 100000: must be from 1 to the rollout"),
     (["--stage-threshold", "1.5"], "--stage-threshold 1.5: must be in (0, 1]"),
     (["--video", "x.mp4"], "--video x.mp4 needs --eval PATH"),
     (["--num-envs", "0"], "--num-envs 0: must be >= 1"),
     (["--resume", "/nonexistent.pt"], "does not exist"),
+    (["--eval", "/"], "--eval /: is a directory"),
+    (["--eval", __file__], "not a readable checkpoint"),
+    (["--gamma", "2"], "--gamma 2.0: must be finite and in (0, 1]"),
+    (["--gae-lambda", "-1"], "--gae-lambda -1.0: must be finite and in [0, 1]"),
+    (["--clip-coef", "-1"], "--clip-coef -1.0: must be finite and > 0"),
+    (["--max-grad-norm", "-5"], "--max-grad-norm -5.0: must be finite and > 0"),
+    (["--learning-rate", "0"], "--learning-rate 0.0: must be finite and > 0"),
+    (["--learning-rate", "nan"], "--learning-rate nan: must be finite"),
+    (["--reward-scale", "nan"], "--reward-scale nan: must be finite"),
+    (["--seed", "-5"], "--seed -5: must be >= 0"),
+    (["--grasp-scale", "-1"], "--grasp-scale -1.0: must be finite and >= 0"),
+    (["--reward-scales", "grasp", "2"], "set this lambda with --grasp-scale"),
 ])
 def test_bad_arguments_raise_value_error(argv, message):
     with pytest.raises(ValueError) as e:
@@ -552,3 +564,29 @@ def test_paper_preset_keeps_the_release_values():
 def test_eval_flags_are_checked_before_work(fields, message):
     with pytest.raises(ValueError, match=message.replace(".", r"\.")):
         ppo_stack.validate(dataclasses.replace(Args(), **fields))
+
+
+def test_foreign_and_truncated_checkpoints_get_one_line(tmp_path):
+    torch.save({"weights": torch.zeros(3)}, tmp_path / "foreign.pt")
+    with pytest.raises(ValueError, match="not a checkpoint of ppo_stack.py"):
+        ppo_stack.parse_args(["--eval", str(tmp_path / "foreign.pt")])
+    out = train(tiny_args(tmp_path, total_timesteps=8 * 8), env_fn=fake_env_fn())
+    data = (out["run_dir"] / "last.pt").read_bytes()
+    (tmp_path / "cut.pt").write_bytes(data[: len(data) // 2])
+    with pytest.raises(ValueError, match="--resume .*cut.pt: not a readable checkpoint"):
+        ppo_stack.parse_args(["--resume", str(tmp_path / "cut.pt")])
+
+
+def test_minibatch_follows_the_rollout_unless_set():
+    assert ppo_stack.minibatch_for(Args(), 150) == 3200  # 256 x 150 / 12, the CPU preset
+    assert ppo_stack.minibatch_for(Args(num_envs=16), 150) == 200  # a small run just works
+    assert ppo_stack.minibatch_for(Args(num_envs=16, minibatch_size=64), 150) == 64
+    ppo_stack.validate(Args(num_envs=16))
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="checks the message a machine without a GPU gives")
+@pytest.mark.parametrize("argv", [["--preset", "paper"], ["--device", "cuda"]])
+def test_gpu_settings_on_a_cpu_machine_get_one_line(argv, tmp_path):
+    with pytest.raises(SystemExit, match="no CUDA GPU is visible to torch"):
+        ppo_stack.main(argv + ["--runs-dir", str(tmp_path)])
+    assert not any(tmp_path.iterdir())  # nothing written
