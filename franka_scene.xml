@@ -8,7 +8,7 @@
   link that can reach the table or an object; the robot does not collide with itself (the release ran
   without self-collision too), so contacts stay cheap.
 
-  Sizes and positions: ../shared/REFERENCE.md "Scene" (table 0.88 x 1.0 x 0.15 m centred at
+  Sizes and positions: docs/reference.md "Scene" (table 0.88 x 1.0 x 0.15 m centred at
   (0.55, 0, 0.075), robot base at (0, 0, 0.15), 6 cm cubes).
 
   Variants (1 to 6 objects, tetrominoes) are built from this file at load time with mujoco.MjSpec in
@@ -193,7 +193,7 @@
   </actuator>
 
   <keyframe>
-    <!-- The release's home pose q_home (REFERENCE.md "Robot start and action"). -->
+    <!-- The release's home pose q_home (docs/reference.md "Robot start and action"). -->
     <key name="home" qpos="0.1 0.348 -0.103 -1.95 0 2.26 0.785398 0.024 0.024
                            0.45 -0.15 0.18 1 0 0 0  0.55 0 0.18 1 0 0 0  0.65 0.15 0.18 1 0 0 0"
          ctrl="0.1 0.348 -0.103 -1.95 0 2.26 0.785398 0.024 0.024" mpos="0.55 0 0.18" mquat="1 0 0 0"/>

@@ -232,7 +232,7 @@ class TrainArgs:
     """moving-average success rate that counts as solved (the curriculum's stage threshold)"""
     learning_rate: float = 5e-3
     gamma: float = 0.99
-    """gamma and GAE lambda as in the paper's PPO (REFERENCE.md, PPO)"""
+    """gamma and GAE lambda as in the paper's PPO (docs/reference.md, PPO)"""
     gae_lambda: float = 0.95
     update_epochs: int = 2
     num_minibatches: int = 4
@@ -386,7 +386,7 @@ def train_run(args: TrainArgs, log_dir: str | None = None) -> RunResult:
                 action, logprob, _, value = agent.get_action_and_value(obs)
                 obs_buf[t], actions[t], logprobs[t], values[t] = obs, action, logprob, value
                 obs, reward, terminated, truncated, infos = env.step(action)
-                # Time-limit bootstrapping by the caller, as CONTRACTS.md asks of compute_gae users.
+                # Time-limit bootstrapping by the caller, as docs/interface.md asks of compute_gae users.
                 if bool(truncated.any()):
                     reward = reward + args.gamma * truncated.float() * agent.get_value(infos["final_obs"])
                 rewards[t], dones[t], successes[t] = reward, terminated | truncated, terminated

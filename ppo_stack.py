@@ -2,7 +2,7 @@
 using Reward Shaping and Curriculum Learning").
 
 One file, read top to bottom, in the style of CleanRL's ppo_continuous_action.py. The PPO is the
-authors' release configuration (rl_games a2c_continuous, ../shared/REFERENCE.md "PPO"); the
+authors' release configuration (rl_games a2c_continuous, docs/reference.md "PPO"); the
 curricula and baselines are the rows of the paper's Table 3 (Types of curriculum, Input remapping)
 and the horizon curriculum of Table 4 (Horizon length).
 
@@ -120,7 +120,7 @@ class Args:
     """second curriculum (paper, Horizon length): if > 0, H = this * S and the episode length with it"""
     fixed_episode_length: bool = False
     """with --horizon-curriculum: keep --episode-length fixed and scale only H (Table 4, row 100 / 50-100)"""
-    # --- PPO (REFERENCE.md "PPO": the release's rl_games configuration) ------------------------
+    # --- PPO (docs/reference.md "PPO": the release's rl_games configuration) ------------------------
     hidden: Optional[tuple[int, ...]] = None
     """MLP widths (default 256 256 256; one more 256 layer for tetrominoes, paper Increasing complexity)"""
     learning_rate: float = 5e-4
@@ -176,7 +176,7 @@ PRESETS: dict[str, Args] = {
                                  backend="warp", total_timesteps=30_000_000_000, **RELEASE_VALUES),
 }
 
-# Paper Table 3 rows -> StackEnv keyword arguments (CONTRACTS.md).
+# Paper Table 3 rows -> StackEnv keyword arguments (docs/interface.md).
 CURRICULA: dict[str, dict] = {
     "absolute": dict(reward_mode="absolute", stop_on="all", pad_inactive=False, order="fixed"),
     "padded": dict(reward_mode="gated", stop_on="active", pad_inactive=True, order="fixed"),  # 1a
@@ -807,7 +807,7 @@ def fmt_time(seconds: float) -> str:
 # ----------------------------------------------------------------------------------------------
 def collect_rollout(agent: Agent, env, obs: torch.Tensor, horizon: int, args: Args, timer: Timer) -> dict:
     """H steps of every env. Returns the flat PPO batch, the next observation and the finished episodes
-    as a [k, F] tensor with columns `episode_keys` (infos["episode"] of CONTRACTS.md)."""
+    as a [k, F] tensor with columns `episode_keys` (infos["episode"] of docs/interface.md)."""
     n, dev = env.num_envs, obs.device
     buf = {"obs": torch.zeros(horizon, n, obs.shape[1], device=dev),
            "actions": torch.zeros(horizon, n, *env.single_action_space.shape, device=dev)}
@@ -1019,7 +1019,7 @@ def record_episodes(cur: StageCurriculum, episodes: torch.Tensor, keys: list[str
 
 
 def advance_curriculum(run: Run) -> int:
-    """Next stage if the window says so; the env gets it at each env's next reset (CONTRACTS.md)."""
+    """Next stage if the window says so; the env gets it at each env's next reset (docs/interface.md)."""
     if run.curriculum.maybe_advance():
         run.env.set_active_objects(run.curriculum.stage)
         run.env.episode_length = episode_length_for(run.args, run.curriculum.stage)

@@ -3,7 +3,7 @@
 A Franka Panda stacks objects (6 cm cubes, or L/T/I tetrominoes) into a tower at a goal on a table.
 Read top to bottom:
 
-  1. constants from the paper and the authors' release (REFERENCE.md)
+  1. constants from the paper and the authors' release (docs/reference.md)
   2. build_model(): the MuJoCo model from franka_scene.xml, variants built with mujoco.MjSpec
   3. CpuPhysics: the physics seam (C MuJoCo on a thread pool); the Warp backend swaps only this
   4. StackEnv: resets, observation, the shaped reward (one function), success, curriculum mechanics
@@ -33,9 +33,9 @@ import torch
 SCENE_XML = Path(__file__).with_name("franka_scene.xml")
 
 # ---------------------------------------------------------------------------------------------------
-# 1. Numbers from the paper and the release (../shared/REFERENCE.md)
+# 1. Numbers from the paper and the release (docs/reference.md)
 # ---------------------------------------------------------------------------------------------------
-CONTROL_DT = 1.0 / 60.0  # 60 Hz control (REFERENCE "Scene, physics")
+CONTROL_DT = 1.0 / 60.0  # 60 Hz control (docs/reference.md "Scene, physics")
 ACTION_SCALE = 7.5  # joint targets += speed_scale * dt * action * 7.5
 SPEED_SCALES = (1.0,) * 7 + (0.1, 0.1)  # arm, fingers
 Q_HOME = (0.1, 0.348, -0.103, -1.95, 0.0, 2.26, 0.785398, 0.024, 0.024)
@@ -46,7 +46,7 @@ GRID_Y = (-0.3, 0.3)
 GOAL_X = (0.35, 0.75)  # goal uniform over the table region
 GOAL_Y = (-0.3, 0.3)
 SINGLE_OBJECT_GOAL_ZMAX = 0.45  # release: with one active object the goal may be in the air
-SUCCESS_TOL = 0.03  # per axis (REFERENCE "success of an object")
+SUCCESS_TOL = 0.03  # per axis (docs/reference.md "success of an object")
 TOUCH_TABLE_MARGIN = 0.08  # release: penalty when finger midpoint z <= table top + 0.08
 GRASP_TOL = 0.03  # grasp indicator: hand within 0.03 per axis of the current object
 GRASP_DROP = 0.04  # release (Tetris task): the grasp test uses the finger midpoint lowered by 4 cm
@@ -465,7 +465,7 @@ class StackEnv:
         return torch.where(pending.any(1), first, last_active)
 
     def _observe(self, st: dict) -> torch.Tensor:
-        """REFERENCE.md "Observation": 64 values for 3 objects, 13 per extra object."""
+        """docs/reference.md "Observation": 64 values for 3 objects, 13 per extra object."""
         q_scaled = 2.0 * (st["q"] - self.q_low) / (self.q_high - self.q_low) - 1.0
         objects = torch.cat((st["obj_pos"], st["obj_quat"], st["obj_linvel"], st["obj_angvel"]), -1)  # [N,K,13]
         if self.pad_inactive:

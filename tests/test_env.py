@@ -1,7 +1,7 @@
 """Tests of stack_env.StackEnv on the CPU backend (issue 2, "Tests").
 
 Expected values are recomputed here from the MuJoCo state (an MjData of one environment, float64) and
-from REFERENCE.md's numbers, not from the environment's own helpers. States are set up by writing
+from docs/reference.md's numbers, not from the environment's own helpers. States are set up by writing
 positions into the physics through env.physics.reset (the CPU backend's bound arrays).
 
 Tests named `test_bug_*` pin environment bugs found (and fixed) while this suite was written.
@@ -24,7 +24,7 @@ STACKER_EPISODE_LENGTH = 400
 STACKER_TOWER_THRESHOLD = 0.5
 STACKER_SINGLE_THRESHOLD = 0.8
 
-# REFERENCE.md numbers
+# docs/reference.md numbers
 Q_HOME = np.array([0.1, 0.348, -0.103, -1.95, 0.0, 2.26, 0.785398, 0.024, 0.024])
 TABLE_TOP, HALF, SLOT_H, TOL = 0.15, 0.03, 0.06, 0.03
 LAMBDA = {"goal_achieved": 150.0, "sub_goal_bonus": 150.0, "objects_on_target": 1.0, "box_to_goal": 5.0,
@@ -148,7 +148,7 @@ def test_numpy_and_torch_actions_give_the_same_step():
 
 
 def test_actions_are_clipped_and_move_the_joint_targets():
-    """REFERENCE: targets += speed_scale * dt * a * 7.5 with a clipped to [-1, 1], clamped to the limits."""
+    """docs/reference.md: targets += speed_scale * dt * a * 7.5 with a clipped to [-1, 1], clamped to the limits."""
     a = np.random.default_rng(1).uniform(-3, 3, (2, 9))
     env, clipped_env = StackEnv(2, 3, seed=2), StackEnv(2, 3, seed=2)
     env.reset(), clipped_env.reset()
@@ -299,7 +299,7 @@ def test_success_tolerance_is_three_centimetres_per_axis(axis):
 # every reward term against a value computed by hand from the MuJoCo state
 # ---------------------------------------------------------------------------------------------------
 def expected_terms(env, actions, ever, distance, grasp_scale, q_ref=None):
-    """REFERENCE.md's reward table, gated, from each env's MjData. `ever`: sub-goals achieved before."""
+    """docs/reference.md's reward table, gated, from each env's MjData. `ever`: sub-goals achieved before."""
     m = env.model
     N, K = env.num_envs, env.num_objects
     lo, hi = joint_range(m)

@@ -1,6 +1,6 @@
 """Tests of ppo_stack.py: GAE, the stage curriculum, a tiny training run, resume, bad arguments, torchrun.
 
-FakeStackEnv follows the StackEnv interface of CONTRACTS.md with a success rate per stage that the test
+FakeStackEnv follows the StackEnv interface of docs/interface.md with a success rate per stage that the test
 controls; it also has state_dict()/load_state_dict(), so resume can be checked bit for bit.
 """
 
@@ -32,7 +32,7 @@ torch.set_num_threads(1)
 
 
 class FakeStackEnv:
-    """StackEnv's interface (CONTRACTS.md) without physics. Each episode succeeds (terminated) after
+    """StackEnv's interface (docs/interface.md) without physics. Each episode succeeds (terminated) after
     `success_length` steps with probability success_prob[stage], otherwise it is truncated at the episode
     length. Observations are a random walk pushed by the actions, so the policy matters for the reward."""
 
@@ -550,7 +550,7 @@ def test_resuming_a_finished_run_changes_nothing(tmp_path, capsys):
 
 def test_paper_preset_keeps_the_release_values():
     paper, cpu = ppo_stack.PRESETS["paper"], Args()
-    assert (paper.gamma, paper.reward_scales) == (0.99, {})  # the release's (REFERENCE: PPO, reward lambdas)
+    assert (paper.gamma, paper.reward_scales) == (0.99, {})  # the release's (docs/reference.md: PPO, reward lambdas)
     differs = {f.name for f in dataclasses.fields(Args) if getattr(paper, f.name) != getattr(cpu, f.name)}
     assert differs <= {"preset", "num_envs", "minibatch_size", "backend", "total_timesteps", *ppo_stack.RELEASE_VALUES}
 

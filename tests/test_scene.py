@@ -20,8 +20,8 @@ PANDA_LIMITS = {
     "joint4": (-3.0718, -0.0698), "joint5": (-2.8973, 2.8973), "joint6": (-0.0175, 3.7525),
     "joint7": (-2.8973, 2.8973), "finger_joint1": (0.0, 0.04), "finger_joint2": (0.0, 0.04),
 }
-Q_HOME = [0.1, 0.348, -0.103, -1.95, 0.0, 2.26, 0.785398, 0.024, 0.024]  # REFERENCE "Robot start"
-# REFERENCE "tetrominoes": unit-cube cells, compared up to rotation and reflection
+Q_HOME = [0.1, 0.348, -0.103, -1.95, 0.0, 2.26, 0.785398, 0.024, 0.024]  # docs/reference.md "Robot start"
+# docs/reference.md "tetrominoes": unit-cube cells, compared up to rotation and reflection
 PIECES = {"L": {(0, 0), (1, 0), (2, 0), (2, 1)}, "T": {(0, 0), (1, 0), (2, 0), (1, 1)},
           "I": {(0, 0), (1, 0), (2, 0), (3, 0)}}
 
