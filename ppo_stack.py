@@ -168,6 +168,10 @@ class Args:
 # measured at CPU scale (README, "CPU preset vs the paper"). The paper preset puts the release's values back.
 RELEASE_VALUES = dict(gamma=0.99, grasp_scale=None, touching_table_scale=None)  # None: the paper's lambdas
 
+# What may differ from the checkpoint's settings when a run is resumed or evaluated (the rest is the run's).
+RESUME_MAY_CHANGE = ("total_timesteps", "save_interval", "torch_threads", "env_threads")
+EVAL_MAY_CHANGE = ("episodes", "eval_stages", "video", "seed", "torch_threads", "env_threads")
+
 # One source of truth for defaults: a preset is the Args above with a few fields replaced.
 PRESETS: dict[str, Args] = {
     "cpu": Args(),
@@ -276,8 +280,8 @@ def validate(args: Args) -> None:
             raise ValueError(f"--video {args.video}: must end in .mp4 or .gif, in a folder that exists")
     if args.bench and (args.eval is not None or args.resume is not None):
         raise ValueError("--bench runs a fresh training; it excludes --eval and --resume")
-    if args.plot is not None and not os.path.isdir(args.plot):
-        raise ValueError(f"--plot {args.plot!r}: not a run directory")
+    if args.plot is not None and not (os.path.isdir(args.plot) and list(Path(args.plot).glob("events.out.tfevents*"))):
+        raise ValueError(f"--plot {args.plot}: not a run directory (no TensorBoard events in it)")
 
 
 def minibatch_for(args: Args, horizon: int) -> int:
@@ -359,7 +363,14 @@ def parse_args(argv: Optional[list[str]] = None) -> Args:
                              f"can be evaluated with --eval, not resumed")
         saved = ckpt["args"]
         saved = {k: v for k, v in saved.items() if k in {f.name for f in dataclasses.fields(Args)}}
-        saved.update(resume=None, eval=None, video=None, bench=False)
+        # a checkpoint from before a field existed trained with the release's value of it
+        saved = {**{k: v for k, v in RELEASE_VALUES.items() if k not in saved}, **saved}
+        scales = dict(saved.get("reward_scales") or {})  # older runs set these two through reward_scales
+        for term, field in (("grasp", "grasp_scale"), ("touching_table", "touching_table_scale")):
+            if term in scales:
+                saved[field] = scales.pop(term)
+        saved["reward_scales"] = scales
+        saved.update(resume=None, eval=None, video=None, bench=False, eval_stages=None)
         if saved.get("hidden") is not None:
             saved["hidden"] = tuple(saved["hidden"])
         defaults = Args(**saved)
@@ -370,6 +381,15 @@ def parse_args(argv: Optional[list[str]] = None) -> Args:
     import tyro
 
     args = tyro.cli(Args, default=defaults, args=argv, description=__doc__.split("\n\n")[0])
+    if checkpoint is not None:
+        flag = "--resume" if known.resume else "--eval"
+        changeable = RESUME_MAY_CHANGE if known.resume else EVAL_MAY_CHANGE
+        for f in dataclasses.fields(Args):
+            new, old = getattr(args, f.name), getattr(defaults, f.name)
+            if f.name not in changeable and f.name not in ("resume", "eval") and new != old:
+                name = f.name.replace("_", "-")
+                raise ValueError(f"--{name} {new}: {flag} {checkpoint} was run with --{name} {old}, and with {flag} "
+                                 f"only {', '.join('--' + c.replace('_', '-') for c in changeable)} may be given")
     validate(args)
     return args
 

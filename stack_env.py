@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import math
 import os
+import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -30,7 +31,9 @@ import mujoco
 import numpy as np
 import torch
 
-SCENE_XML = Path(__file__).with_name("franka_scene.xml")
+SCENE_XML = Path(__file__).with_name("franka_scene.xml")  # beside the module (checkout, editable install)
+if not SCENE_XML.exists():  # a wheel installs it as data under the environment's prefix
+    SCENE_XML = Path(sys.prefix) / "share" / "achieving-goals-cl" / "franka_scene.xml"
 
 # ---------------------------------------------------------------------------------------------------
 # 1. Numbers from the paper and the release (docs/reference.md)

@@ -420,6 +420,7 @@ def test_stop_request_saves_last_checkpoint(tmp_path, monkeypatch):
     (["--num-envs", "0"], "--num-envs 0: must be >= 1"),
     (["--resume", "/nonexistent.pt"], "does not exist"),
     (["--eval", "/"], "--eval /: is a directory"),
+    (["--plot", "/"], "--plot /: not a run directory (no TensorBoard events in it)"),
     (["--eval", __file__], "not a readable checkpoint"),
     (["--gamma", "2"], "--gamma 2.0: must be finite and in (0, 1]"),
     (["--gae-lambda", "-1"], "--gae-lambda -1.0: must be finite and in [0, 1]"),
@@ -590,3 +591,18 @@ def test_gpu_settings_on_a_cpu_machine_get_one_line(argv, tmp_path):
     with pytest.raises(SystemExit, match="no CUDA GPU is visible to torch"):
         ppo_stack.main(argv + ["--runs-dir", str(tmp_path)])
     assert not any(tmp_path.iterdir())  # nothing written
+
+
+def test_resume_and_eval_accept_only_the_flags_that_may_change(tmp_path):
+    out = train(tiny_args(tmp_path, total_timesteps=8 * 8), env_fn=fake_env_fn())
+    last = str(out["run_dir"] / "last.pt")
+    for argv, message in ((["--resume", last, "--learning-rate", "0.1"], "--learning-rate 0.1: --resume"),
+                          (["--resume", last, "--curriculum", "absolute"], "was run with --curriculum permute"),
+                          (["--resume", last, "--num-envs", "8"], "was run with --num-envs 4"),
+                          (["--eval", last, "--num-objects", "2"], "--num-objects 2: --eval"),
+                          (["--eval", last, "--hidden", "64", "64"], "was run with --hidden (32, 32)")):
+        with pytest.raises(ValueError, match=message.replace("(", r"\(").replace(")", r"\)")):
+            ppo_stack.parse_args(argv)
+    longer = ppo_stack.parse_args(["--resume", last, "--total-timesteps", "1000"])
+    assert longer.total_timesteps == 1000 and longer.learning_rate == Args().learning_rate
+    assert ppo_stack.parse_args(["--eval", last, "--episodes", "3", "--seed", "9"]).hidden == (32, 32)
