@@ -705,4 +705,9 @@ def main_sweep(args: SweepArgs) -> list[dict]:
 
 if __name__ == "__main__":
     args = tyro.extras.subcommand_cli_from_dict({"train": TrainArgs, "sweep": SweepArgs})
-    main_train(args) if isinstance(args, TrainArgs) else main_sweep(args)
+    try:
+        main_train(args) if isinstance(args, TrainArgs) else main_sweep(args)
+    except ValueError as e:
+        raise SystemExit(f"maze_toy.py: error: {e}")
+    except KeyboardInterrupt:
+        raise SystemExit("maze_toy.py: interrupted")

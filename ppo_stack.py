@@ -1401,7 +1401,10 @@ def main(argv: Optional[list[str]] = None) -> None:
     if args.plot is not None:
         print(f"[ppo] wrote {plot_run(args.plot)}")
     elif args.eval is not None:
-        evaluate(args)
+        try:
+            evaluate(args)
+        except KeyboardInterrupt:
+            raise SystemExit("ppo_stack.py: evaluation interrupted; nothing was written")
     else:
         train(args)
     if dist_on():

@@ -342,6 +342,8 @@ class StackEnv:
             raise ValueError(f"num_envs={num_envs!r} is not allowed; use an integer >= 1")
         if not isinstance(episode_length, (int, np.integer)) or episode_length < 1:
             raise ValueError(f"episode_length={episode_length!r} is not allowed; use an integer >= 1")
+        if not isinstance(nthread, (int, np.integer)) or nthread < 0:
+            raise ValueError(f"nthread={nthread!r} is not allowed; use an integer >= 0 (0: all cores)")
         if not isinstance(substeps, (int, np.integer)) or substeps < 1:
             raise ValueError(f"substeps={substeps!r} is not allowed; use an integer >= 1")
         for name, value, allowed in (("reward_mode", reward_mode, ("gated", "absolute")),
@@ -866,7 +868,8 @@ class Demo:
     num_objects: int = 3
     num_envs: int = 25
     episode_length: int = 150
-    shape: Literal["cubes", "tetrominoes"] = "cubes"
+    shapes: Literal["cubes", "tetrominoes"] = "cubes"
+    """object shapes (the trainer's --shapes)"""
     seed: int = 0
     video: str | None = None
     """write an mp4 of the first episodes of env 0 from the front camera"""
@@ -887,8 +890,22 @@ class Bench:
     nthread: int = 0
 
 
+def _check_cli(args) -> None:
+    """The command lines' own values, before any work (the environment checks the rest)."""
+    for name in ("episodes", "num_envs", "episode_length", "steps", "repeats"):
+        value = getattr(args, name, 1)
+        values = value if isinstance(value, tuple) else (value,)
+        if not values or min(values) < 1:
+            raise ValueError(f"--{name.replace('_', '-')} {value}: must be >= 1")
+    if getattr(args, "nthread", 0) < 0:
+        raise ValueError(f"--nthread {args.nthread}: must be >= 0 (0: all cores)")
+    video = getattr(args, "video", None)
+    if video is not None and (Path(video).suffix.lower() != ".mp4" or not Path(video).parent.resolve().is_dir()):
+        raise ValueError(f"--video {video}: must end in .mp4, in a folder that exists")
+
+
 def demo(args: Demo) -> None:
-    env = StackEnv(args.num_envs, args.num_objects, args.seed, shape=args.shape,
+    env = StackEnv(min(args.num_envs, args.episodes), args.num_objects, args.seed, shape=args.shapes,
                    episode_length=args.episode_length, order="permute")
     r = run_stacker(env, args.episodes, video=args.video)
     if args.video:
@@ -942,4 +959,10 @@ if __name__ == "__main__":
     import tyro
 
     cmd = tyro.extras.subcommand_cli_from_dict({"demo": Demo, "bench": Bench})
-    demo(cmd) if isinstance(cmd, Demo) else bench(cmd)
+    try:
+        _check_cli(cmd)
+        demo(cmd) if isinstance(cmd, Demo) else bench(cmd)
+    except ValueError as e:
+        raise SystemExit(f"stack_env.py: error: {e}")
+    except KeyboardInterrupt:
+        raise SystemExit("stack_env.py: interrupted")

@@ -10,6 +10,9 @@ Tests named `test_bug_*` pin environment bugs found (and fixed) while this suite
 from __future__ import annotations
 
 import math
+import subprocess
+import sys
+from pathlib import Path
 
 import mujoco
 import numpy as np
@@ -18,6 +21,8 @@ import torch
 
 import stack_env
 from stack_env import ScriptedStacker, StackEnv, run_stacker
+
+REPO = Path(__file__).resolve().parents[1]
 
 # The scripted stacker's budget for the full 3-cube tower (the target is 150 steps).
 STACKER_EPISODE_LENGTH = 400
@@ -685,6 +690,9 @@ def test_bug_grasp_indicator_is_on_while_the_stacker_carries_the_object():
     ({"episode_length": 0}, "episode_length", "0", "1"),
     ({"backend": "x"}, "backend", "'x'", "cpu"),
     ({"grasp_scale": -1.0}, "grasp_scale", "-1", "0"),
+    ({"nthread": -1}, "nthread", "-1", "0"),
+    ({"reward_scales": {"grasp_bonus": 1.0}}, "reward_scales", "grasp_bonus", "touching_table"),
+    ({"reward_scales": {"ee_to_box": float("nan")}}, "reward_scales", "nan", "0"),
 ])
 def test_bad_constructor_arguments_raise(kwargs, name, bad, allowed):
     args = {"num_envs": 2, "num_objects": 3, "seed": 0}
@@ -751,3 +759,16 @@ def test_nan_actions_are_zeroed_and_counted():
     assert infos["nan_actions"] == 1
     assert torch.isfinite(obs).all() and torch.isfinite(reward).all()
     assert torch.equal(env.targets, before)  # the NaN moved nothing, like a zero action
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["stack_env.py", "demo", "--episodes", "0"], "--episodes 0: must be >= 1"),
+    (["stack_env.py", "bench", "--steps", "0"], "--steps 0: must be >= 1"),
+    (["stack_env.py", "demo", "--video", "/no/such/dir/a.mp4"], "--video /no/such/dir/a.mp4: must end in .mp4"),
+    (["maze_toy.py", "train", "--horizon", "0"], "--horizon must be >= 1"),
+    (["ppo_stack.py", "--seed", "-5"], "--seed -5: must be >= 0"),
+])
+def test_command_lines_give_one_line_errors(argv, message, tmp_path):
+    r = subprocess.run([sys.executable, *argv], cwd=REPO, capture_output=True, text=True, timeout=120)
+    lines = r.stderr.strip().splitlines()
+    assert r.returncode != 0 and "Traceback" not in r.stderr and len(lines) == 1 and message in lines[0], r.stderr
