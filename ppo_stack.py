@@ -1233,9 +1233,9 @@ def bench_report(args: Args, agent: Agent, timer: Timer, wall: float, steps: int
 # ----------------------------------------------------------------------------------------------
 # Evaluation (paper Table 3 columns Acc. and Ep. L.)
 # ----------------------------------------------------------------------------------------------
-def evaluate(args: Args, env_fn: EnvFn = make_env) -> dict[int, tuple[int, int, float]]:
+def evaluate(args: Args, env_fn: EnvFn = make_env) -> dict[int, tuple[int, int, float, float]]:
     """Success and mean episode length of the deterministic policy at every number of active objects.
-    Returns {S: (successes, episodes, mean_length)}; the last printed line is for the checkpoint's stage."""
+    Returns {S: (successes, episodes, mean_length, mean final end-effector distance)}; the last printed line is for the checkpoint's stage."""
     validate(args)
     torch.set_num_threads(cpu_share(args.torch_threads))
     if args.video is not None:
@@ -1263,12 +1263,12 @@ def evaluate(args: Args, env_fn: EnvFn = make_env) -> dict[int, tuple[int, int, 
         render = lambda i: env.render(env_id=i, camera="front", renderer=renderer)  # noqa: E731
     results = {}
     print(f"[eval] {args.eval}: {args.episodes} episodes per stage, trained up to stage {trained_stage}")
-    print(f"{'objects':>8}  {'success':>16}  {'mean_length':>11}")
+    print(f"{'objects':>8}  {'success':>16}  {'mean_length':>11}  {'ee_to_object':>12}")
     for stage in stages:
         results[stage] = run_episodes(agent, env, stage, episode_length_for(args, stage), args.seed + stage,
                                       frames, render)
-        s, n, length = results[stage]
-        print(f"{stage:>8}  {s / n:>6.2f} ({s:>3}/{n:<3})  {length:>11.1f}")
+        s, n, length, dist = results[stage]
+        print(f"{stage:>8}  {s / n:>6.2f} ({s:>3}/{n:<3})  {length:>11.1f}  {dist:>10.3f} m")
     if args.video is not None:
         import imageio
 
@@ -1277,15 +1277,16 @@ def evaluate(args: Args, env_fn: EnvFn = make_env) -> dict[int, tuple[int, int, 
         else:
             imageio.mimwrite(args.video, frames, fps=60)  # the control rate
         print(f"[eval] wrote {args.video} ({len(frames)} frames of envs 0-{min(4, args.episodes) - 1})")
-    s, n, length = results[trained_stage if trained_stage in results else stages[-1]]
+    s, n, length, _ = results[trained_stage if trained_stage in results else stages[-1]]
     print(f"success_rate: {s / n:.2f} ({s}/{n}) mean_length: {length:.1f}")
     return results
 
 
 @torch.no_grad()
 def run_episodes(agent: Agent, env, stage: int, episode_length: int, seed: int, frames: list,
-                 render: Optional[Callable[[int], np.ndarray]] = None) -> tuple[int, int, float]:
-    """One episode per env at `stage` active objects; (successes, episodes, mean length).
+                 render: Optional[Callable[[int], np.ndarray]] = None) -> tuple[int, int, float, float]:
+    """One episode per env at `stage` active objects; (successes, episodes, mean length, mean end-effector to
+    current object distance at the episodes' ends).
     With `render`, frames of the first (up to 4) envs, tiled 2 x 2, are appended until their episodes end
     (an env that finished first shows its last frame)."""
     env.set_active_objects(stage)
@@ -1293,7 +1294,7 @@ def run_episodes(agent: Agent, env, stage: int, episode_length: int, seed: int, 
     obs, _ = env.reset(seed=seed)
     n = env.num_envs
     done = torch.zeros(n, dtype=torch.bool, device=obs.device)
-    success, length = torch.zeros(n, device=obs.device), torch.zeros(n, device=obs.device)
+    success, length, dist = (torch.zeros(n, device=obs.device) for _ in range(3))
     shown = min(4, n) if render is not None else 0
     last = [None] * shown
     for _ in range(episode_length + 1):
@@ -1305,9 +1306,10 @@ def run_episodes(agent: Agent, env, stage: int, episode_length: int, seed: int, 
         new = (terminated | truncated) & ~done
         success = torch.where(new, infos["episode"]["success"].float(), success)
         length = torch.where(new, infos["episode"]["l"].float(), length)
+        dist = torch.where(new, infos["episode"]["ee_to_object"].float(), dist)
         done |= new
         if bool(done.all()):
-            return int(success.sum()), n, float(length.mean())
+            return int(success.sum()), n, float(length.mean()), float(dist.mean())
     raise RuntimeError(f"episodes did not end within the episode length {episode_length}")
 
 

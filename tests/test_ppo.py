@@ -345,7 +345,8 @@ def test_eval_counts_one_episode_per_env_and_ends_with_summary_line(tmp_path, ca
     args = ppo_stack.parse_args(["--eval", str(out["run_dir"] / "final.pt"), "--episodes", "10"])
     capsys.readouterr()
     results = ppo_stack.evaluate(args, env_fn=env_fn)
-    assert results == {1: (10, 10, 3.0), 2: (0, 10, 8.0), 3: (0, 10, 8.0)}
+    assert {k: v[:3] for k, v in results.items()} == {1: (10, 10, 3.0), 2: (0, 10, 8.0), 3: (0, 10, 8.0)}
+    assert all(math.isfinite(v[3]) and v[3] >= 0 for v in results.values())  # distance at the episodes' ends
     lines = capsys.readouterr().out.strip().splitlines()
     assert lines[-1] == "success_rate: 0.00 (0/10) mean_length: 8.0"  # the checkpoint's stage, 2
 
@@ -525,7 +526,7 @@ def test_policy_export_is_small_evaluates_and_cannot_be_resumed(tmp_path, capsys
     saved = torch.load(policy, weights_only=False)
     assert saved["policy_only"] and "optimizer" not in saved and "ranks" not in saved
     args = ppo_stack.parse_args(["--eval", str(policy), "--episodes", "6", "--eval-stages", "1"])
-    assert ppo_stack.evaluate(args, env_fn=env_fn) == {1: (6, 6, 3.0)}
+    assert ppo_stack.evaluate(args, env_fn=env_fn)[1][:3] == (6, 6, 3.0)
     with pytest.raises(ValueError, match="policy-only"):
         ppo_stack.parse_args(["--resume", str(policy)])
 
