@@ -911,11 +911,26 @@ class Run:
                          "best_score": list(self.best_score), "world_size": self.world, "ranks": ranks}, path)
 
 
-def save_policy(run: Run, path: Path, success_window: float) -> None:
+def policy_export(args: dict, agent_state: dict, stage: int, global_step: int, elapsed: float,
+                  success_window: float) -> dict:
     """What --eval needs and nothing more (no optimiser, no env state): weights, normalisers, args, stage."""
-    save_atomic({"args": asdict(run.args), "agent": run.agent.state_dict(), "policy_only": True,
-                 "curriculum": {"stage": run.curriculum.stage, "successes": []}, "global_step": run.global_step,
-                 "elapsed": run.elapsed, "success_window": success_window}, path)
+    return {"args": args, "agent": agent_state, "policy_only": True, "curriculum": {"stage": stage, "successes": []},
+            "global_step": global_step, "elapsed": elapsed, "success_window": success_window}
+
+
+def save_policy(run: Run, path: Path, success_window: float) -> None:
+    save_atomic(policy_export(asdict(run.args), run.agent.state_dict(), run.curriculum.stage, run.global_step,
+                              run.elapsed, success_window), path)
+
+
+def export_policy(checkpoint: str, out: str) -> Path:
+    """A policy-only copy of any checkpoint of this trainer (e.g. runs/<run>/last.pt -> checkpoints/<name>.pt)."""
+    ckpt = load_checkpoint(checkpoint, "export")
+    cur = ckpt["curriculum"]
+    window = sum(cur["successes"]) / len(cur["successes"]) if cur.get("successes") else float("nan")
+    save_atomic(policy_export(ckpt["args"], ckpt["agent"], int(cur["stage"]), ckpt["global_step"],
+                              ckpt.get("elapsed", float("nan")), ckpt.get("success_window", window)), Path(out))
+    return Path(out)
 
 
 def make_run(args: Args, env_fn: EnvFn, rank: int, world: int, local_rank: int) -> Run:

@@ -529,6 +529,10 @@ def test_policy_export_is_small_evaluates_and_cannot_be_resumed(tmp_path, capsys
     assert ppo_stack.evaluate(args, env_fn=env_fn)[1][:3] == (6, 6, 3.0)
     with pytest.raises(ValueError, match="policy-only"):
         ppo_stack.parse_args(["--resume", str(policy)])
+    exported = ppo_stack.export_policy(str(out["run_dir"] / "final.pt"), str(tmp_path / "final_policy.pt"))
+    saved = torch.load(exported, weights_only=False)
+    assert saved["policy_only"] and saved["curriculum"]["stage"] == 2 and saved["global_step"] == 2 * 8 * 8
+    assert all(torch.equal(v, out["agent"].state_dict()[k]) for k, v in saved["agent"].items())
 
 
 def test_a_run_directory_holds_one_run(tmp_path):
