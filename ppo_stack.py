@@ -48,7 +48,7 @@ class Args:
     exp_name: str = "ppo_stack"
     """the name of this experiment (first part of the run name)"""
     run_name: Optional[str] = None
-    """run directory name under --runs-dir (default: <exp_name>__<curriculum>__<seed>__<unix time>)"""
+    """run directory name under --runs-dir (default: <exp_name>__<curriculum>__<seed>__<date-time>_<pid>_<n>)"""
     runs_dir: str = "runs"
     """where runs/<run name>/ (TensorBoard events and checkpoints) are written"""
     seed: int = 1
@@ -71,13 +71,14 @@ class Args:
     eval_stages: Optional[tuple[int, ...]] = None
     """with --eval: the numbers of active objects to evaluate (default: every one, 1 to --num-objects)"""
     video: Optional[str] = None
-    """with --eval: write an mp4 of env 0 (front camera), one episode per number of active objects"""
+    """with --eval: write an mp4 or GIF (front camera) of the first 4 envs in a 2 x 2 grid, one episode each per
+    number of active objects"""
     bench: bool = False
     """train 1 + --bench-updates updates without logging and print where the time goes"""
     bench_updates: int = 3
     """timed updates in --bench (after one warm-up update)"""
     plot: Optional[str] = None
-    """write <this run dir>/curves.png (success, end-effector-to-object distance, return) from its events"""
+    """write <this run dir>/curves.png (success, stage, distance, return, reward terms; steps and wall time)"""
     # --- environment (stack_env.StackEnv) ------------------------------------------------------
     num_envs: int = 256
     """parallel environments in total (split evenly over ranks); 256 keeps 2 CPU cores busy with physics"""
@@ -165,12 +166,12 @@ class Args:
 
 
 # Where the CPU preset (the Args defaults) departs from the release's configuration; each departure was
-# measured at CPU scale (README, "CPU preset vs the paper"). The paper preset puts the release's values back.
+# measured at CPU scale (README, Training: the CPU-default table). The paper preset puts the release's values back.
 RELEASE_VALUES = dict(gamma=0.99, grasp_scale=None, touching_table_scale=None)  # None: the paper's lambdas
 
 # What may differ from the checkpoint's settings when a run is resumed or evaluated (the rest is the run's).
 RESUME_MAY_CHANGE = ("total_timesteps", "save_interval", "torch_threads", "env_threads")
-EVAL_MAY_CHANGE = ("episodes", "eval_stages", "video", "seed", "torch_threads", "env_threads")
+EVAL_MAY_CHANGE = ("episodes", "eval_stages", "video", "seed", "torch_threads", "env_threads", "backend", "device")
 
 # One source of truth for defaults: a preset is the Args above with a few fields replaced.
 PRESETS: dict[str, Args] = {
@@ -985,18 +986,25 @@ def restore_rank_state(ckpt: dict, rank: int, world: int, env, device: torch.dev
     return state["next_obs"].to(device)
 
 
+_auto_names: list[int] = []
+
+
+def auto_run_name(args: Args) -> str:
+    """<exp_name>__<curriculum>__<seed>__<date-time>_<pid>_<n>: unique across processes and within one."""
+    _auto_names.append(len(_auto_names))
+    return f"{args.exp_name}__{args.curriculum}__{args.seed}__{time.strftime('%Y%m%d-%H%M%S')}_{os.getpid()}_{_auto_names[-1]}"
+
+
 def run_dir_for(args: Args) -> Path:
-    """The checkpoint's directory when resuming; else runs/<run name> (automatic names are unique)."""
+    """The checkpoint's directory when resuming; else runs/<run name>."""
     if args.resume:
         return Path(args.resume).parent
-    if args.run_name:
-        return Path(args.runs_dir) / args.run_name
-    return Path(args.runs_dir) / f"{args.exp_name}__{args.curriculum}__{args.seed}__{time.strftime('%Y%m%d-%H%M%S')}_{os.getpid()}"
+    return Path(args.runs_dir) / (args.run_name or auto_run_name(args))
 
 
 def check_run_dir(args: Args) -> None:
     """A run directory belongs to one run: refuse to start a new run in one that holds a run already."""
-    if args.resume or args.bench:
+    if args.resume or args.bench or args.run_name is None:  # an automatic name is a new directory
         return
     run_dir = run_dir_for(args)
     if run_dir.exists() and not run_dir.is_dir():
@@ -1090,6 +1098,8 @@ def train(args: Args, env_fn: EnvFn = make_env) -> dict:
     if args.num_envs % world or (args.minibatch_size or 0) % world:
         raise ValueError(f"--num-envs {args.num_envs} and --minibatch-size {args.minibatch_size} must be "
                          f"divisible by the number of processes ({world})")
+    if not args.resume and not args.bench and args.run_name is None:
+        args = dataclasses.replace(args, run_name=auto_run_name(args))  # recorded in the checkpoints
     if rank == 0:
         check_run_dir(args)
     torch.set_num_threads(cpu_share(args.torch_threads))
@@ -1282,8 +1292,8 @@ def evaluate(args: Args, env_fn: EnvFn = make_env) -> dict[int, tuple[int, int, 
     for stage in stages:
         results[stage] = run_episodes(agent, env, stage, episode_length_for(args, stage), args.seed + stage,
                                       frames, render)
-        s, n, length, dist = results[stage]
-        print(f"{stage:>8}  {s / n:>6.2f} ({s:>3}/{n:<3})  {length:>11.1f}  {dist:>10.3f} m")
+        s, n, length, ee_dist = results[stage]
+        print(f"{stage:>8}  {s / n:>6.2f} ({s:>3}/{n:<3})  {length:>11.1f}  {ee_dist:>10.3f} m")
     if args.video is not None:
         import imageio
 
@@ -1309,7 +1319,7 @@ def run_episodes(agent: Agent, env, stage: int, episode_length: int, seed: int, 
     obs, _ = env.reset(seed=seed)
     n = env.num_envs
     done = torch.zeros(n, dtype=torch.bool, device=obs.device)
-    success, length, dist = (torch.zeros(n, device=obs.device) for _ in range(3))
+    success, length, ee_dist = (torch.zeros(n, device=obs.device) for _ in range(3))
     shown = min(4, n) if render is not None else 0
     last = [None] * shown
     for _ in range(episode_length + 1):
@@ -1321,10 +1331,10 @@ def run_episodes(agent: Agent, env, stage: int, episode_length: int, seed: int, 
         new = (terminated | truncated) & ~done
         success = torch.where(new, infos["episode"]["success"].float(), success)
         length = torch.where(new, infos["episode"]["l"].float(), length)
-        dist = torch.where(new, infos["episode"]["ee_to_object"].float(), dist)
+        ee_dist = torch.where(new, infos["episode"]["ee_to_object"].float(), ee_dist)
         done |= new
         if bool(done.all()):
-            return int(success.sum()), n, float(length.mean()), float(dist.mean())
+            return int(success.sum()), n, float(length.mean()), float(ee_dist.mean())
     raise RuntimeError(f"episodes did not end within the episode length {episode_length}")
 
 
@@ -1353,17 +1363,19 @@ def plot_run(run_dir: str, out: Optional[str] = None) -> Path:
     series = {t: (np.array([e.step for e in acc.Scalars(t)]), np.array([e.value for e in acc.Scalars(t)]))
               for t in tags}
     steps, stages = series["curriculum/stage"]
+    empty = (np.zeros(0), np.zeros(0))
+    window = series.get("curriculum/success_window", empty)  # absent where the window was empty (NaN)
     if "charts/elapsed_s" in series:
-        minutes = series["charts/elapsed_s"][1] / 60
+        clock_steps, minutes = series["charts/elapsed_s"][0], series["charts/elapsed_s"][1] / 60
     else:  # older runs: the events' own clock (exact for a run that was never resumed)
         wall = np.array([e.wall_time for e in acc.Scalars("curriculum/stage")])
-        minutes = (wall - wall[0]) / 60
-    to_minutes = lambda x: np.interp(x, steps, minutes)  # noqa: E731
+        clock_steps, minutes = steps, (wall - wall[0]) / 60
+    to_minutes = lambda x: np.interp(x, clock_steps, minutes)  # noqa: E731
     fig, axes = plt.subplots(2, 3, figsize=(15, 7.5))
     ax = axes[0, 0]
     for t in sorted(t for t in tags if t.startswith("charts/success_stage_")):
         ax.plot(*series[t], lw=0.6, alpha=0.5, label=f"stage {t.rsplit('_', 1)[1]}, per update")
-    ax.plot(*series["curriculum/success_window"], lw=1.5, color="k", label="window (stage rule)")
+    ax.plot(*window, lw=1.5, color="k", label="window (stage rule)")
     ax.axhline(0.9, color="red", lw=0.8, ls=":")
     ax.set_title("success", fontsize=10)
     ax.set_ylim(-0.02, 1.02)
@@ -1384,7 +1396,7 @@ def plot_run(run_dir: str, out: Optional[str] = None) -> Path:
     if axes[1, 1].get_legend_handles_labels()[0]:
         axes[1, 1].legend(fontsize=7)
     ax = axes[1, 2]
-    ax.plot(minutes, series["curriculum/success_window"][1], color="k", lw=1.5)
+    ax.plot(to_minutes(window[0]), window[1], color="k", lw=1.5)
     ax.set_ylim(-0.02, 1.02)
     ax.set_title("success (window) against wall time", fontsize=10)
     ax.set_xlabel("wall time (minutes)")
@@ -1395,7 +1407,7 @@ def plot_run(run_dir: str, out: Optional[str] = None) -> Path:
                 if stages[i] != stages[i - 1]:
                     ax.axvline(steps[i], color="grey", ls="--", lw=0.8)
         ax.grid(alpha=0.3)
-    top = ax.secondary_xaxis("top", functions=(lambda m: np.interp(m, minutes, steps) / 1e6,
+    top = ax.secondary_xaxis("top", functions=(lambda m: np.interp(m, minutes, clock_steps) / 1e6,
                                                lambda x: to_minutes(x * 1e6)))
     top.set_xlabel("million steps", fontsize=8)
     fig.suptitle(Path(run_dir).name, fontsize=10)

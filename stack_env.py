@@ -31,9 +31,20 @@ import mujoco
 import numpy as np
 import torch
 
-SCENE_XML = Path(__file__).with_name("franka_scene.xml")  # beside the module (checkout, editable install)
-if not SCENE_XML.exists():  # a wheel installs it as data under the environment's prefix
-    SCENE_XML = Path(sys.prefix) / "share" / "achieving-goals-cl" / "franka_scene.xml"
+def _find_scene() -> Path:
+    """Beside the module (a checkout, an editable install), else where a wheel put it as data files."""
+    import site
+    import sysconfig
+
+    here = Path(__file__).with_name("franka_scene.xml")
+    prefixes = [sysconfig.get_path("data"), sys.prefix, getattr(site, "USER_BASE", None) or ""]
+    for p in [here] + [Path(q) / "share" / "achieving-goals-cl" / "franka_scene.xml" for q in prefixes if q]:
+        if p.exists():
+            return p
+    return here
+
+
+SCENE_XML = _find_scene()
 
 # ---------------------------------------------------------------------------------------------------
 # 1. Numbers from the paper and the release (docs/reference.md)

@@ -1,4 +1,4 @@
-"""Tests of stack_env.StackEnv on the CPU backend (issue 2, "Tests").
+"""Tests of stack_env.StackEnv on the CPU backend .
 
 Expected values are recomputed here from the MuJoCo state (an MjData of one environment, float64) and
 from docs/reference.md's numbers, not from the environment's own helpers. States are set up by writing
@@ -24,7 +24,7 @@ from stack_env import ScriptedStacker, StackEnv, run_stacker
 
 REPO = Path(__file__).resolve().parents[1]
 
-# The scripted stacker's budget for the full 3-cube tower (the issue's target is 150 steps).
+# The scripted stacker's budget for the full 3-cube tower (the paper's episode is 150 steps).
 STACKER_EPISODE_LENGTH = 400
 STACKER_TOWER_THRESHOLD = 0.5
 STACKER_SINGLE_THRESHOLD = 0.8
@@ -725,7 +725,7 @@ def test_actions_of_the_wrong_shape_raise(small_env, shape):
 @pytest.mark.parametrize("stage", [[1, 2, 3], [[1, 2]], 1.5])
 def test_bug_set_active_objects_rejects_wrong_length_or_fractional_stages(small_env, stage):
     """Was broken: a per-env list of the wrong length raises torch's RuntimeError, and 1.5 is silently
-    truncated to 1 (COMMON.md standards: ValueError naming the value; nothing silently changed)."""
+    truncated to 1 (a ValueError naming the value; nothing silently changed)."""
     with pytest.raises(ValueError, match="active_objects"):
         small_env.set_active_objects(stage)
 

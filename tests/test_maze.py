@@ -1,7 +1,6 @@
 """Tests for maze_toy.py: the maze, its environment, the success window, training and the sweep files."""
 
 import csv
-import importlib.util
 
 import numpy as np
 import pytest
@@ -10,8 +9,6 @@ import torch
 from maze_toy import (ACTIONS, MazeEnv, SuccessWindow, SweepArgs, TrainArgs, generate_maze, main_sweep,
                       train_run)
 
-HAS_PPO = importlib.util.find_spec("ppo_stack") is not None
-needs_ppo = pytest.mark.skipif(not HAS_PPO, reason="ppo_stack.py not present yet")
 
 
 def relaxation_distances(maze) -> np.ndarray:
@@ -154,7 +151,6 @@ def test_success_window_finds_first_step_with_full_window_at_threshold():
     assert w.rate == pytest.approx(0.5)
 
 
-@needs_ppo
 def test_short_training_solves_at_generous_horizon_reproducibly():
     args = TrainArgs(horizon=120, seed=0, budget=1_000_000, track=False, progress=False)
     result = train_run(args)
@@ -171,7 +167,6 @@ def test_short_training_solves_at_generous_horizon_reproducibly():
     assert (again.greedy_path, again.sampled_path) == (result.greedy_path, path)
 
 
-@needs_ppo
 def test_training_cannot_solve_below_shortest_path():
     L = generate_maze(seed=0).shortest_path_length()
     result = train_run(TrainArgs(horizon=L - 1, seed=0, budget=100_000, track=False, progress=False))
@@ -181,7 +176,6 @@ def test_training_cannot_solve_below_shortest_path():
     assert not result.greedy_reaches_goal
 
 
-@needs_ppo
 def test_tiny_sweep_writes_csv_and_png(tmp_path, capsys):
     args = SweepArgs(horizons=(10, 30), seeds=2, budget=10_000, num_envs=64, out=str(tmp_path), workers=1)
     rows = main_sweep(args)

@@ -25,9 +25,9 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 import ppo_stack  # noqa: E402
+import stack_env  # noqa: E402
 from ppo_stack import Agent, Args, StageCurriculum, compute_gae, ppo_update, train  # noqa: E402
 
-HAVE_STACK_ENV = (REPO / "stack_env.py").exists()
 torch.set_num_threads(1)
 
 
@@ -297,7 +297,6 @@ def read_scalars(run_dir: Path) -> dict[str, list[float]]:
     return {tag: [e.value for e in acc.Scalars(tag)] for tag in acc.Tags()["scalars"]}
 
 
-@pytest.mark.skipif(not HAVE_STACK_ENV, reason="stack_env.py not written yet")
 def test_tiny_run_with_stack_env_writes_events_and_checkpoint(tmp_path):
     args = tiny_args(tmp_path, hidden=(64, 64), minibatch_size=16, update_epochs=2)
     out = train(args)  # the real StackEnv, 4 envs, H 8, 2 updates
@@ -322,7 +321,6 @@ def test_tiny_run_with_stack_env_writes_events_and_checkpoint(tmp_path):
     assert torch.equal(agent.actor_logstd, out["agent"].actor_logstd)
 
 
-@pytest.mark.skipif(not HAVE_STACK_ENV, reason="stack_env.py not written yet")
 def test_seeded_runs_are_reproducible_with_stack_env(tmp_path):
     runs = [train(tiny_args(tmp_path, run_name=f"r{i}", seed=seed, hidden=(16,)))["agent"]
             for i, seed in enumerate((5, 5, 6))]
@@ -357,6 +355,16 @@ def test_plot_writes_png(tmp_path):
     assert path.exists() and path.stat().st_size > 10_000
 
 
+def test_plot_of_a_run_whose_window_was_empty_after_an_advance(tmp_path):
+    # stage 1 always succeeds (3 steps), stage 2 never: after the advance no stage-2 episode ends within the
+    # next rollout (H 8 < episode length 20), so the window is empty (not logged) for a while
+    out = train(tiny_args(tmp_path, num_envs=8, minibatch_size=32, episode_length=20, total_timesteps=5 * 8 * 8),
+                env_fn=fake_env_fn({1: 1.0, 2: 0.0, 3: 0.0}))
+    assert [r["stage"] for r in out["history"]][-1] == 2
+    assert any(not math.isfinite(r["success_window"]) for r in out["history"])
+    assert ppo_stack.plot_run(str(out["run_dir"])).stat().st_size > 10_000
+
+
 def flat_state(agent) -> torch.Tensor:
     return torch.cat([v.reshape(-1).double() for v in agent.state_dict().values()])
 
@@ -376,8 +384,6 @@ def test_resume_matches_uninterrupted_run(tmp_path):
     assert [r["global_step"] for r in resumed["history"]] == [r["global_step"] for r in full["history"][3:]]
 
 
-@pytest.mark.skipif(not HAVE_STACK_ENV or not hasattr(__import__("stack_env").StackEnv, "state_dict"),
-                    reason="StackEnv has no state_dict()/load_state_dict() yet")
 def test_resume_matches_uninterrupted_run_with_stack_env(tmp_path):
     common = dict(hidden=(64, 64), minibatch_size=16)
     full = train(tiny_args(tmp_path, run_name="full", total_timesteps=4 * 8 * 4, **common))
@@ -491,8 +497,7 @@ def test_two_process_torchrun_keeps_ranks_identical(tmp_path):
     cases = {"both_succeed": [{1: 1.0, 2: 0.0, 3: 0.0}] * 2,
              "ranks_disagree": [{1: 1.0, 2: 0.0, 3: 0.0}, {1: 0.0, 2: 0.0, 3: 0.0}]}
     expected = {"both_succeed": [1, 2, 2, 2], "ranks_disagree": [1, 1, 1, 1]}
-    if HAVE_STACK_ENV:
-        cases["stack_env"], expected["stack_env"] = None, [1, 1, 1, 1]
+    cases["stack_env"], expected["stack_env"] = None, [1, 1, 1, 1]
     script = tmp_path / "ddp_run.py"
     script.write_text(TORCHRUN_SCRIPT.format(repo=str(REPO), tests=str(REPO / "tests"), tmp=str(tmp_path),
                                              cases=cases))
@@ -541,7 +546,9 @@ def test_a_run_directory_holds_one_run(tmp_path):
     with pytest.raises(ValueError, match="already holds a run.*--resume"):
         train(args, env_fn=fake_env_fn())
     auto = [ppo_stack.run_dir_for(dataclasses.replace(args, run_name=None)) for _ in range(2)]
-    assert auto[0].parent == Path(args.runs_dir) and str(os.getpid()) in auto[0].name
+    assert auto[0] != auto[1] and auto[0].parent == Path(args.runs_dir) and str(os.getpid()) in auto[0].name
+    two = [train(dataclasses.replace(args, run_name=None), env_fn=fake_env_fn())["run_dir"] for _ in range(2)]
+    assert two[0] != two[1] and all((d / "final.pt").exists() for d in two)  # started in the same second
 
 
 def test_resuming_a_finished_run_changes_nothing(tmp_path, capsys):
@@ -556,9 +563,25 @@ def test_resuming_a_finished_run_changes_nothing(tmp_path, capsys):
 
 def test_paper_preset_keeps_the_release_values():
     paper, cpu = ppo_stack.PRESETS["paper"], Args()
-    assert (paper.gamma, paper.reward_scales) == (0.99, {})  # the release's (docs/reference.md: PPO, reward lambdas)
+    # the release's (docs/reference.md: PPO, reward lambdas): discount 0.99, the paper's lambdas
+    assert (paper.gamma, paper.grasp_scale, paper.touching_table_scale, paper.reward_scales) == (0.99, None, None, {})
     differs = {f.name for f in dataclasses.fields(Args) if getattr(paper, f.name) != getattr(cpu, f.name)}
-    assert differs <= {"preset", "num_envs", "minibatch_size", "backend", "total_timesteps", *ppo_stack.RELEASE_VALUES}
+    assert differs == {"preset", "num_envs", "minibatch_size", "backend", "total_timesteps", *ppo_stack.RELEASE_VALUES}
+
+
+def test_reward_lambdas_reach_the_environment():
+    env = ppo_stack.make_env(Args(touching_table_scale=2.5, reward_scales={"ee_to_box": 10.0}), num_envs=1, seed=0,
+                             device="cpu", nthread=1)
+    assert env.reward_scales["touching_table"] == 2.5 and env.reward_scales["ee_to_box"] == 10.0
+    assert env.reward_scales["grasp"] == Args().grasp_scale == 5.0
+    paper = ppo_stack.make_env(dataclasses.replace(ppo_stack.PRESETS["paper"], backend="cpu"), num_envs=1, seed=0,
+                               device="cpu", nthread=1)
+    assert paper.reward_scales == stack_env.REWARD_SCALES  # the paper's lambdas, grasp 0 for cubes
+
+
+def test_default_minibatches_in_a_training_run(tmp_path):
+    out = train(tiny_args(tmp_path, minibatch_size=None, num_minibatches=4), env_fn=fake_env_fn())
+    assert {r["num_minibatches"] for r in out["history"]} == {4}
 
 
 @pytest.mark.parametrize("fields, message", [

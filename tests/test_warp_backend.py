@@ -260,7 +260,7 @@ def test_stack_env_same_observations_and_rewards(model):
 
 
 def test_scripted_stacker_builds_towers_on_warp():
-    """Each env's first episode of the scripted stacker, 3-cube tower (issue 5: it succeeds on Warp too).
+    """Each env's first episode of the scripted stacker, 3-cube tower (it succeeds on Warp too).
     C MuJoCo and Warp both built 7 of these 8 towers."""
     env = stack_env.StackEnv(8, 3, seed=0, episode_length=400, air_goal_single=False, backend="warp", device="cpu")
     env.reset()
