@@ -838,28 +838,30 @@ def run_stacker(env: StackEnv, episodes: int, video: str | None = None, progress
     """Run the scripted stacker until `episodes` episodes have finished; success rate and lengths."""
     env.reset()
     stacker = ScriptedStacker(env)
-    # The first `rounds` episodes of every env (counting in finishing order would favour short ones).
-    rounds = -(-episodes // env.num_envs)
-    taken = torch.zeros(env.num_envs, dtype=torch.long, device=env.device)
+    # Each env's first quota[i] episodes, the quotas summing to `episodes` (counting in finishing order
+    # would favour short ones).
+    n = env.num_envs
+    quota = episodes // n + (torch.arange(n, device=env.device) < episodes % n).long()
+    taken = torch.zeros(n, dtype=torch.long, device=env.device)
     successes, lengths, frames = [], [], []
     renderer = mujoco.Renderer(env.model, 480, 480) if video else None
-    while (taken < rounds).any():
+    while (taken < quota).any():
         obs, reward, terminated, truncated, infos = env.step(stacker.act())
         done = terminated | truncated
         if done.any():
-            take = done & (taken < rounds)
+            take = done & (taken < quota)
             ep = infos["episode"]
             successes += ep["success"][take].tolist()
             lengths += ep["l"][take].tolist()
             taken += take.long()
             stacker.reset(done)
             if progress:
-                print(f"episodes {len(successes)}/{rounds * env.num_envs}  success {np.mean(successes):.2f}", end="\r")
-        if renderer is not None and taken[0] < min(rounds, 3):
+                print(f"episodes {len(successes)}/{episodes}  success {np.mean(successes):.2f}", end="\r")
+        if renderer is not None and taken[0] < min(int(quota[0]), 3):
             frames.append(env.render(0, "front", renderer=renderer))
     if progress:
         print()
-    successes, lengths = successes[:episodes], lengths[:episodes]
+    assert len(successes) == episodes
     if video:
         import imageio.v2 as imageio  # noqa: PLC0415
 

@@ -651,6 +651,8 @@ def test_bug_run_stacker_rate_is_not_biased_towards_short_episodes(monkeypatch):
     monkeypatch.setattr(stack_env, "ScriptedStacker", _IdleStacker)
     result = run_stacker(_FixedOutcomeEnv(), episodes=4, progress=False)
     assert result["success_rate"] == pytest.approx(0.5)
+    odd = run_stacker(_FixedOutcomeEnv(), episodes=3, progress=False)  # quotas 2 + 1: exactly 3 episodes
+    assert len(odd["lengths"]) == 3 and odd["successes"] == 2 and sorted(odd["lengths"]) == [1, 1, 5]
 
 
 def test_bug_grasp_indicator_is_on_while_the_stacker_carries_the_object():
