@@ -634,3 +634,20 @@ def test_resume_and_eval_accept_only_the_flags_that_may_change(tmp_path):
     longer = ppo_stack.parse_args(["--resume", last, "--total-timesteps", "1000"])
     assert longer.total_timesteps == 1000 and longer.learning_rate == Args().learning_rate
     assert ppo_stack.parse_args(["--eval", last, "--episodes", "3", "--seed", "9"]).hidden == (32, 32)
+
+
+# ----------------------------------------------------------------------------------------------
+# The committed policy (README, "Learning on a CPU"): it loads and still behaves with the current code
+# ----------------------------------------------------------------------------------------------
+COMMITTED_POLICY = REPO / "checkpoints" / "cpu_permute_seed1.pt"
+
+
+def test_committed_policy_loads_evaluates_and_still_reaches(capsys):
+    assert COMMITTED_POLICY.stat().st_size < 2_000_000  # a policy-only export
+    args = ppo_stack.parse_args(["--eval", str(COMMITTED_POLICY), "--episodes", "8", "--eval-stages", "1",
+                                 "--seed", "3", "--torch-threads", "1", "--env-threads", "1"])
+    successes, episodes, length, ee_dist = ppo_stack.evaluate(args)[1]
+    assert episodes == 8 and 1 <= length <= 150
+    # trained: the hand ends at the cube (README: ~0.1 m at the episodes' ends); untrained policies end ~0.6 m away
+    assert ee_dist < 0.2, ee_dist
+    assert capsys.readouterr().out.strip().splitlines()[-1].startswith("success_rate: ")
