@@ -1004,7 +1004,13 @@ def run_dir_for(args: Args) -> Path:
 
 def check_run_dir(args: Args) -> None:
     """A run directory belongs to one run: refuse to start a new run in one that holds a run already."""
-    if args.resume or args.bench or args.run_name is None:  # an automatic name is a new directory
+    if args.resume or args.bench:
+        return
+    runs = Path(args.runs_dir)
+    existing = next((p for p in [runs, *runs.parents] if p.exists()), Path("."))
+    if not existing.is_dir() or not os.access(existing, os.W_OK | os.X_OK):
+        raise ValueError(f"--runs-dir {args.runs_dir}: {existing} is not a writable directory")
+    if args.run_name is None:  # an automatic name is a new directory
         return
     run_dir = run_dir_for(args)
     if run_dir.exists() and not run_dir.is_dir():

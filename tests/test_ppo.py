@@ -551,6 +551,12 @@ def test_a_run_directory_holds_one_run(tmp_path):
     assert two[0] != two[1] and all((d / "final.pt").exists() for d in two)  # started in the same second
 
 
+def test_a_file_as_runs_dir_is_refused_before_work(tmp_path):
+    (tmp_path / "afile").write_text("x")
+    with pytest.raises(ValueError, match="--runs-dir .*afile.*is not a writable directory"):
+        train(tiny_args(tmp_path, runs_dir=str(tmp_path / "afile" / "runs")), env_fn=fake_env_fn())
+
+
 def test_resuming_a_finished_run_changes_nothing(tmp_path, capsys):
     out = train(tiny_args(tmp_path, total_timesteps=2 * 8 * 8), env_fn=fake_env_fn())
     last = out["run_dir"] / "last.pt"
