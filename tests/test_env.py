@@ -763,14 +763,30 @@ def test_nan_actions_are_zeroed_and_counted():
     assert torch.equal(env.targets, before)  # the NaN moved nothing, like a zero action
 
 
+POLICY = str(REPO / "checkpoints" / "cpu_permute_seed1.pt")
+
+
 @pytest.mark.parametrize("argv, message", [
     (["stack_env.py", "demo", "--episodes", "0"], "--episodes 0: must be >= 1"),
     (["stack_env.py", "bench", "--steps", "0"], "--steps 0: must be >= 1"),
     (["stack_env.py", "demo", "--video", "/no/such/dir/a.mp4"], "--video /no/such/dir/a.mp4: must end in .mp4"),
     (["maze_toy.py", "train", "--horizon", "0"], "--horizon must be >= 1"),
     (["ppo_stack.py", "--seed", "-5"], "--seed -5: must be >= 0"),
+    (["ppo_stack.py", "--gamma", "2"], "--gamma 2.0: must be finite and in (0, 1]"),
+    (["ppo_stack.py", "--reward-scale", "nan"], "--reward-scale nan: must be finite"),
+    (["ppo_stack.py", "--num-envs", "16", "--minibatch-size", "100000"], "--minibatch-size 100000: must be from 1"),
+    (["ppo_stack.py", "--eval", "/"], "--eval /: is a directory"),
+    (["ppo_stack.py", "--eval", __file__], "not a readable checkpoint"),
+    (["ppo_stack.py", "--eval", POLICY, "--num-objects", "2"], "--num-objects 2: --eval"),
+    (["ppo_stack.py", "--eval", POLICY, "--video", "clip.avi"], "--video clip.avi: must end in .mp4 or .gif"),
+    (["ppo_stack.py", "--resume", POLICY], "policy-only export"),
+    (["ppo_stack.py", "--plot", "/"], "--plot /: not a run directory"),
+    (["ppo_stack.py", "--runs-dir", __file__], "is not a writable directory"),
 ])
 def test_command_lines_give_one_line_errors(argv, message, tmp_path):
-    r = subprocess.run([sys.executable, *argv], cwd=REPO, capture_output=True, text=True, timeout=120)
+    r = subprocess.run([sys.executable, str(REPO / argv[0]), *argv[1:]], cwd=tmp_path,
+                       capture_output=True, text=True, timeout=120, env={**__import__("os").environ,
+                                                                        "PYTHONPATH": str(REPO)})
     lines = r.stderr.strip().splitlines()
     assert r.returncode != 0 and "Traceback" not in r.stderr and len(lines) == 1 and message in lines[0], r.stderr
+    assert not any(tmp_path.iterdir())  # nothing written
