@@ -23,6 +23,7 @@ import argparse
 import collections
 import contextlib
 import dataclasses
+import itertools
 import math
 import os
 import random
@@ -168,6 +169,8 @@ class Args:
 # Where the CPU preset (the Args defaults) departs from the release's configuration; each departure was
 # measured at CPU scale (README, Training: the CPU-default table). The paper preset puts the release's values back.
 RELEASE_VALUES = dict(gamma=0.99, grasp_scale=None, touching_table_scale=None)  # None: the paper's lambdas
+# The reward lambdas that have flags of their own (the rest go through --reward-scales): term -> Args field.
+LAMBDA_FLAGS = {"grasp": "grasp_scale", "touching_table": "touching_table_scale"}
 
 # What may differ from the checkpoint's settings when a run is resumed or evaluated (the rest is the run's).
 RESUME_MAY_CHANGE = ("total_timesteps", "save_interval", "torch_threads", "env_threads")
@@ -230,16 +233,15 @@ def validate(args: Args) -> None:
     for name in ("horizon_curriculum", "torch_threads", "env_threads"):
         if getattr(args, name) < 0:
             raise ValueError(f"--{name.replace('_', '-')} {getattr(args, name)}: must be >= 0")
-    ranges = {"gamma": (0, 1, "in (0, 1]"), "gae_lambda": (-1e-12, 1, "in [0, 1]"),
-              "learning_rate": (0, math.inf, "> 0"), "clip_coef": (0, math.inf, "> 0"),
-              "max_grad_norm": (0, math.inf, "> 0"), "reward_scale": (0, math.inf, "> 0"),
-              "kl_threshold": (0, math.inf, "> 0"), "vf_coef": (-1e-12, math.inf, ">= 0"),
-              "ent_coef": (-1e-12, math.inf, ">= 0"), "bounds_loss_coef": (-1e-12, math.inf, ">= 0")}
-    for name, (lo, hi, allowed) in ranges.items():
+    unit, positive, nonneg = (lambda v: 0 < v <= 1, "in (0, 1]"), (lambda v: v > 0, "> 0"), (lambda v: v >= 0, ">= 0")
+    ranges = {"gamma": unit, "gae_lambda": (lambda v: 0 <= v <= 1, "in [0, 1]"), "learning_rate": positive,
+              "clip_coef": positive, "max_grad_norm": positive, "reward_scale": positive, "kl_threshold": positive,
+              "vf_coef": nonneg, "ent_coef": nonneg, "bounds_loss_coef": nonneg}
+    for name, (ok, allowed) in ranges.items():
         value = getattr(args, name)
-        if not (math.isfinite(value) and lo < value <= hi):
+        if not (math.isfinite(value) and ok(value)):
             raise ValueError(f"--{name.replace('_', '-')} {value}: must be finite and {allowed}")
-    for name in ("grasp_scale", "touching_table_scale"):
+    for name in LAMBDA_FLAGS.values():
         value = getattr(args, name)
         if value is not None and not (math.isfinite(value) and value >= 0):
             raise ValueError(f"--{name.replace('_', '-')} {value}: must be finite and >= 0, or None (the paper's)")
@@ -249,10 +251,10 @@ def validate(args: Args) -> None:
         raise ValueError(f"--stage-threshold {args.stage_threshold}: must be in (0, 1]")
     if args.hidden is not None and (len(args.hidden) == 0 or min(args.hidden) < 1):
         raise ValueError(f"--hidden {args.hidden}: must be one or more positive layer widths")
-    for name in ("grasp", "touching_table"):
+    for name, field in LAMBDA_FLAGS.items():
         if name in args.reward_scales:
             raise ValueError(f"--reward-scales {name} {args.reward_scales[name]}: set this lambda with "
-                             f"--{name.replace('_', '-')}-scale")
+                             f"--{field.replace('_', '-')}")
     if args.fixed_episode_length and args.horizon_curriculum == 0:
         raise ValueError("--fixed-episode-length needs --horizon-curriculum > 0")
     for stage in range(first_stage(args), last_stage(args) + 1):
@@ -357,8 +359,9 @@ def parse_args(argv: Optional[list[str]] = None) -> Args:
     checkpoint = known.resume or known.eval
     if checkpoint is not None and known.preset is not None:
         raise ValueError("--preset cannot be combined with --resume/--eval: the checkpoint's settings are the defaults")
+    flag = "--resume" if known.resume else "--eval"
     if checkpoint is not None:
-        ckpt = load_checkpoint(checkpoint, "--resume" if known.resume else "--eval")
+        ckpt = load_checkpoint(checkpoint, flag)
         if known.resume and ckpt.get("policy_only"):
             raise ValueError(f"--resume {checkpoint}: a policy-only export (no optimiser or environment state) "
                              f"can be evaluated with --eval, not resumed")
@@ -367,7 +370,7 @@ def parse_args(argv: Optional[list[str]] = None) -> Args:
         # a checkpoint from before a field existed trained with the release's value of it
         saved = {**{k: v for k, v in RELEASE_VALUES.items() if k not in saved}, **saved}
         scales = dict(saved.get("reward_scales") or {})  # older runs set these two through reward_scales
-        for term, field in (("grasp", "grasp_scale"), ("touching_table", "touching_table_scale")):
+        for term, field in LAMBDA_FLAGS.items():
             if term in scales:
                 saved[field] = scales.pop(term)
         saved["reward_scales"] = scales
@@ -383,7 +386,6 @@ def parse_args(argv: Optional[list[str]] = None) -> Args:
 
     args = tyro.cli(Args, default=defaults, args=argv, description=__doc__.split("\n\n")[0])
     if checkpoint is not None:
-        flag = "--resume" if known.resume else "--eval"
         changeable = RESUME_MAY_CHANGE if known.resume else EVAL_MAY_CHANGE
         for f in dataclasses.fields(Args):
             new, old = getattr(args, f.name), getattr(defaults, f.name)
@@ -708,16 +710,14 @@ def make_env(args: Args, num_envs: int, seed: int, device: str, nthread: int):
 
     return StackEnv(num_envs, num_objects=args.num_objects, seed=seed, shape=args.shapes,
                     random_orientation=args.random_orientation, episode_length=episode_length_for(args, 1),
-                    grasp_scale=args.grasp_scale, reward_scales=reward_overrides(args), distance=args.distance, start_noise=args.start_noise,
+                    reward_scales=reward_overrides(args), distance=args.distance, start_noise=args.start_noise,
                     backend=args.backend, device=device, nthread=nthread, **CURRICULA[args.curriculum])
 
 
 def reward_overrides(args: Args) -> dict[str, float]:
-    """The lambdas that differ from the paper's (the grasp lambda travels as its own argument)."""
-    out = dict(args.reward_scales)
-    if args.touching_table_scale is not None:
-        out["touching_table"] = args.touching_table_scale
-    return out
+    """The lambdas that differ from the paper's (None: the paper's; the env knows the grasp lambda by shape)."""
+    flagged = {term: getattr(args, field) for term, field in LAMBDA_FLAGS.items()}
+    return {**args.reward_scales, **{term: v for term, v in flagged.items() if v is not None}}
 
 
 EnvFn = Callable[..., object]
@@ -986,13 +986,13 @@ def restore_rank_state(ckpt: dict, rank: int, world: int, env, device: torch.dev
     return state["next_obs"].to(device)
 
 
-_auto_names: list[int] = []
+_auto_names = itertools.count()
 
 
 def auto_run_name(args: Args) -> str:
     """<exp_name>__<curriculum>__<seed>__<date-time>_<pid>_<n>: unique across processes and within one."""
-    _auto_names.append(len(_auto_names))
-    return f"{args.exp_name}__{args.curriculum}__{args.seed}__{time.strftime('%Y%m%d-%H%M%S')}_{os.getpid()}_{_auto_names[-1]}"
+    stamp = f"{time.strftime('%Y%m%d-%H%M%S')}_{os.getpid()}_{next(_auto_names)}"
+    return f"{args.exp_name}__{args.curriculum}__{args.seed}__{stamp}"
 
 
 def run_dir_for(args: Args) -> Path:
@@ -1172,8 +1172,8 @@ def train(args: Args, env_fn: EnvFn = make_env) -> dict:
                     run.save(run_dir / name if run_dir else None)
                 if run_dir is not None:
                     print(f"[ppo] done: {run.global_step:,} steps in {fmt_time(run.elapsed)}, stage "
-                          f"{run.curriculum.stage}; checkpoints in {run_dir} (final.pt, last.pt, best.pt, "
-                          f"policy_stage<S>.pt)", flush=True)
+                          f"{run.curriculum.stage}; checkpoints in {run_dir} "
+                          f"({', '.join(sorted(p.name for p in run_dir.glob('*.pt')))})", flush=True)
     finally:
         stopper.restore()
         if writer is not None:
