@@ -910,8 +910,6 @@ def _check_cli(args) -> None:
         values = value if isinstance(value, tuple) else (value,)
         if not values or min(values) < 1:
             raise ValueError(f"--{name.replace('_', '-')} {value}: must be >= 1")
-    if getattr(args, "nthread", 0) < 0:
-        raise ValueError(f"--nthread {args.nthread}: must be >= 0 (0: all cores)")
     video = getattr(args, "video", None)
     if video is not None and (Path(video).suffix.lower() != ".mp4" or not Path(video).parent.resolve().is_dir()):
         raise ValueError(f"--video {video}: must end in .mp4, in a folder that exists")
