@@ -20,9 +20,10 @@ import math
 import os
 import sys
 import time
+import types
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import Literal, Protocol
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # headless offscreen rendering; "osmesa" also works
 
@@ -63,6 +64,7 @@ SINGLE_OBJECT_GOAL_ZMAX = 0.45  # release: with one active object the goal may b
 SUCCESS_TOL = 0.03  # per axis (docs/reference.md "success of an object")
 TOUCH_TABLE_MARGIN = 0.08  # release: penalty when finger midpoint z <= table top + 0.08
 GRASP_TOL = 0.03  # grasp indicator: hand within 0.03 per axis of the current object
+GRIP_TOL = 0.004  # grip term: finger gap within 4 mm of the object's width while the grasp indicator is on
 GRASP_DROP = 0.04  # release (Tetris task): the grasp test uses the finger midpoint lowered by 4 cm
 TETROMINO_UNIT = CUBE_SIZE / 4 ** (1 / 3)  # 4 unit cubes with the volume of one 6 cm cube
 TETROMINO_STEP = 0.01  # tetromino success: each piece higher than the one before by > 0.01 m
@@ -85,6 +87,7 @@ REWARD_SCALES = {
     "touching_table": 5.0,
     "orientation": 0.1,
     "grasp": 0.0,
+    "grip": 0.0,
 }
 
 ARM_JOINTS = tuple(f"joint{i}" for i in range(1, 8))
@@ -144,13 +147,46 @@ def build_model(num_objects: int = 3, shape: str = "cubes") -> mujoco.MjModel:
 
 
 # ---------------------------------------------------------------------------------------------------
-# 3. The physics seam. Everything backend-specific lives in this class; WarpPhysics (warp_backend.py)
-#    has the same surface. State comes out as float32 torch tensors on `device`.
+# 3. The physics seam: everything backend-specific sits behind Physics. CpuPhysics below and WarpPhysics
+#    (warp_backend.py) implement it; tests check both against it. State is float32 torch on `device`.
 # ---------------------------------------------------------------------------------------------------
+MAX_QVEL = 1e3  # a joint or object faster than this (rad/s or m/s) has diverged (the Panda tops out ~2.6 rad/s)
+STATE_FIELDS = ("time", "qpos", "qvel", "ctrl", "qacc_warmstart")  # all the next step depends on (warm start too)
+
+
+class Physics(Protocol):
+    """What StackEnv needs from a physics backend (docs/interface.md, "The physics seam")."""
+
+    model: mujoco.MjModel
+    num_envs: int
+    substeps: int
+    device: torch.device
+    qpos: torch.Tensor  # [N, nq], current after step() and reset()
+    qvel: torch.Tensor  # [N, nv]
+
+    def reset(self, env_ids: torch.Tensor, qpos: torch.Tensor, qvel: torch.Tensor, ctrl: torch.Tensor) -> None:
+        """Set these envs' state (warm start cleared)."""
+
+    def step(self, ctrl: torch.Tensor) -> torch.Tensor:
+        """Hold ctrl [N, nu] for `substeps` physics steps; returns [N] bool, True where the sim diverged."""
+
+    def raw_step(self, nstep: int, ctrl: torch.Tensor | None = None) -> None:
+        """Bare physics steps, nothing else: the benchmark's reference rate."""
+
+    def synchronize(self) -> None:
+        """Wait for queued device work (before reading a clock)."""
+
+    def state_dict(self) -> dict:
+        """STATE_FIELDS as CPU tensors."""
+
+    def load_state_dict(self, state: dict) -> None: ...
+
+    def mjdata(self, env_id: int) -> mujoco.MjData:
+        """One env's MjData with positions current, for rendering."""
+
+
 class CpuPhysics:
     """C MuJoCo, `num_envs` copies of one model stepped on a persistent thread pool (mujoco.batch)."""
-
-    MAX_QVEL = 1e3  # a joint or object faster than this (rad/s or m/s) has diverged
 
     def __init__(self, model: mujoco.MjModel, num_envs: int, substeps: int, nthread: int = 0):
         from mujoco import batch as mj_batch  # noqa: PLC0415  (mujoco >= 4.0.1)
@@ -186,7 +222,7 @@ class CpuPhysics:
         self._refresh()
         # The scene disables MuJoCo's own auto-reset, so a diverged env keeps its NaN and shows here.
         # One comparison catches NaN (compares false), inf and absurd speeds alike.
-        ok = (self.qvel.abs().amax(1) <= self.MAX_QVEL) & (self.qpos.abs().amax(1) < math.inf)
+        ok = (self.qvel.abs().amax(1) <= MAX_QVEL) & (self.qpos.abs().amax(1) < math.inf)
         return ~ok | torch.from_numpy(failed)
 
     def raw_step(self, nstep: int, ctrl: torch.Tensor | None = None) -> None:
@@ -195,14 +231,14 @@ class CpuPhysics:
             self._ctrl[:] = ctrl.numpy()
         self.batch.step(nstep=nstep)
 
-    STATE_FIELDS = ("time", "qpos", "qvel", "ctrl", "qacc_warmstart")
+    def synchronize(self) -> None:
+        pass  # mujoco.batch returns when the step is done
 
     def state_dict(self) -> dict:
-        """Everything the next step depends on (with the warm start, resumed runs are bit-identical)."""
-        return {f: torch.from_numpy(self.batch.bind(f).copy()) for f in self.STATE_FIELDS}
+        return {f: torch.from_numpy(self.batch.bind(f).copy()) for f in STATE_FIELDS}
 
     def load_state_dict(self, state: dict) -> None:
-        for f in self.STATE_FIELDS:
+        for f in STATE_FIELDS:
             self.batch.bind(f)[:] = state[f].numpy()
         self._refresh()
 
@@ -224,7 +260,7 @@ def make_physics(backend: str, model, num_envs: int, substeps: int, nthread: int
         return CpuPhysics(model, num_envs, substeps, nthread)
     from warp_backend import WarpPhysics  # noqa: PLC0415  (optional dependency: pip install -e .[warp])
 
-    return WarpPhysics(model, num_envs, substeps, device=device)
+    return WarpPhysics(model, num_envs, substeps, device=device, max_qvel=MAX_QVEL, state_fields=STATE_FIELDS)
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -380,8 +416,10 @@ class StackEnv:
             if not math.isfinite(value) or value < 0:
                 raise ValueError(f"reward_scales[{name!r}]={value!r} is not allowed; use a finite value >= 0")
             self.reward_scales[name] = float(value)
+        self.reward_scales = types.MappingProxyType(self.reward_scales)  # fixed: the scales below are cached
         self.physics = make_physics(backend, self.model, self.num_envs, substeps, nthread, device)
         self.device = dev = self.physics.device
+        self._scales = torch.tensor(list(self.reward_scales.values()), device=dev)  # columns of compute_reward
         self._rng = torch.Generator(device=dev)
         self._rng.manual_seed(seed)
         self._setup_indices()
@@ -494,8 +532,9 @@ class StackEnv:
         return torch.cat(parts, -1)
 
     # -- the reward: every term of the paper's Table "Reward function set", named, gated or absolute ----
-    def compute_reward(self, st: dict, action: torch.Tensor) -> tuple[dict, torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Returns (weighted terms, placed [N, K] by tower position, new sub-goals [N, K], success [N])."""
+    def compute_reward(self, st: dict, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Returns (weighted terms [N, terms] in the order of reward_scales, placed [N, K] by tower position,
+        new sub-goals [N, K], success [N])."""
         N, K = self.num_envs, self.num_objects
         rows = torch.arange(N, device=self.device)
         ordered = st["obj_pos"].gather(1, self.order[..., None].expand(N, K, 3))  # object at tower position k
@@ -535,10 +574,9 @@ class StackEnv:
             "touching_table": -(st["ee"][:, 2] <= TABLE_TOP + TOUCH_TABLE_MARGIN).float(),
             "orientation": -pointing_down_error(st["hand_rot"]),
             "grasp": near_current.float(),
+            "grip": (near_current & ((q[:, 7] + q[:, 8] - 2 * self._h).abs() <= GRIP_TOL)).float(),
         }
-        scales = torch.tensor([self.reward_scales[k] for k in raw], device=self.device)  # edits take effect
-        weighted = torch.stack(tuple(raw.values()), 1) * scales  # [N, terms]: one op, not one per term
-        return dict(zip(raw, weighted.unbind(1))), placed, new_sub_goals, success
+        return torch.stack(tuple(raw.values()), 1) * self._scales, placed, new_sub_goals, success
 
     def _dist(self, d: torch.Tensor) -> torch.Tensor:
         return d.abs().sum(-1) if self.distance == "l1" else (d ** 2).sum(-1)
@@ -619,8 +657,7 @@ class StackEnv:
         unstable = self.physics.step(self.targets)
         self.t += 1
         st = self._read_state()
-        terms, placed, new_sub_goals, success = self.compute_reward(st, a)
-        term_matrix = torch.stack(tuple(terms.values()), 1)
+        term_matrix, placed, new_sub_goals, success = self.compute_reward(st, a)
         reward = term_matrix.sum(1)
         obs = self._observe(st)
         unstable |= ~(obs.abs().amax(1) + reward.abs() < math.inf)  # NaN compares false
@@ -630,7 +667,6 @@ class StackEnv:
             obs = torch.where(unstable[:, None], self._obs, obs)
             reward = torch.where(unstable, 0.0, reward)
             term_matrix = torch.where(unstable[:, None], 0.0, term_matrix)
-            terms = dict(zip(terms, term_matrix.unbind(1)))
             success &= ~unstable
             new_sub_goals &= ~unstable[:, None]
         self.ever_placed |= new_sub_goals
@@ -639,7 +675,8 @@ class StackEnv:
         self._episode_return += reward
         self._episode_terms += term_matrix
         done = terminated | truncated
-        infos = self._step_infos(st, terms, placed, done, success, unstable)
+        infos = self._step_infos(st, dict(zip(self.reward_scales, term_matrix.unbind(1))), placed, done, success,
+                                 unstable)
         infos["final_obs"] = obs
         infos["nan_actions"] = int(bad_actions.sum())
         done_ids = done.nonzero().squeeze(1)
@@ -721,7 +758,7 @@ class ScriptedStacker:
     speed; the fingers open or close. One phase tensor per env, no Python loop over environments.
     """
 
-    APPROACH, DESCEND, CLOSE, LIFT, CARRY, LOWER, RELEASE, RETREAT, DONE = range(9)
+    APPROACH, CLOSE, LIFT, CARRY, LOWER, RELEASE, RETREAT, DONE = range(8)
     GAIN = 3.0  # the drives then close a grip error with a time constant of damping / (stiffness * gain)
     MAX_ERROR = 0.08  # m of grip error acted on at once: caps the speed at ~ 5 * GAIN * MAX_ERROR m/s
     HOVER = 0.05  # m above an object before descending
@@ -766,7 +803,6 @@ class ScriptedStacker:
 
         way = {
             self.APPROACH: funnel(obj[:, :2], obj[:, 2] + 0.006, obj[:, 2] + self.HOVER),
-            self.DESCEND: obj + 0.006 * up,
             self.CLOSE: obj + 0.006 * up,
             self.LIFT: torch.cat((self.hold_at[:, :2], carry_z[:, None]), 1),
             self.CARRY: funnel(slot[:, :2] + self.grip_to_object[:, :2], slot[:, 2] + self.grip_to_object[:, 2] + 0.004, carry_z),
@@ -786,7 +822,6 @@ class ScriptedStacker:
         fingers = st["q"][:, 7:].sum(1)
         nxt = ph.clone()
         nxt = torch.where((ph == self.APPROACH) & near(0.006, 0.012), self.CLOSE, nxt)
-        nxt = torch.where((ph == self.DESCEND) & (near(0.006, 0.006) | (self.timer > 30)), self.CLOSE, nxt)
         nxt = torch.where((ph == self.CLOSE) & (self.timer > 2) & (fingers < 2 * env._h + 0.004), self.LIFT, nxt)
         clear = obj[:, 2] > TABLE_TOP + 3 * env._h  # above the objects standing on the table
         nxt = torch.where((ph == self.LIFT) & clear, self.CARRY, nxt)
@@ -812,7 +847,7 @@ class ScriptedStacker:
         hand_yaw = torch.atan2(R[:, 1, 0], R[:, 0, 0])
         period = math.pi / 2 if env.shape == "cubes" else math.pi
         yaw_goal = obj_yaw + period * torch.round((hand_yaw - obj_yaw) / period)
-        aim = (self.phase == self.APPROACH) | (self.phase == self.DESCEND)
+        aim = self.phase == self.APPROACH
         self.yaw = torch.where(aim, yaw_goal, torch.where(changed, hand_yaw, self.yaw))
         R_des = _rot_z(self.yaw) @ torch.diag(torch.tensor([1.0, -1.0, -1.0], device=env.device))
         rot_err = 0.5 * torch.linalg.cross(R, R_des, dim=1).sum(2)
@@ -952,18 +987,13 @@ def bench(args: Bench) -> None:
                 env.load_state_dict(start)
                 t0 = time.perf_counter()
                 fn()
-                _sync(env.device)
+                env.physics.synchronize()
                 seconds[fn].append(time.perf_counter() - t0)
         env_rate, raw_rate = (n * args.steps / float(np.median(seconds[f])) for f in (run_env, run_raw))
         ratios[n] = float(np.median(np.array(seconds[run_raw]) / np.array(seconds[run_env])))  # median of pairs
         print(f"{n:>9} {env_rate:>12,.0f} {raw_rate:>24,.0f} {ratios[n]:>6.2f}")
     key = 256 if 256 in ratios else args.num_envs[-1]
     print(f"env/raw physics ratio at {key} envs: {ratios[key]:.2f}")
-
-
-def _sync(device):
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
 
 
 if __name__ == "__main__":

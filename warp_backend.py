@@ -1,10 +1,9 @@
-"""MuJoCo Warp physics for StackEnv: the same surface as stack_env.CpuPhysics, on a GPU (or Warp's CPU).
+"""MuJoCo Warp physics for StackEnv: stack_env.Physics on a GPU (or on Warp's CPU device).
 
-Every world is one environment. The state lives in mujoco_warp's Data arrays; `qpos`, `qvel`, `site_xpos`
-and `site_xquat` are torch views of them (wp.to_torch shares the memory), so observation and reward code
-reads them on the device with no copy and no host round trip (StackEnv itself needs only qpos and qvel;
-the robot's poses come from its torch kinematics). One control step (write ctrl, `substeps` physics
-steps, divergence flags) is recorded once as a
+Every world is one environment. The state lives in mujoco_warp's Data arrays; `qpos` and `qvel` are torch
+views of them (wp.to_torch shares the memory), so observation and reward code reads them on the device
+with no copy and no host round trip (the robot's poses come from StackEnv's torch kinematics). One
+control step (write ctrl, `substeps` physics steps, divergence flags) is recorded once as a
 Warp graph and replayed: a CUDA graph on a GPU, a Warp CPU graph on the CPU (Warp 1.19 records CPU
 graphs too, which removes the Python launch overhead there: ~10 ms -> ~0.1 ms per step for a toy model).
 
@@ -25,28 +24,7 @@ import warp as wp
 
 import mujoco_warp as mjw
 
-# A joint or object moving faster than this (rad/s or m/s) has blown up: the Panda's joints top out
-# near 2.6 rad/s and nothing in the scene is thrown. C MuJoCo's own auto-reset only fires at 1e10.
-MAX_QVEL = 1e3
 _CONVERGENCE = mjw.OverflowType.ITERATIONS | mjw.OverflowType.LS_ITERATIONS  # solver notes, not overflows
-
-
-@wp.kernel
-def _site_xquat_kernel(
-    xquat: wp.array2d(dtype=wp.quat),
-    site_bodyid: wp.array(dtype=int),
-    site_quat: wp.array2d(dtype=wp.quat),
-    site_xquat: wp.array3d(dtype=float),
-):
-    # C MuJoCo's d.site_xquat = xquat[body] * site_quat (mju_mulQuat); mujoco_warp has no such field.
-    # Both quaternions are stored in MuJoCo's (w, x, y, z) order, whatever Warp's quat names them.
-    w, s = wp.tid()
-    a = xquat[w, site_bodyid[s]]
-    b = site_quat[w % site_quat.shape[0], s]
-    site_xquat[w, s, 0] = a[0] * b[0] - a[1] * b[1] - a[2] * b[2] - a[3] * b[3]
-    site_xquat[w, s, 1] = a[0] * b[1] + a[1] * b[0] + a[2] * b[3] - a[3] * b[2]
-    site_xquat[w, s, 2] = a[0] * b[2] - a[1] * b[3] + a[2] * b[0] + a[3] * b[1]
-    site_xquat[w, s, 3] = a[0] * b[3] + a[1] * b[2] - a[2] * b[1] + a[3] * b[0]
 
 
 @wp.kernel
@@ -122,17 +100,17 @@ def _resolve_device(device) -> tuple[torch.device, str]:
 class WarpPhysics:
     """MuJoCo Warp batch of `num_envs` worlds of one model, stepped `substeps` times per control step.
 
-    Same surface as stack_env.CpuPhysics. The tensors qpos [N, nq], qvel [N, nv], site_xpos [N, nsite, 3],
-    site_xquat [N, nsite, 4] (w, x, y, z) are float32 views of Warp memory, updated in place.
-    Keyword-only extras: nconmax/njmax (per-world contact / constraint-row capacity, default
-    default_sizes(model); running out marks the world unstable rather than silently dropping contacts),
-    max_qvel (divergence threshold), deterministic (mujoco_warp's stable contact/constraint ordering and
+    stack_env.Physics; qpos [N, nq] and qvel [N, nv] are float32 views of Warp memory, updated in place.
+    The caller (stack_env.make_physics) passes max_qvel (divergence threshold) and state_fields (what
+    state_dict holds). Keyword-only extras: nconmax/njmax (per-world contact / constraint-row capacity,
+    default default_sizes(model); running out marks the world unstable rather than silently dropping
+    contacts), deterministic (mujoco_warp's stable contact/constraint ordering and
     atomics on GPU; Warp's CPU device is sequential and deterministic anyway).
     """
 
     def __init__(self, model: mujoco.MjModel, num_envs: int, substeps: int, device="cuda", *,
-                 nconmax: int | None = None, njmax: int | None = None, max_qvel: float = MAX_QVEL,
-                 deterministic: bool = False):
+                 max_qvel: float, state_fields: tuple[str, ...], nconmax: int | None = None,
+                 njmax: int | None = None, deterministic: bool = False):
         if not isinstance(model, mujoco.MjModel):
             raise ValueError(f"model must be a mujoco.MjModel, got {type(model).__name__}")
         for name, value in (("num_envs", num_envs), ("substeps", substeps)):
@@ -150,8 +128,9 @@ class WarpPhysics:
         self.device, self._wp_device = _resolve_device(device)
         self.model = model
         self.num_envs, self.substeps = int(num_envs), int(substeps)
-        self.nq, self.nv, self.nu, self.nsite = model.nq, model.nv, model.nu, model.nsite
+        self.nq, self.nv, self.nu = model.nq, model.nv, model.nu
         self.nconmax, self.njmax, self.max_qvel = int(nconmax), int(njmax), float(max_qvel)
+        self.state_fields = tuple(state_fields)
 
         mjd = mujoco.MjData(model)
         mujoco.mj_forward(model, mjd)
@@ -163,14 +142,11 @@ class WarpPhysics:
             # about it: no printf from the kernels, and it does not make a world unstable.
             self.m.opt.warn_overflow = int(mjw.OverflowType.ALL & ~_CONVERGENCE)
             self.d = mjw.put_data(model, mjd, nworld=self.num_envs, nconmax=self.nconmax, njmax=self.njmax)
-            self._site_xquat_wp = wp.zeros((self.num_envs, max(self.nsite, 1), 4), dtype=float)
             self._unstable_wp = wp.zeros(self.num_envs, dtype=wp.bool)
 
         d = self.d
         self.qpos = wp.to_torch(d.qpos)
         self.qvel = wp.to_torch(d.qvel)
-        self.site_xpos = wp.to_torch(d.site_xpos)
-        self.site_xquat = wp.to_torch(self._site_xquat_wp)[:, : self.nsite]
         self._ctrl = wp.to_torch(d.ctrl)
         self._unstable = wp.to_torch(self._unstable_wp)
         # Everything a reset must clear so no history of the previous episode leaks into the next one
@@ -180,24 +156,15 @@ class WarpPhysics:
 
         self._streams: dict[int, wp.Stream] = {}
         self._step_graph = self._capture(self._record_step)
-        self._refresh_graph = self._capture(self._record_refresh)
         self._raw_graphs: dict[int, wp.Graph] = {}
         wp.synchronize_device(self._wp_device)  # put_data's copies ran on Warp's stream, graphs run on torch's
-        self._launch(self._refresh_graph)  # site_xquat of the initial state
 
-    # Recorded sequences (captured once, replayed every call).
-    def _record_refresh(self):
-        mjw.kinematics(self.m, self.d)
-        if self.nsite:
-            wp.launch(_site_xquat_kernel, dim=(self.num_envs, self.nsite),
-                      inputs=[self.d.xquat, self.m.site_bodyid, self.m.site_quat], outputs=[self._site_xquat_wp])
-
+    # Recorded sequence (captured once, replayed every call). No kinematics pass after the substeps:
+    # StackEnv computes the robot's poses from qpos itself.
     def _record_step(self):
         self.d.overflow.zero_()
         for _ in range(self.substeps):
             mjw.step(self.m, self.d)
-        # No kinematics pass here: StackEnv computes the robot's poses from qpos itself, so site_xpos and
-        # site_xquat after a step are MuJoCo's, from the start of the last substep (current after reset()).
         wp.launch(_unstable_kernel, dim=self.num_envs,
                   inputs=[self.d.qpos, self.d.qvel, self.d.overflow, int(mjw.OverflowType.ALL & ~_CONVERGENCE),
                           self.max_qvel], outputs=[self._unstable_wp])
@@ -231,7 +198,7 @@ class WarpPhysics:
         return value.to(self.device, torch.float32)
 
     def reset(self, env_ids, qpos, qvel, ctrl) -> None:
-        """Set the state of envs `env_ids` (warm start and applied forces cleared), then their kinematics."""
+        """Set the state of envs `env_ids` (warm start and applied forces cleared)."""
         ids = torch.as_tensor(env_ids)
         if ids.dim() != 1 or ids.dtype not in (torch.int32, torch.int64):
             raise ValueError(f"env_ids must be a 1-D integer tensor, got shape {tuple(ids.shape)} dtype {ids.dtype}")
@@ -250,8 +217,6 @@ class WarpPhysics:
         self._ctrl[ids] = ctrl
         for field in self._cleared_on_reset:
             field[ids] = 0
-        # Kinematics of every world is a pure function of qpos, so refreshing all of them is harmless.
-        self._launch(self._refresh_graph)
 
     def step(self, ctrl) -> torch.Tensor:
         """Hold `ctrl` [N, nu] for `substeps` physics steps; returns unstable: BoolTensor[N] on self.device."""
@@ -267,20 +232,17 @@ class WarpPhysics:
             self._raw_graphs[nstep] = self._capture(lambda: [mjw.step(self.m, self.d) for _ in range(nstep)])
         self._launch(self._raw_graphs[nstep])
 
-    STATE_FIELDS = ("time", "qpos", "qvel", "ctrl", "qacc_warmstart")  # as CpuPhysics.STATE_FIELDS
-
     def state_dict(self) -> dict:
         """Everything the next step depends on (with the warm start, a resumed run repeats exactly), on the CPU."""
-        return {f: wp.to_torch(getattr(self.d, f)).cpu().clone() for f in self.STATE_FIELDS}
+        return {f: wp.to_torch(getattr(self.d, f)).cpu().clone() for f in self.state_fields}
 
     def load_state_dict(self, state: dict) -> None:
-        for f in self.STATE_FIELDS:
+        for f in self.state_fields:
             target = wp.to_torch(getattr(self.d, f))
             if tuple(state[f].shape) != tuple(target.shape):
                 raise ValueError(f"state[{f!r}] has shape {tuple(state[f].shape)}; expected {tuple(target.shape)}")
             target.copy_(state[f])
         wp.to_torch(self.d.overflow).zero_()
-        self._launch(self._refresh_graph)
 
     def synchronize(self) -> None:
         """Wait for queued device work (a GPU runs ahead of Python): call before reading a timer."""
@@ -297,56 +259,3 @@ class WarpPhysics:
         mujoco.mj_forward(self.model, d)
         return d
 
-
-def _check_and_time(device: str, num_envs: list[int], steps: int) -> None:
-    """Agreement with C MuJoCo after one control step, then control steps per second of WarpPhysics alone."""
-    import time  # noqa: PLC0415
-
-    import stack_env  # noqa: PLC0415
-
-    model = stack_env.build_model(3, "cubes")
-    n = 8
-    t0 = time.perf_counter()
-    w = WarpPhysics(model, n, 4, device=device)
-    print(f"WarpPhysics({n} envs, {device}) built and captured in {time.perf_counter() - t0:.1f} s", flush=True)
-    c = stack_env.CpuPhysics(model, n, 4, nthread=1)
-    d = mujoco.MjData(model)
-    mujoco.mj_resetData(model, d)
-    qpos = torch.tensor(np.tile(d.qpos, (n, 1)), dtype=torch.float32)
-    for i, j in enumerate(stack_env.ROBOT_JOINTS):
-        qpos[:, model.joint(j).qposadr[0]] = stack_env.Q_HOME[i]
-    ctrl = qpos[:, [model.joint(j).qposadr[0] for j in stack_env.ROBOT_JOINTS]].clone()
-    for p in (w, c):
-        p.reset(torch.arange(n), qpos, torch.zeros(n, model.nv), ctrl)
-    target = ctrl + 0.05 * torch.randn(n, 9, generator=torch.Generator().manual_seed(0))
-    unstable = w.step(target.to(w.device)).cpu()
-    c.step(target)
-    err = (w.qpos.cpu() - c.qpos).abs().max().item()
-    print(f"max |qpos_warp - qpos_C| after one control step: {err:.2e} (unstable: {int(unstable.sum())})", flush=True)
-    for n in num_envs:
-        t0 = time.perf_counter()
-        w = WarpPhysics(model, n, 4, device=device)
-        build = time.perf_counter() - t0
-        w.reset(torch.arange(n, device=w.device), qpos[:1].expand(n, -1).to(w.device),
-                torch.zeros(n, model.nv, device=w.device), ctrl[:1].expand(n, -1).to(w.device))
-        target = ctrl[:1].expand(n, -1).to(w.device)
-        w.step(target)
-        w.synchronize()
-        t0 = time.perf_counter()
-        for _ in range(steps):
-            unstable = w.step(target)
-        w.synchronize()
-        rate = n * steps / (time.perf_counter() - t0)
-        print(f"num_envs {n:>6}: {rate:>12,.0f} control steps/s ({4 * rate:,.0f} physics steps/s), "
-              f"unstable {int(unstable.sum())}, built in {build:.1f} s", flush=True)
-
-
-if __name__ == "__main__":
-    import argparse  # noqa: PLC0415
-
-    parser = argparse.ArgumentParser(description="WarpPhysics self-check against C MuJoCo, and its raw rate")
-    parser.add_argument("--device", default="cuda")
-    parser.add_argument("--num-envs", type=int, nargs="+", default=[4096, 16384])
-    parser.add_argument("--steps", type=int, default=100)
-    a = parser.parse_args()
-    _check_and_time(a.device, a.num_envs, a.steps)

@@ -41,7 +41,11 @@ def model():
 @pytest.fixture(scope="module")
 def warp_physics(model):
     torch.set_num_threads(1)
-    return WarpPhysics(model, N, SUBSTEPS, device="cpu")
+    return _warp(model, N, SUBSTEPS, device="cpu")
+
+
+def _warp(model, n, substeps, device):
+    return WarpPhysics(model, n, substeps, device=device, max_qvel=stack_env.MAX_QVEL, state_fields=stack_env.STATE_FIELDS)
 
 
 def _adr(model, joint):
@@ -76,7 +80,7 @@ def _scenarios(model, seed=0):
     d.qpos[_adr(model, "finger_joint1")] = d.qpos[_adr(model, "finger_joint2")] = 0.04
     mujoco.mj_kinematics(model, d)
     hand = model.body("hand").id
-    pads = _grip(d.site_xpos, model) + d.xmat[hand].reshape(3, 3)[:, 2] * 0.0415  # franka_scene.xml pad offset
+    pads = _fingers(d.site_xpos, model) + d.xmat[hand].reshape(3, 3)[:, 2] * 0.0415  # franka_scene.xml pad offset
     a = _adr(model, "object0")
     qpos[3, a:a + 7] = np.concatenate([pads, d.xquat[hand]])
     qpos[3, [_adr(model, "finger_joint1"), _adr(model, "finger_joint2")]] = H - 2e-4  # pads touch the cube
@@ -84,8 +88,13 @@ def _scenarios(model, seed=0):
     return qpos, ctrl
 
 
-def _grip(site_xpos, model):
+def _fingers(site_xpos, model):
     return 0.5 * (site_xpos[..., model.site("left_finger").id, :] + site_xpos[..., model.site("right_finger").id, :])
+
+
+def _grip_point(physics, model):
+    """The pads' centre of every world, from qpos (the environment's own kinematics)."""
+    return stack_env.PandaKinematics(model, physics.device)(physics.qpos[:, :9])["grip"]
 
 
 def _ctrl_sequence(ctrl0, steps, seed=1):
@@ -119,16 +128,29 @@ def _c_physics(model):
 def test_surface_shares_warp_memory(warp_physics, model):
     p = warp_physics
     assert p.device == torch.device("cpu") and p.num_envs == N
-    for name, shape in (("qpos", (N, model.nq)), ("qvel", (N, model.nv)),
-                        ("site_xpos", (N, model.nsite, 3)), ("site_xquat", (N, model.nsite, 4))):
+    for name, shape in (("qpos", (N, model.nq)), ("qvel", (N, model.nv))):
         t = getattr(p, name)
         assert t.dtype == torch.float32 and tuple(t.shape) == shape, name
-    assert (p.site_xquat.norm(dim=-1) - 1).abs().amax() < 1e-5  # current from construction on
-    ptrs = (p.qpos.data_ptr(), p.qvel.data_ptr(), p.site_xpos.data_ptr())
-    assert ptrs == (p.d.qpos.ptr, p.d.qvel.ptr, p.d.site_xpos.ptr)  # views of Warp's arrays, no copies
+    ptrs = (p.qpos.data_ptr(), p.qvel.data_ptr())
+    assert ptrs == (p.d.qpos.ptr, p.d.qvel.ptr)  # views of Warp's arrays, no copies
     unstable = p.step(p.qpos[:, :9].clone())
     assert unstable.dtype == torch.bool and unstable.shape == (N,)
-    assert (p.qpos.data_ptr(), p.qvel.data_ptr(), p.site_xpos.data_ptr()) == ptrs  # updated in place
+    assert (p.qpos.data_ptr(), p.qvel.data_ptr()) == ptrs  # updated in place
+
+
+def test_both_backends_implement_the_physics_seam(warp_physics, model):
+    """Every member of stack_env.Physics exists on both backends, methods with the Protocol's parameters."""
+    import inspect  # noqa: PLC0415
+
+    members = [n for n in dir(stack_env.Physics) if not n.startswith("_")] + list(stack_env.Physics.__annotations__)
+    for backend in (warp_physics, _c_physics(model)):
+        for name in members:
+            assert hasattr(backend, name), f"{type(backend).__name__} lacks {name}"
+            want = getattr(stack_env.Physics, name, None)
+            if callable(want):
+                got = inspect.signature(getattr(backend, name)).parameters
+                assert list(got) == list(inspect.signature(want).parameters)[1:], (type(backend).__name__, name)
+        assert set(backend.state_dict()) == set(stack_env.STATE_FIELDS)
 
 
 def test_tracks_c_mujoco(warp_physics, model):
@@ -137,9 +159,6 @@ def test_tracks_c_mujoco(warp_physics, model):
     ctrls = _ctrl_sequence(ctrl, steps)
     c = _c_physics(model)
     _reset_both([warp_physics, c], qpos, ctrl, model)
-    # reset already computed kinematics: Warp's sites agree with the environment's own kinematics
-    kin = stack_env.PandaKinematics(model, warp_physics.device)(warp_physics.qpos[:, :9])
-    assert torch.allclose(warp_physics.site_xpos[:, model.site("hand").id], kin["link7_pos"], atol=1e-5)
     for t in range(steps):
         assert not warp_physics.step(ctrls[t]).any() and not c.step(ctrls[t]).any()
         if t == 0:
@@ -168,8 +187,8 @@ def test_stays_sane_for_two_seconds(warp_physics, model):
     assert (tower[:, :2] - tower[0, :2]).norm(dim=1).amax() < 0.01, "the tower fell"
     assert (tower[:, 2] - (stack_env.TABLE_TOP + H + 2 * H * torch.arange(3))).abs().amax() < 3e-3
     # the pinched cube is still between the pads (0.0415 m out from the finger sites), up in the air
-    held = (pos[3, 0] - _grip(warp_physics.site_xpos[3], model)).norm()
-    assert abs(held - 0.0415) < 0.01 and pos[3, 0, 2] > stack_env.TABLE_TOP + 0.1, "the pinched cube slipped"
+    held = (pos[3, 0] - _grip_point(warp_physics, model)[3]).norm()
+    assert held < 0.01 and pos[3, 0, 2] > stack_env.TABLE_TOP + 0.1, "the pinched cube slipped"
 
 
 def test_reset_subset_only_touches_those_envs(warp_physics, model):
@@ -177,7 +196,7 @@ def test_reset_subset_only_touches_those_envs(warp_physics, model):
     _reset_both([warp_physics], qpos, ctrl, model)
     for t in range(3):
         warp_physics.step(torch.tensor(ctrl, dtype=torch.float32))
-    before = warp_physics.qpos.clone(), warp_physics.site_xpos.clone()
+    before = warp_physics.qpos.clone(), warp_physics.qvel.clone()
     warmstart = mjw_torch(warp_physics.d.qacc_warmstart)
     assert warmstart[[0, 2]].abs().amax() > 0  # the solver's warm start is live in the envs we keep
     ids = torch.tensor([1, 3])
@@ -186,9 +205,8 @@ def test_reset_subset_only_touches_those_envs(warp_physics, model):
     assert torch.equal(warp_physics.qpos[ids], new_qpos)
     assert (warp_physics.qvel[ids] == 0).all() and (warmstart[ids] == 0).all()
     keep = torch.tensor([0, 2])
-    assert torch.equal(warp_physics.qpos[keep], before[0][keep]) and torch.equal(warp_physics.site_xpos[keep], before[1][keep])
-    kin = stack_env.PandaKinematics(model, warp_physics.device)(new_qpos[:, :9])
-    assert (warp_physics.site_xpos[ids, model.site("hand").id] - kin["link7_pos"]).abs().amax() < 1e-5  # kinematics done
+    assert torch.equal(warp_physics.qpos[keep], before[0][keep]) and torch.equal(warp_physics.qvel[keep], before[1][keep])
+    assert (warmstart[keep] != 0).any()  # the kept envs' warm start survives
 
 
 def mjw_torch(array):
@@ -224,7 +242,7 @@ def test_state_dict_resumes_exactly(warp_physics, model):
         warp_physics.load_state_dict(state)
         for t in range(3, 6):
             warp_physics.step(ctrls[t])
-        runs.append((warp_physics.qpos.clone(), warp_physics.site_xquat.clone()))
+        runs.append((warp_physics.qpos.clone(), warp_physics.qvel.clone()))
     assert torch.equal(runs[0][0], runs[1][0]) and torch.equal(runs[0][1], runs[1][1])
     assert not torch.equal(runs[0][0], state["qpos"])
 
@@ -237,9 +255,9 @@ def test_bad_input_raises(warp_physics, model):
     with pytest.raises(ValueError, match="qvel"):
         warp_physics.reset(torch.tensor([0]), torch.zeros(1, model.nq), torch.zeros(2, model.nv), torch.zeros(1, model.nu))
     with pytest.raises(ValueError, match="device"):
-        WarpPhysics(model, 2, 1, device="tpu")
+        _warp(model, 2, 1, device="tpu")
     with pytest.raises(ValueError, match="num_envs"):
-        WarpPhysics(model, 0, 1, device="cpu")
+        _warp(model, 0, 1, device="cpu")
 
 
 def test_stack_env_same_observations_and_rewards(model):
