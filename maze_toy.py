@@ -354,7 +354,7 @@ def sampled_path(agent, maze: Maze, max_steps: int, episodes: int = 64) -> list[
 def train_run(args: TrainArgs, log_dir: str | None = None) -> RunResult:
     """One PPO run at horizon args.horizon; stops once solved or at the step budget."""
     validate(args)
-    from ppo_stack import Agent, compute_gae, ppo_update  # the project's one PPO
+    from ppo_stack import Agent, PPOConfig, compute_gae, ppo_update  # the project's one PPO
 
     torch.set_num_threads(args.torch_threads)
     torch.manual_seed(args.seed)
@@ -365,6 +365,8 @@ def train_run(args: TrainArgs, log_dir: str | None = None) -> RunResult:
     # One-hot inputs are already on a unit scale: no observation normaliser.
     agent = Agent(env.obs_dim, env.single_action_space, hidden=args.hidden, normalize_obs=False)
     optimizer = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5)
+    ppo = PPOConfig(update_epochs=args.update_epochs, minibatch_size=T * N // args.num_minibatches,
+                    ent_coef=args.ent_coef, norm_adv=args.norm_adv, bounds_loss_coef=0.0)  # no bounds: categorical
     writer = None
     if log_dir is not None:
         from torch.utils.tensorboard import SummaryWriter
@@ -401,9 +403,7 @@ def train_run(args: TrainArgs, log_dir: str | None = None) -> RunResult:
         advantages, returns = compute_gae(rewards, values, dones.float(), next_value, args.gamma, args.gae_lambda)
         batch = {"obs": obs_buf.reshape(T * N, -1), "actions": actions.reshape(-1), "logprobs": logprobs.reshape(-1),
                  "values": values.reshape(-1), "advantages": advantages.reshape(-1), "returns": returns.reshape(-1)}
-        stats = ppo_update(agent, optimizer, batch, update_epochs=args.update_epochs,
-                           minibatch_size=T * N // args.num_minibatches, ent_coef=args.ent_coef,
-                           norm_adv=args.norm_adv, bounds_loss_coef=0.0)  # no action bounds for a categorical
+        stats = ppo_update(agent, optimizer, batch, ppo)
         episode_len = float(lengths[dones].mean()) if bool(dones.any()) else float("nan")
         if writer is not None:
             writer.add_scalar("charts/success_rate", window.rate, global_step)

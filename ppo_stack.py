@@ -41,6 +41,7 @@ import torch
 import torch.distributed as dist
 import torch.nn as nn
 from torch.distributions import Categorical, Normal
+from torch.nn.parallel import DistributedDataParallel as DDP
 
 
 @dataclass
@@ -428,19 +429,6 @@ def all_gather_rows(x: torch.Tensor) -> torch.Tensor:
     return torch.cat([c[: int(s)] for c, s in zip(chunks, sizes)])
 
 
-def all_reduce_grads(params: list[nn.Parameter]) -> None:
-    """Average gradients over ranks with one flat all-reduce."""
-    if not dist_on():
-        return
-    grads = [p.grad for p in params if p.grad is not None]
-    flat = torch.cat([g.reshape(-1) for g in grads])
-    dist.all_reduce(flat)
-    flat /= world_size()
-    offset = 0
-    for g in grads:
-        g.copy_(flat[offset: offset + g.numel()].view_as(g))
-        offset += g.numel()
-
 
 # ----------------------------------------------------------------------------------------------
 # The agent: shared MLP trunk (ELU), Gaussian head with state-independent log-std, running normalisers
@@ -541,7 +529,7 @@ class Agent(nn.Module):
         logprob, entropy = self._logprob_entropy(d, action)
         return action, logprob, entropy, self.denormalize_value(self.critic(z).squeeze(-1))
 
-    def evaluate_actions(self, obs: torch.Tensor, action: torch.Tensor):
+    def forward(self, obs: torch.Tensor, action: torch.Tensor):
         """For the update: (logprob, entropy, normalised value, action mean or None)."""
         z = self._trunk(obs)
         d, mu = self._dist(z)
@@ -582,25 +570,19 @@ def bounds_loss(mu: Optional[torch.Tensor], soft_bound: float = 1.1) -> torch.Te
     return ((mu - soft_bound).clamp_min(0.0) ** 2 + (mu + soft_bound).clamp_max(0.0) ** 2).sum(-1).mean()
 
 
-def ppo_loss(agent: Agent, obs, actions, old_logprobs, advantages, old_v, ret, *, clip_coef: float,
-             vf_coef: float, ent_coef: float, bounds_loss_coef: float, clip_vloss: bool):
-    """Clipped surrogate + vf_coef * clipped value loss (normalised units) - entropy bonus + bounds loss."""
-    logprob, entropy, v, mu = agent.evaluate_actions(obs, actions)
-    logratio = logprob - old_logprobs
-    ratio = logratio.exp()
-    pg_loss = torch.max(-advantages * ratio, -advantages * ratio.clamp(1 - clip_coef, 1 + clip_coef)).mean()
-    v_err = (v - ret) ** 2
-    if clip_vloss:
-        v_clipped = old_v + (v - old_v).clamp(-clip_coef, clip_coef)
-        v_err = torch.max(v_err, (v_clipped - ret) ** 2)
-    v_loss = 0.5 * v_err.mean()
-    b_loss = bounds_loss(mu).to(v_loss.device)
-    loss = pg_loss + vf_coef * v_loss - ent_coef * entropy.mean() + bounds_loss_coef * b_loss
-    with torch.no_grad():
-        stats = {"policy_loss": pg_loss, "value_loss": v_loss, "entropy": entropy.mean(), "bounds_loss": b_loss,
-                 "approx_kl": ((ratio - 1) - logratio).mean(),
-                 "clipfrac": ((ratio - 1).abs() > clip_coef).float().mean()}
-    return loss, {k: v.detach() for k, v in stats.items()}
+@dataclass
+class PPOConfig:
+    """The update's settings (shared by ppo_stack.train and maze_toy.py). Defaults: the release's rl_games."""
+    update_epochs: int = 8
+    minibatch_size: int = 3200  # samples per gradient step on this process
+    clip_coef: float = 0.2  # surrogate clipping, also the value clipping range (rl_games e_clip)
+    vf_coef: float = 4.0
+    ent_coef: float = 0.0
+    bounds_loss_coef: float = 1e-4
+    max_grad_norm: float = 1.0
+    clip_vloss: bool = True
+    norm_adv: bool = True
+    kl_threshold: Optional[float] = None  # adaptive learning rate once per epoch; None: fixed
 
 
 def adapt_learning_rate(optimizer: torch.optim.Optimizer, kl: float, kl_threshold: float) -> None:
@@ -612,47 +594,56 @@ def adapt_learning_rate(optimizer: torch.optim.Optimizer, kl: float, kl_threshol
             group["lr"] = min(group["lr"] * 1.5, 1e-2)
 
 
-def ppo_update(agent: Agent, optimizer: torch.optim.Optimizer, batch: dict[str, torch.Tensor], *,
-               update_epochs: int, minibatch_size: int, clip_coef: float = 0.2, vf_coef: float = 4.0,
-               ent_coef: float = 0.0, bounds_loss_coef: float = 1e-4, max_grad_norm: float = 1.0,
-               clip_vloss: bool = True, norm_adv: bool = True, kl_threshold: Optional[float] = None
-               ) -> dict[str, float]:
-    """update_epochs passes over the flat batch (this rank's samples) in round(n / minibatch_size) near-equal
-    minibatches, gradients averaged over ranks. Advantages are normalised over the whole batch (all ranks).
-    Value normaliser: updated with the batch's returns first; the value loss is in normalised units.
-    Observation normaliser: updated with the batch's observations last, so that the rollout's log-probs and
-    the first epoch see the same normalisation. kl_threshold: adaptive learning rate once per epoch."""
+def ppo_update(model: nn.Module, optimizer: torch.optim.Optimizer, batch: dict[str, torch.Tensor],
+               cfg: PPOConfig) -> dict[str, float]:
+    """update_epochs passes over this process's flat batch in round(n / minibatch_size) near-equal minibatches.
+    `model` is the Agent, or its DistributedDataParallel wrapper (which averages the gradients over ranks).
+    Advantages are normalised over the whole batch (all ranks). The value normaliser is updated with the
+    returns first (the value loss is in normalised units); the observation normaliser with the observations
+    last, so that the rollout's log-probs and the first epoch see the same normalisation."""
+    agent: Agent = getattr(model, "module", model)
     obs, actions, old_logprobs = batch["obs"], batch["actions"], batch["logprobs"]
     advantages, returns, old_values = batch["advantages"], batch["returns"], batch["values"]
     n = obs.shape[0]
-    if norm_adv:
+    if cfg.norm_adv:
         mean, std = _global_mean_std(advantages)
         advantages = (advantages - mean) / (std + 1e-8)
     if agent.value_rms is not None:
         agent.value_rms.update(returns)
     old_v, ret = agent.normalize_value(old_values), agent.normalize_value(returns)
-    params = [p for p in agent.parameters() if p.requires_grad]
-    num_minibatches = max(1, round(n / minibatch_size))
-    sums = collections.defaultdict(lambda: torch.zeros((), device=obs.device))
-    for _ in range(update_epochs):
+    num_minibatches = max(1, round(n / cfg.minibatch_size))
+    sums = collections.defaultdict(float)
+    for _ in range(cfg.update_epochs):
         epoch_kl = torch.zeros((), device=obs.device)
-        for idx in torch.randperm(n, device=obs.device).tensor_split(num_minibatches):
-            loss, mb_stats = ppo_loss(agent, obs[idx], actions[idx], old_logprobs[idx], advantages[idx], old_v[idx],
-                                      ret[idx], clip_coef=clip_coef, vf_coef=vf_coef, ent_coef=ent_coef,
-                                      bounds_loss_coef=bounds_loss_coef, clip_vloss=clip_vloss)
+        for mb in torch.randperm(n, device=obs.device).tensor_split(num_minibatches):
+            logprob, entropy, v, mu = model(obs[mb], actions[mb])
+            logratio = logprob - old_logprobs[mb]
+            ratio = logratio.exp()
+            adv = advantages[mb]
+            pg_loss = torch.max(-adv * ratio, -adv * ratio.clamp(1 - cfg.clip_coef, 1 + cfg.clip_coef)).mean()
+            v_err = (v - ret[mb]) ** 2
+            if cfg.clip_vloss:
+                v_clipped = old_v[mb] + (v - old_v[mb]).clamp(-cfg.clip_coef, cfg.clip_coef)
+                v_err = torch.max(v_err, (v_clipped - ret[mb]) ** 2)
+            v_loss = 0.5 * v_err.mean()
+            b_loss = bounds_loss(mu).to(v_loss.device)
+            loss = pg_loss + cfg.vf_coef * v_loss - cfg.ent_coef * entropy.mean() + cfg.bounds_loss_coef * b_loss
             optimizer.zero_grad(set_to_none=False)
             loss.backward()
-            all_reduce_grads(params)
-            nn.utils.clip_grad_norm_(params, max_grad_norm)
+            nn.utils.clip_grad_norm_(model.parameters(), cfg.max_grad_norm)
             optimizer.step()
-            epoch_kl += mb_stats["approx_kl"] / num_minibatches
-            for k, v in mb_stats.items():
-                sums[k] += v
-        if kl_threshold is not None:
-            adapt_learning_rate(optimizer, float(all_reduce_(epoch_kl)) / world_size(), kl_threshold)
+            with torch.no_grad():
+                approx_kl = ((ratio - 1) - logratio).mean()
+                epoch_kl += approx_kl / num_minibatches
+                for k, x in (("policy_loss", pg_loss), ("value_loss", v_loss), ("entropy", entropy.mean()),
+                             ("bounds_loss", b_loss), ("approx_kl", approx_kl),
+                             ("clipfrac", ((ratio - 1).abs() > cfg.clip_coef).float().mean())):
+                    sums[k] += x.detach()
+        if cfg.kl_threshold is not None:
+            adapt_learning_rate(optimizer, float(all_reduce_(epoch_kl)) / world_size(), cfg.kl_threshold)
     if agent.obs_rms is not None:
         agent.obs_rms.update(obs)
-    stats = {k: float(v) / (update_epochs * num_minibatches) for k, v in sums.items()}
+    stats = {k: float(v) / (cfg.update_epochs * num_minibatches) for k, v in sums.items()}
     var_y = returns.var()
     stats["explained_variance"] = float("nan") if var_y == 0 else float(1 - (returns - old_values).var() / var_y)
     stats["learning_rate"] = optimizer.param_groups[0]["lr"]
@@ -886,6 +877,7 @@ class Run:
     args: Args
     env: object
     agent: Agent
+    model: nn.Module  # the agent, or its DistributedDataParallel wrapper under torchrun
     optimizer: torch.optim.Optimizer
     curriculum: StageCurriculum
     obs: torch.Tensor
@@ -951,7 +943,11 @@ def make_run(args: Args, env_fn: EnvFn, rank: int, world: int, local_rank: int) 
     torch.manual_seed(args.seed + rank)  # per-rank action sampling from here on
     curriculum = StageCurriculum(first_stage(args), last_stage(args), window=args.num_envs,
                                  threshold=args.stage_threshold, enabled=args.curriculum in STAGED_CURRICULA)
-    run = Run(args, env, agent, optimizer, curriculum, obs=torch.zeros(0, device=device), rank=rank, world=world)
+    # DDP averages the gradients over ranks and broadcasts rank 0's parameters now. The normalisers are buffers
+    # that every rank updates with the same all-reduced statistics, so they need no broadcast.
+    model = DDP(agent, broadcast_buffers=False) if dist_on() else agent
+    run = Run(args, env, agent, model, optimizer, curriculum, obs=torch.zeros(0, device=device), rank=rank,
+              world=world)
     ckpt = torch.load(args.resume, map_location="cpu", weights_only=False) if args.resume else None
     if ckpt is not None:
         agent.load_state_dict(ckpt["agent"])
@@ -959,9 +955,6 @@ def make_run(args: Args, env_fn: EnvFn, rank: int, world: int, local_rank: int) 
         curriculum.load_state_dict(ckpt["curriculum"])
         run.global_step, run.update, run.elapsed = ckpt["global_step"], ckpt["update"], ckpt["elapsed"]
         run.best_score = tuple(ckpt["best_score"])
-    if dist_on():  # guard: every rank starts from rank 0's parameters and buffers
-        for t in list(agent.parameters()) + list(agent.buffers()):
-            dist.broadcast(t.data, src=0)
     env.set_active_objects(curriculum.stage)
     env.episode_length = episode_length_for(args, curriculum.stage)
     obs = restore_rank_state(ckpt, rank, world, env, device) if ckpt is not None else None
@@ -1042,11 +1035,15 @@ def learn(run: Run, roll: dict, horizon: int) -> dict[str, float]:
     advantages, returns = compute_gae(b["rewards"], b["values"], b["dones"], next_value, args.gamma, args.gae_lambda)
     batch = {k: b[k].flatten(0, 1) for k in ("obs", "actions", "logprobs", "values")}
     batch["advantages"], batch["returns"] = advantages.flatten(), returns.flatten()
-    return ppo_update(agent, run.optimizer, batch, update_epochs=args.update_epochs,
-                      minibatch_size=max(1, minibatch_for(args, horizon) // run.world), clip_coef=args.clip_coef,
-                      vf_coef=args.vf_coef, ent_coef=args.ent_coef, bounds_loss_coef=args.bounds_loss_coef,
-                      max_grad_norm=args.max_grad_norm, clip_vloss=args.clip_vloss, norm_adv=args.norm_adv,
-                      kl_threshold=args.kl_threshold if args.lr_schedule == "adaptive" else None)
+    return ppo_update(run.model, run.optimizer, batch, ppo_config(args, horizon, run.world))
+
+
+def ppo_config(args: Args, horizon: int, world: int) -> PPOConfig:
+    return PPOConfig(update_epochs=args.update_epochs, minibatch_size=max(1, minibatch_for(args, horizon) // world),
+                     clip_coef=args.clip_coef, vf_coef=args.vf_coef, ent_coef=args.ent_coef,
+                     bounds_loss_coef=args.bounds_loss_coef, max_grad_norm=args.max_grad_norm,
+                     clip_vloss=args.clip_vloss, norm_adv=args.norm_adv,
+                     kl_threshold=args.kl_threshold if args.lr_schedule == "adaptive" else None)
 
 
 def gather_episodes(roll: dict, device: torch.device) -> tuple[torch.Tensor, list[str], int]:

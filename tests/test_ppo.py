@@ -26,7 +26,7 @@ sys.path.insert(0, str(REPO))
 
 import ppo_stack  # noqa: E402
 import stack_env  # noqa: E402
-from ppo_stack import Agent, Args, StageCurriculum, compute_gae, ppo_update, train  # noqa: E402
+from ppo_stack import Agent, Args, PPOConfig, StageCurriculum, compute_gae, ppo_update, train  # noqa: E402
 
 torch.set_num_threads(1)
 
@@ -209,7 +209,7 @@ def test_ppo_update_improves_the_surrogate_and_value():
     advantages = actions[:, 0] - actions[:, 0].mean()  # reward larger first action components
     returns = obs[:, 0] * 3.0
     batch = dict(obs=obs, actions=actions, logprobs=logprobs, values=values, advantages=advantages, returns=returns)
-    stats = ppo_update(agent, opt, batch, update_epochs=8, minibatch_size=128)
+    stats = ppo_update(agent, opt, batch, PPOConfig(update_epochs=8, minibatch_size=128))
     assert stats["num_minibatches"] == 4 and math.isfinite(stats["approx_kl"]) and stats["approx_kl"] > 0
     with torch.no_grad():
         _, new_logp, _, new_values = agent.get_action_and_value(obs, action=actions)
@@ -228,9 +228,9 @@ def test_adaptive_kl_schedule_changes_lr_once_per_epoch(kl_threshold, factor):
         actions, logprobs, _, values = agent.get_action_and_value(obs)
     batch = dict(obs=obs, actions=actions, logprobs=logprobs, values=values, advantages=torch.randn(64),
                  returns=torch.randn(64))
-    stats = ppo_update(agent, opt, batch, update_epochs=3, minibatch_size=16, kl_threshold=kl_threshold)
+    stats = ppo_update(agent, opt, batch, PPOConfig(update_epochs=3, minibatch_size=16, kl_threshold=kl_threshold))
     assert stats["learning_rate"] == pytest.approx(1e-3 * factor)
-    ppo_update(agent, opt, batch, update_epochs=3, minibatch_size=16)  # no threshold: lr stays
+    ppo_update(agent, opt, batch, PPOConfig(update_epochs=3, minibatch_size=16))  # no threshold: lr stays
     assert opt.param_groups[0]["lr"] == pytest.approx(1e-3 * factor)
 
 
