@@ -11,7 +11,7 @@ and the horizon curriculum of Table 4 (Horizon length).
     torchrun --nproc-per-node 2 ppo_stack.py ...                     # data-parallel over processes
     python ppo_stack.py --resume runs/<run>/last.pt                  # continue exactly where it stopped
     python ppo_stack.py --eval runs/<run>/best.pt --episodes 100 [--video eval.mp4]
-    python ppo_stack.py --bench                                      # where the time goes
+    python tools/bench.py                                            # where the time goes
     python ppo_stack.py --plot runs/<run>                            # runs/<run>/curves.png
 
 Importing this module has no side effects: maze_toy.py reuses Agent, compute_gae and ppo_update.
@@ -19,7 +19,6 @@ Importing this module has no side effects: maze_toy.py reuses Agent, compute_gae
 
 from __future__ import annotations
 
-import argparse
 import collections
 import contextlib
 import dataclasses
@@ -65,7 +64,7 @@ class Args:
     """write runs/<run>/last.pt every this many updates (also best.pt on improvement, final.pt at the end)"""
     resume: Optional[str] = None
     """continue from this checkpoint: model, optimiser, normalisers, curriculum, counters, RNG, envs"""
-    # --- evaluation and benchmark --------------------------------------------------------------
+    # --- evaluation and plots ------------------------------------------------------------------
     eval: Optional[str] = None
     """evaluate this checkpoint (deterministic actions) instead of training"""
     episodes: int = 100
@@ -75,10 +74,6 @@ class Args:
     video: Optional[str] = None
     """with --eval: write an mp4 or GIF (front camera) of the first 4 envs in a 2 x 2 grid, one episode each per
     number of active objects"""
-    bench: bool = False
-    """train 1 + --bench-updates updates without logging and print where the time goes"""
-    bench_updates: int = 3
-    """timed updates in --bench (after one warm-up update)"""
     plot: Optional[str] = None
     """write <this run dir>/curves.png (success, stage, distance, return, reward terms; steps and wall time)"""
     # --- environment (stack_env.StackEnv) ------------------------------------------------------
@@ -228,7 +223,7 @@ def validate(args: Args) -> None:
             raise ValueError(f"--max-stage {args.max_stage}: must be from the start stage ({first_stage(args)}) "
                              f"to --num-objects ({args.num_objects})")
     for name in ("num_envs", "horizon", "episode_length", "num_minibatches", "update_epochs", "total_timesteps",
-                 "episodes", "bench_updates", "save_interval"):
+                 "episodes", "save_interval"):
         if getattr(args, name) < 1:
             raise ValueError(f"--{name.replace('_', '-')} {getattr(args, name)}: must be >= 1")
     for name in ("horizon_curriculum", "torch_threads", "env_threads"):
@@ -282,8 +277,6 @@ def validate(args: Args) -> None:
         video = Path(args.video)
         if video.suffix.lower() not in (".mp4", ".gif") or not video.parent.resolve().is_dir():
             raise ValueError(f"--video {args.video}: must end in .mp4 or .gif, in a folder that exists")
-    if args.bench and (args.eval is not None or args.resume is not None):
-        raise ValueError("--bench runs a fresh training; it excludes --eval and --resume")
     if args.plot is not None and not (os.path.isdir(args.plot) and list(Path(args.plot).glob("events.out.tfevents*"))):
         raise ValueError(f"--plot {args.plot}: not a run directory (no TensorBoard events in it)")
 
@@ -348,15 +341,33 @@ def load_checkpoint(path: str, flag: str) -> dict:
     return ckpt
 
 
+@dataclass
+class _Launch:
+    """The three flags that choose the defaults of all the others."""
+    preset: Optional[str] = None
+    resume: Optional[str] = None
+    eval: Optional[str] = None
+
+
+def _launch_flags(argv: list[str]) -> _Launch:
+    import tyro
+
+    return tyro.cli(_Launch, args=argv, return_unknown_args=True, add_help=False)[0]
+
+
+def preset_from_argv(argv: list[str]) -> str:
+    """The --preset in argv (default cpu), checked."""
+    preset = _launch_flags(argv).preset or "cpu"
+    if preset not in PRESETS:
+        raise ValueError(f"--preset {preset!r}: must be one of {', '.join(PRESETS)}")
+    return preset
+
+
 def parse_args(argv: Optional[list[str]] = None) -> Args:
     """tyro over Args. The defaults come from --preset, or from the checkpoint's Args with --resume/--eval
     (so a resumed run keeps its settings unless a flag overrides one)."""
     argv = list(sys.argv[1:] if argv is None else argv)
-    pre = argparse.ArgumentParser(add_help=False, allow_abbrev=False)
-    pre.add_argument("--preset", default=None)
-    pre.add_argument("--resume", default=None)
-    pre.add_argument("--eval", default=None)
-    known, _ = pre.parse_known_args(argv)
+    known = _launch_flags(argv)
     checkpoint = known.resume or known.eval
     if checkpoint is not None and known.preset is not None:
         raise ValueError("--preset cannot be combined with --resume/--eval: the checkpoint's settings are the defaults")
@@ -375,14 +386,12 @@ def parse_args(argv: Optional[list[str]] = None) -> Args:
             if term in scales:
                 saved[field] = scales.pop(term)
         saved["reward_scales"] = scales
-        saved.update(resume=None, eval=None, video=None, bench=False, eval_stages=None)
+        saved.update(resume=None, eval=None, video=None, eval_stages=None)
         if saved.get("hidden") is not None:
             saved["hidden"] = tuple(saved["hidden"])
         defaults = Args(**saved)
     else:
-        if known.preset is not None and known.preset not in PRESETS:
-            raise ValueError(f"--preset {known.preset!r}: must be one of {', '.join(PRESETS)}")
-        defaults = PRESETS[known.preset or "cpu"]
+        defaults = PRESETS[preset_from_argv(argv)]
     import tyro
 
     args = tyro.cli(Args, default=defaults, args=argv, description=__doc__.split("\n\n")[0])
@@ -997,7 +1006,7 @@ def run_dir_for(args: Args) -> Path:
 
 def check_run_dir(args: Args) -> None:
     """A run directory belongs to one run: refuse to start a new run in one that holds a run already."""
-    if args.resume or args.bench:
+    if args.resume:
         return
     runs = Path(args.runs_dir)
     existing = next((p for p in [runs, *runs.parents] if p.exists()), Path("."))
@@ -1078,7 +1087,7 @@ def start_banner(args: Args, run: Run, run_dir: Optional[Path], world: int) -> s
     mb = minibatch_for(args, h)
     per_update = f"{rollout:,}" + (" (at this stage)" if args.horizon_curriculum else "")
     updates = max(0, math.ceil((args.total_timesteps - run.global_step) / rollout))
-    return (f"[ppo] {'bench' if args.bench else run_dir} | device {run.obs.device}, torch threads "
+    return (f"[ppo] {run_dir} | device {run.obs.device}, torch threads "
             f"{torch.get_num_threads()}, {world} process(es) | {args.num_envs} envs x H {h} = {per_update} "
             f"samples per update, {max(1, round(rollout / mb))} minibatches of ~{mb:,}, {args.update_epochs} epochs | "
             f"{'resuming at ' + format(run.global_step, ',') + ' steps, ' if run.global_step else ''}"
@@ -1095,13 +1104,13 @@ def progress_line(r: dict, total: int, num_objects: int, elapsed: float) -> str:
 
 
 def train(args: Args, env_fn: EnvFn = make_env) -> dict:
-    """Train (or benchmark with args.bench). Returns {"agent", "curriculum", "history", "run_dir", "bench"}."""
+    """Train. Returns {"agent", "curriculum", "history", "run_dir"}."""
     validate(args)
     rank, world, local_rank = setup_distributed(args)
     if args.num_envs % world or (args.minibatch_size or 0) % world:
         raise ValueError(f"--num-envs {args.num_envs} and --minibatch-size {args.minibatch_size} must be "
                          f"divisible by the number of processes ({world})")
-    if not args.resume and not args.bench and args.run_name is None:
+    if not args.resume and args.run_name is None:
         args = dataclasses.replace(args, run_name=auto_run_name(args))  # recorded in the checkpoints
     if rank == 0:
         check_run_dir(args)
@@ -1113,21 +1122,15 @@ def train(args: Args, env_fn: EnvFn = make_env) -> dict:
             print(f"[ppo] {args.resume} finished at {run.global_step:,} of --total-timesteps "
                   f"{args.total_timesteps:,} steps: nothing to do; extend it with --resume {args.resume} "
                   f"--total-timesteps N (N > {run.global_step:,})")
-        return {"agent": run.agent, "curriculum": run.curriculum, "history": [], "run_dir": None, "bench": None}
-    run_dir, writer = open_run_dir(args, world, run.global_step) if rank == 0 and not args.bench else (None, None)
+        return {"agent": run.agent, "curriculum": run.curriculum, "history": [], "run_dir": None}
+    run_dir, writer = open_run_dir(args, world, run.global_step) if rank == 0 else (None, None)
     total = args.total_timesteps
     if rank == 0:
         print(start_banner(args, run, run_dir, world), flush=True)
-    if args.bench:  # one warm-up update, then bench_updates timed ones
-        total = (1 + args.bench_updates) * horizon_for(args, run.curriculum.stage) * args.num_envs
     timer, stopper, history = Timer(device), GracefulStop(), []
     start, step0, elapsed0, env_time0 = time.time(), run.global_step, run.elapsed, 0.0
-    bench_t0, step0_bench = 0.0, 0
     try:
         while run.global_step < total:
-            if args.bench and len(history) == 1:
-                timer.totals.clear()
-                bench_t0, step0_bench = time.perf_counter(), run.global_step
             horizon = horizon_for(args, run.curriculum.stage)
             roll = collect_rollout(run.agent, run.env, run.obs, horizon, args, timer)
             run.obs = roll["next_obs"]
@@ -1143,7 +1146,7 @@ def train(args: Args, env_fn: EnvFn = make_env) -> dict:
                  "sps": (run.global_step - step0) / max(time.time() - start, 1e-9),
                  "env_sps": horizon * args.num_envs / max(env_time, 1e-9),  # ranks step concurrently
                  **record_episodes(run.curriculum, episodes, keys), **stats, **episode_summary(episodes, keys)}
-            if not args.bench and r["window_full"] and (r["stage"], r["success_window"]) > run.best_score:
+            if r["window_full"] and (r["stage"], r["success_window"]) > run.best_score:
                 run.best_score = (r["stage"], r["success_window"])  # best by success at the highest stage
                 run.save(run_dir / "best.pt" if run_dir else None)  # before an advance: its stage is r["stage"]
                 if run_dir is not None:  # small policy-only copy of the best policy of each stage
@@ -1153,8 +1156,6 @@ def train(args: Args, env_fn: EnvFn = make_env) -> dict:
             if writer is not None:
                 log_update(writer, r, run.global_step)
                 print(progress_line(r, total, args.num_objects, run.elapsed), flush=True)
-            if args.bench:
-                continue
             stop = torch.tensor([float(stopper.requested)], device=device)
             if bool(all_reduce_(stop, dist.ReduceOp.MAX if dist_on() else None)[0]):
                 run.save(run_dir / "last.pt" if run_dir else None)
@@ -1164,24 +1165,19 @@ def train(args: Args, env_fn: EnvFn = make_env) -> dict:
             if run.update % args.save_interval == 0:
                 run.save(run_dir / "last.pt" if run_dir else None)
         else:
-            if not args.bench:
-                for name in ("final.pt", "last.pt"):
-                    run.save(run_dir / name if run_dir else None)
-                if run_dir is not None:
-                    print(f"[ppo] done: {run.global_step:,} steps in {fmt_time(run.elapsed)}, stage "
-                          f"{run.curriculum.stage}; checkpoints in {run_dir} "
-                          f"({', '.join(sorted(p.name for p in run_dir.glob('*.pt')))})", flush=True)
+            for name in ("final.pt", "last.pt"):
+                run.save(run_dir / name if run_dir else None)
+            if run_dir is not None:
+                print(f"[ppo] done: {run.global_step:,} steps in {fmt_time(run.elapsed)}, stage "
+                      f"{run.curriculum.stage}; checkpoints in {run_dir} "
+                      f"({', '.join(sorted(p.name for p in run_dir.glob('*.pt')))})", flush=True)
     finally:
         stopper.restore()
         if writer is not None:
             writer.close()
-    bench = None
-    if args.bench:
-        bench = bench_report(args, run.agent, timer, time.perf_counter() - bench_t0, run.global_step - step0_bench,
-                             device, world, rank)
     if dist_on():
         dist.barrier()
-    return {"agent": run.agent, "curriculum": run.curriculum, "history": history, "run_dir": run_dir, "bench": bench}
+    return {"agent": run.agent, "curriculum": run.curriculum, "history": history, "run_dir": run_dir}
 
 
 # TensorBoard tag of each per-update record entry; reward/<term> and success_stage_<S> are added as they come.
@@ -1201,61 +1197,6 @@ def log_update(writer, record: dict, step: int) -> None:
                                  else None)
         if tag is not None and isinstance(v, (int, float)) and math.isfinite(v):
             writer.add_scalar(tag, v, step)
-
-
-# ----------------------------------------------------------------------------------------------
-# Benchmark report
-# ----------------------------------------------------------------------------------------------
-def mlp_flops_per_sample(agent: Agent) -> tuple[int, int]:
-    """(forward, backward) multiply-add FLOPs of the Linear layers per sample: forward 2*in*out per layer,
-    backward 4*in*out (input and weight gradients), except no input gradient for the first layer."""
-    fwd = bwd = 0
-    for i, m in enumerate(x for x in agent.modules() if isinstance(x, nn.Linear)):
-        fwd += 2 * m.in_features * m.out_features
-        bwd += (2 if i == 0 else 4) * m.in_features * m.out_features
-    return fwd, bwd
-
-
-def matmul_gflops(m: int, k: int, n: int, device: torch.device, seconds: float = 0.5) -> float:
-    a, w = torch.randn(m, k, device=device), torch.randn(k, n, device=device)
-    timer, reps = Timer(device), 0
-    for _ in range(3):
-        a @ w
-    with timer("mm"):
-        t0 = time.perf_counter()
-        while time.perf_counter() - t0 < seconds:
-            a @ w
-            reps += 1
-    return 2.0 * m * k * n * reps / timer.totals["mm"] / 1e9
-
-
-def bench_report(args: Args, agent: Agent, timer: Timer, wall: float, steps: int, device: torch.device,
-                 world: int, rank: int) -> dict:
-    t = dict(timer.totals)
-    t["other"] = max(wall - t.get("env", 0) - t.get("inference", 0) - t.get("update", 0), 0.0)
-    local_samples = steps // world
-    fwd, bwd = mlp_flops_per_sample(agent)
-    update_flops = args.update_epochs * local_samples * (fwd + bwd)
-    update_gflops = update_flops / max(t.get("update", 0), 1e-9) / 1e9
-    width = default_hidden(args)[0]
-    mb = max(1, minibatch_for(args, horizon_for(args, first_stage(args))) // world)
-    ref = matmul_gflops(mb, width, width, device)
-    out = {"sps": steps / wall, "wall": wall, "steps": steps, "times": t, "update_gflops": update_gflops,
-           "matmul_gflops": ref}
-    if rank == 0:
-        print(f"\nbench: {args.num_envs} envs x H {horizon_for(args, first_stage(args))}, {args.bench_updates} "
-              f"timed updates ({steps:,} samples), {world} process(es), device {device}, "
-              f"torch threads {torch.get_num_threads()}, network {default_hidden(args)}")
-        print(f"{'phase':<12}{'seconds':>10}{'share':>9}{'us/sample':>12}")
-        for name in ("env", "inference", "update", "other"):
-            print(f"{name:<12}{t.get(name, 0):>10.2f}{t.get(name, 0) / wall:>9.1%}"
-                  f"{t.get(name, 0) / steps * 1e6 * world:>12.2f}")
-        print(f"{'total':<12}{wall:>10.2f}{1:>9.0%}{wall / steps * 1e6 * world:>12.2f}")
-        print(f"end-to-end SPS: {steps / wall:,.0f}   env-only SPS: {steps / max(t.get('env', 0), 1e-9):,.0f}")
-        print(f"update: {update_flops / 1e9:,.1f} GFLOP ({(fwd + bwd) / 1e6:.2f} MFLOP/sample/epoch x "
-              f"{args.update_epochs} epochs) in {t.get('update', 0):.2f} s = {update_gflops:.1f} GFLOP/s; "
-              f"float32 matmul [{mb}x{width}]@[{width}x{width}]: {ref:.1f} GFLOP/s; ratio {update_gflops / ref:.2f}")
-    return out
 
 
 # ----------------------------------------------------------------------------------------------

@@ -307,3 +307,22 @@ def test_tetrominoes_rest_the_same_on_both_backends():
     # measured: up to 1.3e-4 (one env of five), 1e-5 or less in the others
     assert (out_w[0] - out_c[0]).abs().amax() < 1e-3, "observations"
     assert (env_w.physics.qpos - env_c.physics.qpos).abs().amax() < 1e-3
+
+
+def test_gpu_script_runs_on_warp_cpu_at_toy_sizes(tmp_path):
+    """tools/bench_gpu.sh end to end on Warp's CPU device: every command it runs works, every file is written."""
+    import os  # noqa: PLC0415
+    import subprocess  # noqa: PLC0415
+    from pathlib import Path  # noqa: PLC0415
+
+    root = Path(__file__).resolve().parents[1]
+    extra = "--num-envs 8 --minibatch-size 240 --horizon 30 --episode-length 30 --torch-threads 1 --env-threads 1"
+    env = dict(os.environ, DEVICE="cpu", NUM_ENVS="8", EXTRA=extra, CHECK="0")
+    proc = subprocess.run(["bash", str(root / "tools" / "bench_gpu.sh"), str(tmp_path), "480"], env=env,
+                          capture_output=True, text=True, timeout=900)
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
+    assert "env/raw physics ratio" in (tmp_path / "bench_env.txt").read_text()
+    assert "end-to-end SPS" in (tmp_path / "bench_ppo.txt").read_text()
+    assert "done: 480 steps" in (tmp_path / "train.txt").read_text()
+    assert (tmp_path / "runs" / "paper_short" / "final.pt").exists()
+    assert (tmp_path / "runs" / "paper_short" / "curves.png").stat().st_size > 10_000
