@@ -95,6 +95,10 @@ class Args:
     """distance in the dense terms: l1 (the release) or l2sq (the paper's text)"""
     start_noise: Literal["release", "paper"] = "release"
     """robot start noise: the release's +-0.125 rad, or the paper's 8 % of the joint range"""
+    heights: Literal["release", "resting"] = "release"
+    """goal and spawn heights: the release's z = 0.193, or centred on a resting object (stack_env.StackEnv)"""
+    current_object: Literal["release", "first_pending"] = "release"
+    """current object: the number of sub-goals achieved (the release), or the first active one not yet placed"""
     backend: Literal["cpu", "warp"] = "cpu"
     """physics backend of StackEnv: C MuJoCo on the CPU, or MuJoCo Warp on a GPU"""
     device: str = "auto"
@@ -165,6 +169,8 @@ class Args:
 # Where the CPU preset (the Args defaults) departs from the release's configuration; each departure was
 # measured at CPU scale (README, Training: the CPU-default table). The paper preset puts the release's values back.
 RELEASE_VALUES = dict(gamma=0.99, grasp_scale=None, touching_table_scale=None)  # None: the paper's lambdas
+# Behaviour of runs made before these fields existed (their checkpoints lack them).
+LEGACY_VALUES = dict(heights="resting", current_object="first_pending")
 # The reward lambdas that have flags of their own (the rest go through --reward-scales): term -> Args field.
 LAMBDA_FLAGS = {"grasp": "grasp_scale", "touching_table": "touching_table_scale"}
 
@@ -379,8 +385,8 @@ def parse_args(argv: Optional[list[str]] = None) -> Args:
                              f"can be evaluated with --eval, not resumed")
         saved = ckpt["args"]
         saved = {k: v for k, v in saved.items() if k in {f.name for f in dataclasses.fields(Args)}}
-        # a checkpoint from before a field existed trained with the release's value of it
-        saved = {**{k: v for k, v in RELEASE_VALUES.items() if k not in saved}, **saved}
+        # a checkpoint from before a field existed trained with the value that field now names
+        saved = {**{k: v for k, v in {**RELEASE_VALUES, **LEGACY_VALUES}.items() if k not in saved}, **saved}
         scales = dict(saved.get("reward_scales") or {})  # older runs set these two through reward_scales
         for term, field in LAMBDA_FLAGS.items():
             if term in scales:
@@ -711,6 +717,7 @@ def make_env(args: Args, num_envs: int, seed: int, device: str, nthread: int):
     return StackEnv(num_envs, num_objects=args.num_objects, seed=seed, shape=args.shapes,
                     random_orientation=args.random_orientation, episode_length=episode_length_for(args, 1),
                     reward_scales=reward_overrides(args), distance=args.distance, start_noise=args.start_noise,
+                    heights=args.heights, current_object=args.current_object,
                     backend=args.backend, device=device, nthread=nthread, **CURRICULA[args.curriculum])
 
 

@@ -61,6 +61,7 @@ GRID_Y = (-0.3, 0.3)
 GOAL_X = (0.35, 0.75)  # goal uniform over the table region
 GOAL_Y = (-0.3, 0.3)
 SINGLE_OBJECT_GOAL_ZMAX = 0.45  # release: with one active object the goal may be in the air
+RELEASE_HEIGHT = 0.193  # release: goals (the first slot) and spawned objects at this z; a resting cube's is 0.18
 SUCCESS_TOL = 0.03  # per axis (docs/reference.md "success of an object")
 TOUCH_TABLE_MARGIN = 0.08  # release: penalty when finger midpoint z <= table top + 0.08
 GRASP_TOL = 0.03  # grasp indicator: hand within 0.03 per axis of the current object
@@ -374,6 +375,16 @@ class StackEnv:
       pad_inactive zero the observation of inactive objects (curriculum 1a).
       order        "permute": a new random object order each episode (curriculum 1c); "fixed".
       set_active_objects(S): the stage, per environment, in effect from each one's next reset.
+
+    Where the release's code and our first reading of the paper differ (docs/reference.md "Where this follows
+    the release"), the release is the default and the other rule an option:
+      heights         "release": goals and spawned objects at z = 0.193, the first slot 1.3 cm above a
+                      resting cube's centre (the single-object air goal from [0.193, 0.45]); "resting":
+                      goals centred on a resting object, objects spawned 1 mm above rest.
+      current_object  "release": the tower position of the current object is the number of sub-goals
+                      achieved so far (capped at S - 1; the observation's index at K - 1, so with every
+                      sub-goal achieved it names the object after the last active one); "first_pending":
+                      the first active position not yet placed (the observation names that object too).
     """
 
     def __init__(self, num_envs: int, num_objects: int = 3, seed: int = 0, *,
@@ -384,7 +395,9 @@ class StackEnv:
                  distance: Literal["l1", "l2sq"] = "l1", start_noise: Literal["release", "paper"] = "release",
                  joint_penalty: Literal["midrange", "initial"] = "midrange", air_goal_single: bool = True,
                  substeps: int = 4, backend: Literal["cpu", "warp"] = "cpu", device: str = "cpu",
-                 nthread: int = 0, active_objects: int | None = None, reward_scales: dict | None = None):
+                 nthread: int = 0, active_objects: int | None = None, reward_scales: dict | None = None,
+                 heights: Literal["release", "resting"] = "release",
+                 current_object: Literal["release", "first_pending"] = "release"):
         if not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
             raise ValueError(f"num_envs={num_envs!r} is not allowed; use an integer >= 1")
         if not isinstance(episode_length, (int, np.integer)) or episode_length < 1:
@@ -397,7 +410,9 @@ class StackEnv:
                                      ("stop_on", stop_on, ("active", "all")), ("order", order, ("permute", "fixed")),
                                      ("distance", distance, ("l1", "l2sq")),
                                      ("start_noise", start_noise, ("release", "paper")),
-                                     ("joint_penalty", joint_penalty, ("midrange", "initial"))):
+                                     ("joint_penalty", joint_penalty, ("midrange", "initial")),
+                                     ("heights", heights, ("release", "resting")),
+                                     ("current_object", current_object, ("release", "first_pending"))):
             _check_choice(name, value, allowed)
         self.model = build_model(num_objects, shape)  # validates num_objects and shape
         if grasp_scale is None:
@@ -408,7 +423,7 @@ class StackEnv:
         self.random_orientation, self.episode_length = random_orientation, int(episode_length)
         self.reward_mode, self.stop_on, self.pad_inactive, self.order_mode = reward_mode, stop_on, pad_inactive, order
         self.distance, self.start_noise, self.joint_penalty = distance, start_noise, joint_penalty
-        self.air_goal_single = air_goal_single
+        self.air_goal_single, self.heights, self.current_object = air_goal_single, heights, current_object
         self.reward_scales = dict(REWARD_SCALES, grasp=float(grasp_scale))
         for name, value in (reward_scales or {}).items():  # the paper's lambdas, overridden by name
             if name not in REWARD_SCALES:
@@ -511,12 +526,15 @@ class StackEnv:
             return self._all_active
         return self._positions < self.active_objects[:, None]
 
-    def _current_position(self, active: torch.Tensor) -> torch.Tensor:
-        """Tower position of the current object: the first active one whose sub-goal is not yet achieved."""
-        pending = active & ~self.ever_placed
-        first = pending.float().argmax(1)
+    def _current_position(self, active: torch.Tensor, cap: torch.Tensor | None = None) -> torch.Tensor:
+        """Tower position of the current object (see current_object in the class docstring), at most `cap`
+        (default: the last active position)."""
         last_active = active.long().sum(1) - 1
-        return torch.where(pending.any(1), first, last_active)
+        cap = last_active if cap is None else cap
+        if self.current_object == "release":
+            return torch.minimum((self.ever_placed & active).sum(1), cap)
+        pending = active & ~self.ever_placed
+        return torch.where(pending.any(1), pending.float().argmax(1), cap)
 
     def _observe(self, st: dict) -> torch.Tensor:
         """docs/reference.md "Observation": 64 values for 3 objects, 13 per extra object."""
@@ -525,7 +543,8 @@ class StackEnv:
         if self.pad_inactive:
             active_by_object = torch.zeros_like(self.ever_placed).scatter(1, self.order, self._active_mask())
             objects = objects * active_by_object[..., None]
-        current = self.order.gather(1, self._current_position(self._active_mask())[:, None])
+        cap = torch.full_like(self.t, self.num_objects - 1) if self.current_object == "release" else None
+        current = self.order.gather(1, self._current_position(self._active_mask(), cap)[:, None])
         parts = [q_scaled, 0.1 * st["dq"], st["hand_pos"], objects.flatten(1), self.goal, current.float()]
         if self.random_orientation:
             parts.append(mat_to_quat(st["hand_rot"]))
@@ -616,14 +635,16 @@ class StackEnv:
         q = torch.minimum(torch.maximum(q, self.q_low), self.q_high)
         cells = self._rand(n, 25).argsort(1)[:, :K]  # distinct cells of the 5 x 5 grid
         obj_xy = self._cells[cells]  # [n, K, 2]
-        obj_z = torch.full((n, K, 1), TABLE_TOP + self._h + 1e-3, device=self.device)
+        rest = TABLE_TOP + self._h  # a resting object's centre
+        low = RELEASE_HEIGHT if self.heights == "release" else rest  # the first slot's centre
+        obj_z = torch.full((n, K, 1), RELEASE_HEIGHT if self.heights == "release" else rest + 1e-3, device=self.device)
         yaw = (2 * self._rand(n, K, 1) - 1) * math.pi if self.random_orientation else torch.zeros(n, K, 1, device=self.device)
         obj_quat = torch.cat((torch.cos(yaw / 2), 0 * yaw, 0 * yaw, torch.sin(yaw / 2)), -1)
         goal = torch.stack((GOAL_X[0] + (GOAL_X[1] - GOAL_X[0]) * self._rand(n),
                             GOAL_Y[0] + (GOAL_Y[1] - GOAL_Y[0]) * self._rand(n),
-                            torch.full((n,), TABLE_TOP + self._h, device=self.device)), -1)
+                            torch.full((n,), low, device=self.device)), -1)
         if self.air_goal_single and self.reward_mode == "gated":
-            z_air = TABLE_TOP + self._h + (SINGLE_OBJECT_GOAL_ZMAX - TABLE_TOP - self._h) * self._rand(n)
+            z_air = low + (SINGLE_OBJECT_GOAL_ZMAX - low) * self._rand(n)
             goal[:, 2] = torch.where(self.active_objects[ids] == 1, z_air, goal[:, 2])
         self.order[ids] = (self._rand(n, K).argsort(1) if self.order_mode == "permute"
                            else torch.arange(K, device=self.device).expand(n, K))

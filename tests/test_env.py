@@ -418,7 +418,7 @@ def test_reset_objects_on_distinct_grid_cells(release_reset):
     assert (np.sort(cell, 1)[:, 1:] != np.sort(cell, 1)[:, :-1]).all(), "two objects share a cell"
     counts = np.bincount(cell.ravel(), minlength=25)
     assert counts.min() > 30, counts  # every cell is used (61 expected each)
-    assert ((obj[..., 2] >= TABLE_TOP + HALF) & (obj[..., 2] <= 0.195)).all()  # resting on the table
+    np.testing.assert_allclose(obj[..., 2], 0.193, atol=1e-6)  # spawned where the release spawns them
     np.testing.assert_allclose(obj[..., 3:], np.broadcast_to([1.0, 0, 0, 0], obj[..., 3:].shape), atol=1e-9)
     assert not release_reset["qvel"].any()
 
@@ -426,17 +426,37 @@ def test_reset_objects_on_distinct_grid_cells(release_reset):
 def test_reset_goal_uniform_over_the_table_region(release_reset):
     g = release_reset["goal"]
     assert ((g[:, 0] >= 0.35) & (g[:, 0] <= 0.75) & (g[:, 1] >= -0.3) & (g[:, 1] <= 0.3)).all()
-    np.testing.assert_allclose(g[:, 2], TABLE_TOP + HALF, atol=1e-6)  # three active objects: on the table
+    np.testing.assert_allclose(g[:, 2], 0.193, atol=1e-6)  # three active objects: the release's goal height
     assert g[:, 0].min() < 0.37 and g[:, 0].max() > 0.73 and g[:, 1].min() < -0.28 and g[:, 1].max() > 0.28
     assert abs(g[:, 0].mean() - 0.55) < 0.02 and abs(g[:, 1].mean()) < 0.03
 
 
 def test_reset_single_object_goal_in_the_air_when_gated():
     g = _reset_state(active_objects=1)["goal"]
-    assert ((g[:, 2] >= TABLE_TOP + HALF - 1e-6) & (g[:, 2] <= 0.45 + 1e-6)).all()
+    assert ((g[:, 2] >= 0.193 - 1e-6) & (g[:, 2] <= 0.45 + 1e-6)).all()
     assert g[:, 2].min() < 0.2 and g[:, 2].max() > 0.43
     g = _reset_state(active_objects=1, air_goal_single=False)["goal"]
-    np.testing.assert_allclose(g[:, 2], TABLE_TOP + HALF, atol=1e-6)
+    np.testing.assert_allclose(g[:, 2], 0.193, atol=1e-6)
+
+
+def test_resting_heights_put_goals_on_a_resting_cube_and_spawn_just_above_it():
+    r = _reset_state(heights="resting")
+    np.testing.assert_allclose(r["goal"][:, 2], TABLE_TOP + HALF, atol=1e-6)
+    np.testing.assert_allclose(r["obj"][..., 2], TABLE_TOP + HALF + 1e-3, atol=1e-6)
+    g = _reset_state(active_objects=1, heights="resting")["goal"]
+    assert ((g[:, 2] >= TABLE_TOP + HALF - 1e-6) & (g[:, 2] <= 0.45 + 1e-6)).all() and g[:, 2].min() < 0.19
+
+
+def test_release_heights_a_resting_cube_counts_and_the_window_is_asymmetric():
+    """Release goal at 0.193: a cube resting in the first slot (0.18) is placed, and so is one 4 cm above rest
+    (0.22); one 5 cm above rest (0.23) is not: the window is -1.7 / +4.3 cm around a resting cube."""
+    env = StackEnv(3, 3, seed=0, order="fixed", active_objects=1, air_goal_single=False)
+    env.reset()
+    for i, dz in enumerate((0.0, 0.04, 0.05)):
+        slot = env._slots()[i, 0].double().numpy()
+        teleport(env, i, {0: (slot[0], slot[1], TABLE_TOP + HALF + dz)})
+    _, _, terminated, _, _ = env.step(zeros(env))
+    assert terminated.tolist() == [True, True, False]
 
 
 def test_reset_joints_release_noise(release_reset):
@@ -790,3 +810,29 @@ def test_command_lines_give_one_line_errors(argv, message, tmp_path):
     lines = r.stderr.strip().splitlines()
     assert r.returncode != 0 and "Traceback" not in r.stderr and len(lines) == 1 and message in lines[0], r.stderr
     assert not any(tmp_path.iterdir())  # nothing written
+
+
+@pytest.mark.parametrize("rule, current_after_out_of_order, index_after_both", [
+    ("release", 1, 2),  # the number of sub-goals achieved; the observation's index capped at K - 1
+    ("first_pending", 0, 1),  # the first active position not placed; capped at the last active one
+])
+def test_current_object_rule_when_sub_goals_come_out_of_order(rule, current_after_out_of_order, index_after_both):
+    """Stage 2, fixed order: the position-1 cube lands in slot 1 on top of the inactive position-2 cube, so
+    the first sub-goal achieved is position 1's. The rules then disagree on the current object, in the
+    reward (ee_to_box measures the hand to it) and in the observation's index."""
+    env = StackEnv(1, 3, seed=0, order="fixed", stop_on="all", active_objects=2, current_object=rule)
+    env.reset()
+    env.goal[0] = torch.tensor(GOAL)
+    teleport(env, 0, {2: GOAL, 1: np.add(GOAL, (0, 0, SLOT_H)), 0: (*PARK[0], TABLE_TOP + HALF + 1e-3)})
+    env.step(zeros(env))  # the sub-goal of position 1 is recorded
+    assert env.ever_placed[0].tolist() == [False, True, False]
+    obs, _, _, _, infos = env.step(zeros(env))
+    assert int(obs[0, -1]) == current_after_out_of_order
+    st = env._read_state()
+    expected = (st["obj_pos"][0, current_after_out_of_order] - st["ee"][0]).abs().sum()
+    assert infos["reward_terms"]["ee_to_box"].item() == pytest.approx(-5.0 * expected.item(), rel=1e-4, abs=1e-4)
+    teleport(env, 0, {0: GOAL, 1: np.add(GOAL, (0, 0, SLOT_H)), 2: (*PARK[0], TABLE_TOP + HALF + 1e-3)})
+    env.step(zeros(env))  # both active sub-goals achieved; stop_on="all" keeps the episode going
+    obs, _, terminated, _, _ = env.step(zeros(env))
+    assert env.ever_placed[0].tolist() == [True, True, False] and not terminated.item()
+    assert int(obs[0, -1]) == index_after_both

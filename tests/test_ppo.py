@@ -652,6 +652,9 @@ def test_committed_policy_loads_evaluates_and_still_reaches(capsys):
     assert COMMITTED_POLICY.stat().st_size < 2_000_000  # a policy-only export
     args = ppo_stack.parse_args(["--eval", str(COMMITTED_POLICY), "--episodes", "8", "--eval-stages", "1",
                                  "--seed", "3", "--torch-threads", "1", "--env-threads", "1"])
+    # it was trained before the release's heights and current-object rule became the defaults: it keeps its own
+    assert (args.heights, args.current_object) == ("resting", "first_pending")
+    assert (ppo_stack.Args().heights, ppo_stack.Args().current_object) == ("release", "release")
     successes, episodes, length, ee_dist = ppo_stack.evaluate(args)[1]
     assert episodes == 8 and 1 <= length <= 150
     # trained: the hand ends at the cube (README: ~0.1 m at the episodes' ends); untrained policies end ~0.6 m away
