@@ -721,6 +721,12 @@ def make_env(args: Args, num_envs: int, seed: int, device: str, nthread: int):
                     backend=args.backend, device=device, nthread=nthread, **CURRICULA[args.curriculum])
 
 
+def set_stage(env, args: Args, stage: int) -> None:
+    """Stage S: S active objects and the stage's episode length, from each env's next reset (docs/interface.md)."""
+    env.set_active_objects(stage)
+    env.episode_length = episode_length_for(args, stage)
+
+
 def reward_overrides(args: Args) -> dict[str, float]:
     """The lambdas that differ from the paper's (None: the paper's; the env knows the grasp lambda by shape)."""
     flagged = {term: getattr(args, field) for term, field in LAMBDA_FLAGS.items()}
@@ -834,16 +840,15 @@ def fmt_time(seconds: float) -> str:
 # Rollout
 # ----------------------------------------------------------------------------------------------
 def collect_rollout(agent: Agent, env, obs: torch.Tensor, horizon: int, args: Args, timer: Timer) -> dict:
-    """H steps of every env. Returns the flat PPO batch, the next observation and the finished episodes
-    as a [k, F] tensor with columns `episode_keys` (infos["episode"] of docs/interface.md)."""
+    """H steps of every env. Returns the PPO buffers [H, N, ...], the next observation and the finished
+    episodes: one row per episode in the order they finished, columns `episode_keys` ("_t", the step, then
+    the keys of infos["episode"], docs/interface.md)."""
     n, dev = env.num_envs, obs.device
     buf = {"obs": torch.zeros(horizon, n, obs.shape[1], device=dev),
            "actions": torch.zeros(horizon, n, *env.single_action_space.shape, device=dev)}
     for k in ("logprobs", "values", "rewards", "dones"):
         buf[k] = torch.zeros(horizon, n, device=dev)
-    ep_mask = torch.zeros(horizon, n, dtype=torch.bool, device=dev)
-    ep_buf: dict[str, torch.Tensor] = {}  # one [H, N] tensor per infos["episode"] key
-    sim_resets = 0
+    keys, rows, sim_resets = ["_t"], [], 0
     for t in range(horizon):
         with timer("inference"), torch.no_grad():
             action, logprob, _, value = agent.get_action_and_value(obs)
@@ -857,31 +862,11 @@ def collect_rollout(agent: Agent, env, obs: torch.Tensor, horizon: int, args: Ar
                 reward[bootstrap] += args.gamma * agent.get_value(infos["final_obs"][bootstrap])
         buf["rewards"][t], buf["dones"][t] = reward, (terminated | truncated).float()
         if "episode" in infos:
-            if not ep_buf:  # "_t": the step, to order episodes in time across ranks
-                ep_buf = {k: torch.zeros(horizon, n, device=dev) for k in [*infos["episode"], "_t"]}
-            for k, v in infos["episode"].items():
-                ep_buf[k][t] = v
-            ep_buf["_t"][t] = t
-            ep_mask[t] = infos["_episode"]
+            keys, done = ["_t", *infos["episode"]], infos["_episode"]
+            rows.append(torch.stack([torch.full_like(buf["rewards"][t], t), *infos["episode"].values()], 1)[done])
         sim_resets += int(infos.get("sim_resets", 0))
-    keys = sorted(ep_buf)
-    episodes = torch.stack([ep_buf[k][ep_mask] for k in keys], 1) if keys else torch.zeros(0, 0, device=dev)
+    episodes = torch.cat(rows).float() if rows else torch.zeros(0, len(keys), device=dev)
     return {"buf": buf, "next_obs": obs, "episodes": episodes, "episode_keys": keys, "sim_resets": sim_resets}
-
-
-def episode_summary(episodes: torch.Tensor, keys: list[str]) -> dict[str, float]:
-    """Means over finished episodes, plus success per stage ('success_stage_<S>')."""
-    out: dict[str, float] = {"episodes": float(episodes.shape[0])}
-    if episodes.shape[0] == 0 or not keys:
-        return out
-    cols = dict(zip(keys, episodes.T))
-    for k, v in cols.items():
-        if not k.startswith("_") and k != "stage":
-            out[k] = float(v.mean())
-    if "stage" in cols and "success" in cols:
-        for s in cols["stage"].round().long().unique().tolist():
-            out[f"success_stage_{s}"] = float(cols["success"][cols["stage"].round().long() == s].mean())
-    return out
 
 
 # ----------------------------------------------------------------------------------------------
@@ -971,8 +956,7 @@ def make_run(args: Args, env_fn: EnvFn, rank: int, world: int, local_rank: int) 
         curriculum.load_state_dict(ckpt["curriculum"])
         run.global_step, run.update, run.elapsed = ckpt["global_step"], ckpt["update"], ckpt["elapsed"]
         run.best_score = tuple(ckpt["best_score"])
-    env.set_active_objects(curriculum.stage)
-    env.episode_length = episode_length_for(args, curriculum.stage)
+    set_stage(env, args, curriculum.stage)
     obs = restore_rank_state(ckpt, rank, world, env, device) if ckpt is not None else None
     run.obs = obs if obs is not None else env.reset(seed=env_seed + run.global_step)[0]
     return run
@@ -1062,29 +1046,26 @@ def ppo_config(args: Args, horizon: int, world: int) -> PPOConfig:
                      kl_threshold=args.kl_threshold if args.lr_schedule == "adaptive" else None)
 
 
-def gather_episodes(roll: dict, device: torch.device) -> tuple[torch.Tensor, list[str], int]:
-    """Every rank's finished episodes of this rollout, in the order they finished, and the sim resets."""
-    keys = roll["episode_keys"]
-    episodes = all_gather_rows(roll["episodes"])
-    if "_t" in keys:  # stable sort: rank order on ties
-        episodes = episodes[torch.sort(episodes[:, keys.index("_t")], stable=True).indices]
-    sim_resets = int(all_reduce_(torch.tensor([roll["sim_resets"]], device=device))[0])
-    return episodes, keys, sim_resets
-
-
-def record_episodes(cur: StageCurriculum, episodes: torch.Tensor, keys: list[str]) -> dict:
-    """Feed the finished episodes to the curriculum; its window statistics."""
-    if "stage" in keys and "success" in keys:
-        cur.record(episodes[:, keys.index("stage")], episodes[:, keys.index("success")])
-    return {"stage": cur.stage, "success_window": cur.success_rate, "window_episodes": len(cur.successes),
+def episode_stats(run: Run, roll: dict) -> dict:
+    """Every rank's finished episodes of this rollout, in the order they finished (rank order on ties), fed to
+    the curriculum's window; their means, success per stage, the window's statistics and the sim resets."""
+    rows = all_gather_rows(roll["episodes"])
+    ep = dict(zip(roll["episode_keys"], rows[torch.sort(rows[:, 0], stable=True).indices].T))
+    cur, out = run.curriculum, {"episodes": float(rows.shape[0])}
+    if "stage" in ep and "success" in ep:
+        cur.record(ep["stage"], ep["success"])
+        stage = ep["stage"].round().long()
+        out.update({f"success_stage_{s}": float(ep["success"][stage == s].mean()) for s in stage.unique().tolist()})
+    out.update({k: float(v.mean()) for k, v in ep.items() if len(v) and not k.startswith("_") and k != "stage"})
+    out["sim_resets"] = int(all_reduce_(torch.tensor([roll["sim_resets"]], device=rows.device))[0])
+    return {**out, "stage": cur.stage, "success_window": cur.success_rate, "window_episodes": len(cur.successes),
             "window_full": cur.full}
 
 
 def advance_curriculum(run: Run) -> int:
     """Next stage if the window says so; the env gets it at each env's next reset (docs/interface.md)."""
     if run.curriculum.maybe_advance():
-        run.env.set_active_objects(run.curriculum.stage)
-        run.env.episode_length = episode_length_for(run.args, run.curriculum.stage)
+        set_stage(run.env, run.args, run.curriculum.stage)
     return run.curriculum.stage
 
 
@@ -1146,13 +1127,12 @@ def train(args: Args, env_fn: EnvFn = make_env) -> dict:
             run.global_step += horizon * args.num_envs
             run.update += 1
             run.elapsed = elapsed0 + time.time() - start
-            episodes, keys, sim_resets = gather_episodes(roll, device)
             env_time, env_time0 = timer.totals["env"] - env_time0, timer.totals["env"]
             r = {"update": run.update, "global_step": run.global_step, "horizon": horizon, "elapsed_s": run.elapsed,
-                 "episode_length_limit": episode_length_for(args, run.curriculum.stage), "sim_resets": sim_resets,
+                 "episode_length_limit": episode_length_for(args, run.curriculum.stage),
                  "sps": (run.global_step - step0) / max(time.time() - start, 1e-9),
                  "env_sps": horizon * args.num_envs / max(env_time, 1e-9),  # ranks step concurrently
-                 **record_episodes(run.curriculum, episodes, keys), **stats, **episode_summary(episodes, keys)}
+                 **stats, **episode_stats(run, roll)}
             if r["window_full"] and (r["stage"], r["success_window"]) > run.best_score:
                 run.best_score = (r["stage"], r["success_window"])  # best by success at the highest stage
                 run.save(run_dir / "best.pt" if run_dir else None)  # before an advance: its stage is r["stage"]
@@ -1241,8 +1221,7 @@ def evaluate(args: Args, env_fn: EnvFn = make_env) -> dict[int, tuple[int, int, 
     print(f"[eval] {args.eval}: {args.episodes} episodes per stage, trained up to stage {trained_stage}")
     print(f"{'objects':>8}  {'success':>16}  {'mean_length':>11}  {'ee_to_object':>12}")
     for stage in stages:
-        results[stage] = run_episodes(agent, env, stage, episode_length_for(args, stage), args.seed + stage,
-                                      frames, render)
+        results[stage] = run_episodes(agent, env, args, stage, args.seed + stage, frames, render)
         s, n, length, ee_dist = results[stage]
         print(f"{stage:>8}  {s / n:>6.2f} ({s:>3}/{n:<3})  {length:>11.1f}  {ee_dist:>10.3f} m")
     if args.video is not None:
@@ -1259,21 +1238,20 @@ def evaluate(args: Args, env_fn: EnvFn = make_env) -> dict[int, tuple[int, int, 
 
 
 @torch.no_grad()
-def run_episodes(agent: Agent, env, stage: int, episode_length: int, seed: int, frames: list,
+def run_episodes(agent: Agent, env, args: Args, stage: int, seed: int, frames: list,
                  render: Optional[Callable[[int], np.ndarray]] = None) -> tuple[int, int, float, float]:
     """One episode per env at `stage` active objects; (successes, episodes, mean length, mean end-effector to
     current object distance at the episodes' ends).
     With `render`, frames of the first (up to 4) envs, tiled 2 x 2, are appended until their episodes end
     (an env that finished first shows its last frame)."""
-    env.set_active_objects(stage)
-    env.episode_length = episode_length
+    set_stage(env, args, stage)
     obs, _ = env.reset(seed=seed)
     n = env.num_envs
     done = torch.zeros(n, dtype=torch.bool, device=obs.device)
     success, length, ee_dist = (torch.zeros(n, device=obs.device) for _ in range(3))
     shown = min(4, n) if render is not None else 0
     last = [None] * shown
-    for _ in range(episode_length + 1):
+    for _ in range(env.episode_length + 1):
         if shown and not bool(done[:shown].all()):
             last = [np.asarray(render(i)) if not done[i] else last[i] for i in range(shown)]
             frames.append(last[0] if shown == 1 else tile(last))
@@ -1286,7 +1264,7 @@ def run_episodes(agent: Agent, env, stage: int, episode_length: int, seed: int, 
         done |= new
         if bool(done.all()):
             return int(success.sum()), n, float(length.mean()), float(ee_dist.mean())
-    raise RuntimeError(f"episodes did not end within the episode length {episode_length}")
+    raise RuntimeError(f"episodes did not end within the episode length {env.episode_length}")
 
 
 def tile(images: list[np.ndarray]) -> np.ndarray:
