@@ -46,6 +46,9 @@ LOW_ARM[[1, 3, 5]] = (0.4, -2.6, 3.0)  # finger midpoint ~(0.42, -0.01, 0.21): u
 TILTED_ARM = Q_HOME.copy()
 TILTED_ARM[5] += 0.785  # hand axis ~45 degrees from vertical
 TILTED_ARM[7:] = 0.04  # fingers open
+PINCH_ARM = TILTED_ARM.copy()
+PINCH_ARM[7:] = HALF  # the pads on the faces of a cube held between them
+GRIP_SCALE = 3.0  # the grip term's lambda in the reward test (0 by default: not a term of the paper)
 
 
 def zeros(env):
@@ -303,14 +306,14 @@ def test_success_tolerance_is_three_centimetres_per_axis(axis):
 # ---------------------------------------------------------------------------------------------------
 # every reward term against a value computed by hand from the MuJoCo state
 # ---------------------------------------------------------------------------------------------------
-def expected_terms(env, actions, ever, distance, grasp_scale, q_ref=None):
+def expected_terms(env, actions, ever, distance, grasp_scale, q_ref=None, grip_scale=GRIP_SCALE):
     """docs/reference.md's reward table, gated, from each env's MjData. `ever`: sub-goals achieved before."""
     m = env.model
     N, K = env.num_envs, env.num_objects
     lo, hi = joint_range(m)
     a = np.clip(actions, -1, 1)
     dist = (lambda v: np.abs(v).sum()) if distance == "l1" else (lambda v: (v ** 2).sum())
-    out = {k: np.zeros(N) for k in [*LAMBDA, "grasp"]}
+    out = {k: np.zeros(N) for k in [*LAMBDA, "grasp", "grip"]}
     ever = ever.copy()
     for i in range(N):
         d = env.physics.mjdata(i)
@@ -334,15 +337,17 @@ def expected_terms(env, actions, ever, distance, grasp_scale, q_ref=None):
                "touching_table": -float(ee[2] <= TABLE_TOP + 0.08), "orientation": -np.abs(err[1:]).sum(),
                # release (Tetris task): the grasp test point is the finger midpoint lowered by 4 cm
                "grasp": float((np.abs(ee - (0, 0, 0.04) - pos[c]) <= 0.03).all())}
+        gap = d.qpos[m.joint("finger_joint1").qposadr[0]] + d.qpos[m.joint("finger_joint2").qposadr[0]]
+        raw["grip"] = raw["grasp"] * float(abs(gap - 2 * HALF) <= 0.004)  # the pads closed on the object
         for k, v in raw.items():
-            out[k][i] = v * (grasp_scale if k == "grasp" else LAMBDA[k])
+            out[k][i] = v * {"grasp": grasp_scale, "grip": grip_scale}.get(k, LAMBDA.get(k))
         ever[i] |= placed
     return out, ever
 
 
 def _prepare_reward_cases(env):
     """env 0: as reset; 1: finger midpoint low over the table; 2: first object near its slot;
-    3: first object inside the open, tilted gripper (grasp indicator)."""
+    3: first object between the pads of the tilted gripper, closed on it (grasp and grip indicators)."""
     parked = lambda i, skip: {j: (*PARK[n], TABLE_TOP + HALF + 1e-3)  # noqa: E731
                               for n, j in enumerate(x for x in env.order[i].tolist() if x not in skip)}
     teleport(env, 1, parked(1, ()), robot_q=LOW_ARM)
@@ -359,22 +364,23 @@ def _prepare_reward_cases(env):
     assert np.abs(cube - (ee - (0, 0, 0.04))).max() < 0.027, "test set-up: the cube is not at the grasp point"
     first = env.order[3, 0].item()
     teleport(env, 3, {**parked(3, (first,)), first: cube}, quats={first: d.body("hand").xquat.copy()},
-             robot_q=TILTED_ARM)
+             robot_q=PINCH_ARM)
 
 
 @pytest.mark.parametrize("distance,joint_penalty", [("l1", "midrange"), ("l2sq", "midrange"), ("l1", "initial")])
 def test_reward_terms_match_a_hand_computation(distance, joint_penalty):
-    env = StackEnv(4, 3, seed=6, distance=distance, joint_penalty=joint_penalty, grasp_scale=2.0)
+    env = StackEnv(4, 3, seed=6, distance=distance, joint_penalty=joint_penalty, grasp_scale=2.0,
+                   reward_scales={"grip": GRIP_SCALE})
     env.reset()
     q_initial = env.physics._qpos[:, robot_adr(env.model)].copy()
     _prepare_reward_cases(env)
     rng = np.random.default_rng(3)
     ever = np.zeros((4, 3), bool)
-    seen = {k: [] for k in [*LAMBDA, "grasp"]}
+    seen = {k: [] for k in [*LAMBDA, "grasp", "grip"]}
     for _ in range(2):
         actions = rng.uniform(-1.5, 1.5, (4, 9))  # beyond [-1, 1]: the penalty uses the clipped action
         actions[[1, 3]] = 0.0  # hold the prepared arms where they are
-        actions[3, 7:] = 1.0  # keep the gripper open
+        actions[3, 7:] = 0.0  # keep the pads on the cube
         _, reward, _, _, infos = env.step(actions)
         expected, ever = expected_terms(env, actions, ever, distance, 2.0,
                                         None if joint_penalty == "midrange" else q_initial)
@@ -386,6 +392,7 @@ def test_reward_terms_match_a_hand_computation(distance, joint_penalty):
     # the prepared cases exercised both values of the indicator terms
     assert seen["touching_table"][:, 1].tolist() == [-5.0, -5.0] and seen["touching_table"][:, 0].tolist() == [0, 0]
     assert seen["grasp"][0, 3] == 2.0 and seen["grasp"][0, 0] == 0.0
+    assert seen["grip"][0, 3] == GRIP_SCALE and seen["grip"][0, 0] == 0.0
     assert seen["sub_goal_bonus"][:, 2].tolist() == [150.0, 0.0]
     assert seen["objects_on_target"][:, 2].tolist() == [1.0, 1.0]
 

@@ -84,7 +84,8 @@ def bench(args: Bench) -> dict:
             print(f"{name:<12}{t.get(name, 0):>10.2f}{t.get(name, 0) / wall:>9.1%}{t.get(name, 0) / steps * 1e6 * world:>12.2f}")
         print(f"{'total':<12}{wall:>10.2f}{1:>9.0%}{wall / steps * 1e6 * world:>12.2f}")
         print(f"end-to-end SPS: {out['sps']:,.0f}   env-only SPS: {steps / max(t.get('env', 0), 1e-9):,.0f}")
-        print(f"update: {update_flops / 1e9:,.1f} GFLOP in {t.get('update', 0):.2f} s = {out['update_gflops']:.1f} "
+        print(f"update: {update_flops / 1e9:,.1f} GFLOP ({mlp_flops_per_sample(run.agent) / 1e6:.2f} MFLOP/sample/epoch x "
+              f"{args.update_epochs} epochs) in {t.get('update', 0):.2f} s = {out['update_gflops']:.1f} "
               f"GFLOP/s; float32 matmul [{mb}x{width}]@[{width}x{width}]: {out['matmul_gflops']:.1f} GFLOP/s; "
               f"ratio {out['update_gflops'] / out['matmul_gflops']:.2f}")
     return out
