@@ -204,15 +204,12 @@ def _choices(name: str, value, allowed) -> None:
 
 
 def validate(args: Args) -> None:
-    """Raise ValueError naming the bad value and what is allowed."""
-    _choices("curriculum", args.curriculum, tuple(CURRICULA))
-    _choices("shapes", args.shapes, ("cubes", "tetrominoes"))
-    _choices("backend", args.backend, ("cpu", "warp"))
+    """Raise ValueError naming the bad value and what is allowed. On the command line tyro's Literal types
+    refuse bad choices first; the environment's own choices (shapes, distance, ...) are checked by StackEnv."""
+    _choices("curriculum", args.curriculum, tuple(CURRICULA))  # the trainer's own choices, for Args built in code
     _choices("lr-schedule", args.lr_schedule, ("fixed", "adaptive"))
     _choices("preset", args.preset, tuple(PRESETS))
-    _choices("distance", args.distance, ("l1", "l2sq"))
-    _choices("start-noise", args.start_noise, ("release", "paper"))
-    if not 1 <= args.num_objects <= 6:
+    if not 1 <= args.num_objects <= 6:  # before the stage checks below, which depend on it
         raise ValueError(f"--num-objects {args.num_objects}: must be 1 to 6")
     if args.start_stage is not None:
         if args.curriculum not in STAGED_CURRICULA:

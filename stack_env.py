@@ -941,7 +941,7 @@ class Demo:
     """object shapes (the trainer's --shapes)"""
     seed: int = 0
     video: str | None = None
-    """write an mp4 of the first episodes of env 0 from the front camera"""
+    """write an mp4 (front camera, 60 fps, the control rate) of env 0's first episodes, up to 3"""
 
 
 @dataclass
@@ -976,7 +976,8 @@ def demo(args: Demo) -> None:
                    episode_length=args.episode_length, order="permute")
     r = run_stacker(env, args.episodes, video=args.video)
     if args.video:
-        print(f"video: {args.video}")
+        shown = min(3, -(-args.episodes // env.num_envs))  # env 0's quota, at most 3
+        print(f"video: {args.video} (env 0's first {shown} of the {args.episodes} episodes, 60 fps)")
     print(f"success_rate: {r['success_rate']:.2f} ({r['successes']}/{r['episodes']}) mean_length: {r['mean_length']:.1f}")
 
 
