@@ -317,7 +317,7 @@ def test_gpu_script_runs_on_warp_cpu_at_toy_sizes(tmp_path):
 
     root = Path(__file__).resolve().parents[1]
     extra = "--num-envs 8 --minibatch-size 240 --horizon 30 --episode-length 30 --torch-threads 1 --env-threads 1"
-    env = dict(os.environ, DEVICE="cpu", NUM_ENVS="8", EXTRA=extra, CHECK="0")
+    env = dict(os.environ, DEVICE="cpu", NUM_ENVS="8", EXTRA=extra, CHECK="0", ENV_BENCH="--steps 20 --repeats 1")
     proc = subprocess.run(["bash", str(root / "tools" / "bench_gpu.sh"), str(tmp_path), "480"], env=env,
                           capture_output=True, text=True, timeout=900)
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]

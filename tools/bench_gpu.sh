@@ -10,7 +10,8 @@
 # with its curves. Compare with the paper's ~300,000 steps/s on 2 x RTX 2080 Ti.
 # The first CUDA step compiles mujoco_warp's kernels (cached in ~/.cache/warp for the later commands).
 #
-# DEVICE=cpu NUM_ENVS="8" EXTRA="--num-envs 8 --minibatch-size 240 --horizon 30 --episode-length 30" CHECK=0
+# DEVICE=cpu NUM_ENVS="8" ENV_BENCH="--steps 20 --repeats 1" CHECK=0 \
+#   EXTRA="--num-envs 8 --minibatch-size 240 --horizon 30 --episode-length 30"
 # runs the same commands on Warp's CPU device at toy sizes (the test suite does this; CHECK=0 skips the parity
 # tests, which the suite runs itself).
 set -uo pipefail
@@ -19,6 +20,7 @@ STEPS=${2:-300000000}
 DEVICE=${DEVICE:-cuda}
 NUM_ENVS=${NUM_ENVS:-4096 16384}
 EXTRA=${EXTRA:-}
+ENV_BENCH=${ENV_BENCH:-}
 mkdir -p "$OUT"
 OUT=$(cd "$OUT" && pwd)
 cd "$(dirname "$0")/.."
@@ -35,7 +37,7 @@ if [ "${CHECK:-1}" = 1 ]; then
   step "$OUT/check.txt" python3 -m pytest -q tests/test_warp_backend.py
 fi
 # shellcheck disable=SC2086  # NUM_ENVS and EXTRA are word lists
-step "$OUT/bench_env.txt" python3 stack_env.py bench --backend warp --device "$DEVICE" --num-envs $NUM_ENVS
+step "$OUT/bench_env.txt" python3 stack_env.py bench --backend warp --device "$DEVICE" --num-envs $NUM_ENVS $ENV_BENCH
 # shellcheck disable=SC2086
 step "$OUT/bench_ppo.txt" python3 tools/bench.py --preset paper --device "$DEVICE" $EXTRA
 # shellcheck disable=SC2086
