@@ -89,6 +89,9 @@ class Args:
     """lambda of the grasp term; CPU preset 5 (None: the paper's, 0 for cubes and 2 for tetrominoes)"""
     touching_table_scale: Optional[float] = 1.0
     """lambda of the touching-table penalty; CPU preset 1 (None: the paper's 5)"""
+    grip_scale: Optional[float] = 5.0
+    """lambda of the grip term (pads closed on the current object; not a term of the paper); CPU preset 5
+    (None: 0, the paper's reward)"""
     reward_scales: dict[str, float] = dataclasses.field(default_factory=dict)
     """other reward lambdas overridden by term name, e.g. --reward-scales ee_to_box 10 (default: the paper's)"""
     distance: Literal["l1", "l2sq"] = "l1"
@@ -168,11 +171,11 @@ class Args:
 
 # Where the CPU preset (the Args defaults) departs from the release's configuration; each departure was
 # measured at CPU scale (README, Training: the CPU-default table). The paper preset puts the release's values back.
-RELEASE_VALUES = dict(gamma=0.99, grasp_scale=None, touching_table_scale=None)  # None: the paper's lambdas
+RELEASE_VALUES = dict(gamma=0.99, grasp_scale=None, touching_table_scale=None, grip_scale=None)  # None: the paper's
 # Behaviour of runs made before these fields existed (their checkpoints lack them).
 LEGACY_VALUES = dict(heights="resting", current_object="first_pending")
 # The reward lambdas that have flags of their own (the rest go through --reward-scales): term -> Args field.
-LAMBDA_FLAGS = {"grasp": "grasp_scale", "touching_table": "touching_table_scale"}
+LAMBDA_FLAGS = {"grasp": "grasp_scale", "touching_table": "touching_table_scale", "grip": "grip_scale"}
 
 # What may differ from the checkpoint's settings when a run is resumed or evaluated (the rest is the run's).
 RESUME_MAY_CHANGE = ("total_timesteps", "save_interval", "torch_threads", "env_threads")
@@ -384,7 +387,7 @@ def parse_args(argv: Optional[list[str]] = None) -> Args:
         saved = {k: v for k, v in saved.items() if k in {f.name for f in dataclasses.fields(Args)}}
         # a checkpoint from before a field existed trained with the value that field now names
         saved = {**{k: v for k, v in {**RELEASE_VALUES, **LEGACY_VALUES}.items() if k not in saved}, **saved}
-        scales = dict(saved.get("reward_scales") or {})  # older runs set these two through reward_scales
+        scales = dict(saved.get("reward_scales") or {})  # older runs set these lambdas through reward_scales
         for term, field in LAMBDA_FLAGS.items():
             if term in scales:
                 saved[field] = scales.pop(term)
@@ -1273,8 +1276,8 @@ def tile(images: list[np.ndarray]) -> np.ndarray:
 
 def plot_run(run_dir: str, out: Optional[str] = None) -> Path:
     """The learning curves of a run (for the README), against environment steps and wall time: success per
-    stage and of the curriculum window, the stage, the end-effector to object distance, the return, the grasp
-    and touching-table terms; the stage changes are marked."""
+    stage and of the curriculum window, the stage, the end-effector to object distance, the return, the grasp,
+    grip and touching-table terms; the stage changes are marked."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -1314,7 +1317,7 @@ def plot_run(run_dir: str, out: Optional[str] = None) -> Path:
     axes[0, 2].set_title("end-effector to current object at episode end (m)", fontsize=10)
     axes[1, 0].plot(*series.get("charts/episodic_return", ([], [])), lw=1.2)
     axes[1, 0].set_title("episode return (unscaled)", fontsize=10)
-    for t, label in (("reward/grasp", "grasp"), ("reward/touching_table", "touching table"),
+    for t, label in (("reward/grasp", "grasp"), ("reward/grip", "grip"), ("reward/touching_table", "touching table"),
                      ("reward/sub_goal_bonus", "sub-goal bonus")):
         if t in series:
             axes[1, 1].plot(*series[t], lw=1.0, label=label)
