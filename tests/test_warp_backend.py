@@ -297,7 +297,8 @@ def test_scripted_stacker_builds_towers_on_warp():
 def test_tetrominoes_rest_the_same_on_both_backends():
     """Three tetrominoes (12 boxes, ~60 contacts) at rest for 1 s: Warp's solver hits its line-search cap
     here now and then, which is routine (C MuJoCo is silent about it) and must not reset environments."""
-    kw = dict(num_objects=3, seed=0, shape="tetrominoes", order="fixed", device="cpu", nthread=1)
+    # spawned 1 mm above rest: the release's spawn height (2.4 cm above a resting tetromino) starts with an impact
+    kw = dict(num_objects=3, seed=0, shape="tetrominoes", order="fixed", device="cpu", nthread=1, heights="resting")
     env_c, env_w = stack_env.StackEnv(N, backend="cpu", **kw), stack_env.StackEnv(N, backend="warp", **kw)
     env_c.reset(), env_w.reset()
     hold = torch.zeros(N, 9)
