@@ -44,6 +44,21 @@ from torch.nn.parallel import DistributedDataParallel as DDP
 
 
 @dataclass
+class PPOConfig:
+    """The update's settings (shared by ppo_stack.train and maze_toy.py). Defaults: the release's rl_games."""
+    update_epochs: int = 8
+    minibatch_size: int = 3200  # samples per gradient step on this process
+    clip_coef: float = 0.2  # surrogate clipping, also the value clipping range (rl_games e_clip)
+    vf_coef: float = 4.0
+    ent_coef: float = 0.0
+    bounds_loss_coef: float = 1e-4
+    max_grad_norm: float = 1.0
+    clip_vloss: bool = True
+    norm_adv: bool = True
+    kl_threshold: Optional[float] = None  # adaptive learning rate once per epoch; None: fixed
+
+
+@dataclass
 class Args:
     # --- run -----------------------------------------------------------------------------------
     exp_name: str = "ppo_stack"
@@ -139,7 +154,7 @@ class Args:
     minibatch_size: Optional[int] = None
     """samples per gradient step over all ranks, instead of --num-minibatches (the rollout is cut into
     round(H * num_envs / minibatch_size) near-equal minibatches)"""
-    update_epochs: int = 8
+    update_epochs: int = PPOConfig.update_epochs
     """mini-epochs over each rollout"""
     gamma: float = 0.95
     """discount factor; CPU preset 0.95 (the release: 0.99, paper Table A2)"""
@@ -147,21 +162,21 @@ class Args:
     """GAE lambda (paper Table A2: GAE tau)"""
     reward_scale: float = 0.01
     """the env's reward is multiplied by this before GAE (rl_games reward_shaper scale_value)"""
-    clip_coef: float = 0.2
+    clip_coef: float = PPOConfig.clip_coef
     """surrogate clipping, also the value clipping range (rl_games e_clip)"""
-    clip_vloss: bool = True
+    clip_vloss: bool = PPOConfig.clip_vloss
     """clipped value loss (rl_games clip_value)"""
-    vf_coef: float = 4.0
+    vf_coef: float = PPOConfig.vf_coef
     """critic coefficient (rl_games critic_coef)"""
-    ent_coef: float = 0.0
+    ent_coef: float = PPOConfig.ent_coef
     """entropy coefficient"""
     init_logstd: float = 0.0
     """initial log standard deviation of the Gaussian policy (the release: 0, i.e. std 1)"""
-    bounds_loss_coef: float = 1e-4
+    bounds_loss_coef: float = PPOConfig.bounds_loss_coef
     """penalty on action means outside [-1.1, 1.1] (rl_games bounds_loss_coef)"""
-    max_grad_norm: float = 1.0
+    max_grad_norm: float = PPOConfig.max_grad_norm
     """gradient-norm clip"""
-    norm_adv: bool = True
+    norm_adv: bool = PPOConfig.norm_adv
     """normalise advantages over the whole rollout (all ranks)"""
     normalize_obs: bool = True
     """running mean/std input normalisation (saved in checkpoints)"""
@@ -583,21 +598,6 @@ def bounds_loss(mu: Optional[torch.Tensor], soft_bound: float = 1.1) -> torch.Te
     if mu is None:
         return torch.zeros(())
     return ((mu - soft_bound).clamp_min(0.0) ** 2 + (mu + soft_bound).clamp_max(0.0) ** 2).sum(-1).mean()
-
-
-@dataclass
-class PPOConfig:
-    """The update's settings (shared by ppo_stack.train and maze_toy.py). Defaults: the release's rl_games."""
-    update_epochs: int = 8
-    minibatch_size: int = 3200  # samples per gradient step on this process
-    clip_coef: float = 0.2  # surrogate clipping, also the value clipping range (rl_games e_clip)
-    vf_coef: float = 4.0
-    ent_coef: float = 0.0
-    bounds_loss_coef: float = 1e-4
-    max_grad_norm: float = 1.0
-    clip_vloss: bool = True
-    norm_adv: bool = True
-    kl_threshold: Optional[float] = None  # adaptive learning rate once per epoch; None: fixed
 
 
 def adapt_learning_rate(optimizer: torch.optim.Optimizer, kl: float, kl_threshold: float) -> None:
