@@ -370,25 +370,21 @@ class _Launch:
     eval: Optional[str] = None
 
 
-def _launch_flags(argv: list[str]) -> _Launch:
+def launch_flags(argv: list[str]) -> _Launch:
+    """--preset (checked; default cpu), --resume and --eval from argv, the other flags left alone."""
     import tyro
 
-    return tyro.cli(_Launch, args=argv, return_unknown_args=True, add_help=False)[0]
-
-
-def preset_from_argv(argv: list[str]) -> str:
-    """The --preset in argv (default cpu), checked."""
-    preset = _launch_flags(argv).preset or "cpu"
-    if preset not in PRESETS:
-        raise ValueError(f"--preset {preset!r}: must be one of {', '.join(PRESETS)}")
-    return preset
+    known = tyro.cli(_Launch, args=argv, return_unknown_args=True, add_help=False)[0]
+    if known.preset is not None and known.preset not in PRESETS:
+        raise ValueError(f"--preset {known.preset!r}: must be one of {', '.join(PRESETS)}")
+    return known
 
 
 def parse_args(argv: Optional[list[str]] = None) -> Args:
     """tyro over Args. The defaults come from --preset, or from the checkpoint's Args with --resume/--eval
     (so a resumed run keeps its settings unless a flag overrides one)."""
     argv = list(sys.argv[1:] if argv is None else argv)
-    known = _launch_flags(argv)
+    known = launch_flags(argv)
     checkpoint = known.resume or known.eval
     if checkpoint is not None and known.preset is not None:
         raise ValueError("--preset cannot be combined with --resume/--eval: the checkpoint's settings are the defaults")
@@ -412,7 +408,7 @@ def parse_args(argv: Optional[list[str]] = None) -> Args:
             saved["hidden"] = tuple(saved["hidden"])
         defaults = Args(**saved)
     else:
-        defaults = PRESETS[preset_from_argv(argv)]
+        defaults = PRESETS[known.preset or "cpu"]
     import tyro
 
     args = tyro.cli(Args, default=defaults, args=argv, description=__doc__.split("\n\n")[0])
@@ -1039,11 +1035,10 @@ def learn(run: Run, roll: dict, horizon: int) -> dict[str, float]:
 
 
 def ppo_config(args: Args, horizon: int, world: int) -> PPOConfig:
-    return PPOConfig(update_epochs=args.update_epochs, minibatch_size=max(1, minibatch_for(args, horizon) // world),
-                     clip_coef=args.clip_coef, vf_coef=args.vf_coef, ent_coef=args.ent_coef,
-                     bounds_loss_coef=args.bounds_loss_coef, max_grad_norm=args.max_grad_norm,
-                     clip_vloss=args.clip_vloss, norm_adv=args.norm_adv,
-                     kl_threshold=args.kl_threshold if args.lr_schedule == "adaptive" else None)
+    """The Args fields of the same names, with the minibatch per process and the schedule's KL target."""
+    same = {f.name: getattr(args, f.name) for f in dataclasses.fields(PPOConfig)}
+    return PPOConfig(**{**same, "minibatch_size": max(1, minibatch_for(args, horizon) // world),
+                        "kl_threshold": args.kl_threshold if args.lr_schedule == "adaptive" else None})
 
 
 def episode_stats(run: Run, roll: dict) -> dict:

@@ -483,6 +483,9 @@ class StackEnv:
         self._cells = torch.stack(torch.meshgrid(grid_x, grid_y, indexing="ij"), -1).reshape(25, 2)
         self._h = object_half_height(self.shape)
         self._slot_height = 2 * self._h
+        rest = TABLE_TOP + self._h  # a resting object's centre
+        self._goal_z = RELEASE_HEIGHT if self.heights == "release" else rest  # the first slot's centre
+        self._spawn_z = RELEASE_HEIGHT if self.heights == "release" else rest + 1e-3
         self._positions = torch.arange(self.num_objects, device=dev)  # tower positions 0..K-1
         self._slot_offsets = torch.zeros(self.num_objects, 3, device=dev)
         self._slot_offsets[:, 2] = self._positions * self._slot_height
@@ -526,15 +529,15 @@ class StackEnv:
             return self._all_active
         return self._positions < self.active_objects[:, None]
 
-    def _current_position(self, active: torch.Tensor, cap: torch.Tensor | None = None) -> torch.Tensor:
-        """Tower position of the current object (see current_object in the class docstring), at most `cap`
-        (default: the last active position)."""
+    def _current_position(self, active: torch.Tensor, for_observation: bool = False) -> torch.Tensor:
+        """Tower position of the current object (see current_object in the class docstring): at most the last
+        active position, or with the release's rule in the observation at most K - 1."""
         last_active = active.long().sum(1) - 1
-        cap = last_active if cap is None else cap
         if self.current_object == "release":
-            return torch.minimum((self.ever_placed & active).sum(1), cap)
+            achieved = (self.ever_placed & active).sum(1)
+            return achieved.clamp(max=self.num_objects - 1) if for_observation else torch.minimum(achieved, last_active)
         pending = active & ~self.ever_placed
-        return torch.where(pending.any(1), pending.float().argmax(1), cap)
+        return torch.where(pending.any(1), pending.float().argmax(1), last_active)
 
     def _observe(self, st: dict) -> torch.Tensor:
         """docs/reference.md "Observation": 64 values for 3 objects, 13 per extra object."""
@@ -543,8 +546,7 @@ class StackEnv:
         if self.pad_inactive:
             active_by_object = torch.zeros_like(self.ever_placed).scatter(1, self.order, self._active_mask())
             objects = objects * active_by_object[..., None]
-        cap = torch.full_like(self.t, self.num_objects - 1) if self.current_object == "release" else None
-        current = self.order.gather(1, self._current_position(self._active_mask(), cap)[:, None])
+        current = self.order.gather(1, self._current_position(self._active_mask(), for_observation=True)[:, None])
         parts = [q_scaled, 0.1 * st["dq"], st["hand_pos"], objects.flatten(1), self.goal, current.float()]
         if self.random_orientation:
             parts.append(mat_to_quat(st["hand_rot"]))
@@ -635,16 +637,14 @@ class StackEnv:
         q = torch.minimum(torch.maximum(q, self.q_low), self.q_high)
         cells = self._rand(n, 25).argsort(1)[:, :K]  # distinct cells of the 5 x 5 grid
         obj_xy = self._cells[cells]  # [n, K, 2]
-        rest = TABLE_TOP + self._h  # a resting object's centre
-        low = RELEASE_HEIGHT if self.heights == "release" else rest  # the first slot's centre
-        obj_z = torch.full((n, K, 1), RELEASE_HEIGHT if self.heights == "release" else rest + 1e-3, device=self.device)
+        obj_z = torch.full((n, K, 1), self._spawn_z, device=self.device)
         yaw = (2 * self._rand(n, K, 1) - 1) * math.pi if self.random_orientation else torch.zeros(n, K, 1, device=self.device)
         obj_quat = torch.cat((torch.cos(yaw / 2), 0 * yaw, 0 * yaw, torch.sin(yaw / 2)), -1)
         goal = torch.stack((GOAL_X[0] + (GOAL_X[1] - GOAL_X[0]) * self._rand(n),
                             GOAL_Y[0] + (GOAL_Y[1] - GOAL_Y[0]) * self._rand(n),
-                            torch.full((n,), low, device=self.device)), -1)
+                            torch.full((n,), self._goal_z, device=self.device)), -1)
         if self.air_goal_single and self.reward_mode == "gated":
-            z_air = low + (SINGLE_OBJECT_GOAL_ZMAX - low) * self._rand(n)
+            z_air = self._goal_z + (SINGLE_OBJECT_GOAL_ZMAX - self._goal_z) * self._rand(n)
             goal[:, 2] = torch.where(self.active_objects[ids] == 1, z_air, goal[:, 2])
         self.order[ids] = (self._rand(n, K).argsort(1) if self.order_mode == "permute"
                            else torch.arange(K, device=self.device).expand(n, K))

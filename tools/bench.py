@@ -96,8 +96,7 @@ def main(argv: list[str] | None = None) -> dict:
 
     argv = list(sys.argv[1:] if argv is None else argv)
     try:
-        preset = P.preset_from_argv(argv)
-        base = P.PRESETS[preset]
+        base = P.PRESETS[P.launch_flags(argv).preset or "cpu"]
         args = tyro.cli(Bench, default=Bench(**dataclasses.asdict(base)), args=argv, description=__doc__.split("\n\n")[0])
         P.check_machine(args)
         return bench(args)
