@@ -65,7 +65,8 @@ RELEASE_HEIGHT = 0.193  # release: goals (the first slot) and spawned objects at
 SUCCESS_TOL = 0.03  # per axis (docs/reference.md "success of an object")
 TOUCH_TABLE_MARGIN = 0.08  # release: penalty when finger midpoint z <= table top + 0.08
 GRASP_TOL = 0.03  # grasp indicator: hand within 0.03 per axis of the current object
-GRIP_TOL = 0.004  # grip term: finger gap within 4 mm of the object's width while the grasp indicator is on
+GRIP_TOL = 0.004  # grip term: finger gap within 4 mm of the object's width ...
+GRIP_RADIUS = 0.02  # ... and the pads' centre within 2 cm of the object's centre (README: pinches that hold)
 GRASP_DROP = 0.04  # release (Tetris task): the grasp test uses the finger midpoint lowered by 4 cm
 TETROMINO_UNIT = CUBE_SIZE / 4 ** (1 / 3)  # 4 unit cubes with the volume of one 6 cm cube
 TETROMINO_STEP = 0.01  # tetromino success: each piece higher than the one before by > 0.01 m
@@ -514,7 +515,7 @@ class StackEnv:
         return {
             "q": q, "dq": self._read_dq(p.qvel),
             # release: observed "hand" = link7; "finger midpoint" = the mean of the finger bodies' origins
-            "hand_pos": kin["link7_pos"], "hand_rot": kin["link7_rot"], "ee": kin["finger_mid"],
+            "hand_pos": kin["link7_pos"], "hand_rot": kin["link7_rot"], "ee": kin["finger_mid"], "grip": kin["grip"],
             "obj_pos": obj_q[..., :3], "obj_quat": obj_quat,
             "obj_linvel": obj_v[..., :3], "obj_angvel": quat_rotate(obj_quat, obj_v[..., 3:]),
         }
@@ -568,7 +569,7 @@ class StackEnv:
             placed = in_place
             box_to_goal = self._dist(st["obj_pos"] - self.goal[:, None]).mean(1)
             ee_to_box = self._dist(st["obj_pos"] - st["ee"][:, None]).mean(1)
-            near_current = torch.zeros(N, dtype=torch.bool, device=self.device)
+            near_current = pads_on = torch.zeros(N, dtype=torch.bool, device=self.device)
         else:
             in_place = (self._in_slot((ordered - slots).abs(), slots[..., 2], ordered[..., 2])
                         if self.shape == "cubes" else self._tetrominoes_in_place(ordered))
@@ -578,6 +579,7 @@ class StackEnv:
             ee_to_box = self._dist(st["ee"] - ordered[rows, c])
             grasp_point = st["ee"] - st["ee"].new_tensor([0.0, 0.0, GRASP_DROP])
             near_current = ((grasp_point - ordered[rows, c]).abs() <= GRASP_TOL).all(-1)
+            pads_on = (st["grip"] - ordered[rows, c]).norm(dim=-1) <= GRIP_RADIUS
         new_sub_goals = placed & ~self.ever_placed
         if self.stop_on == "all":
             success = in_place.all(1)
@@ -595,7 +597,7 @@ class StackEnv:
             "touching_table": -(st["ee"][:, 2] <= TABLE_TOP + TOUCH_TABLE_MARGIN).float(),
             "orientation": -pointing_down_error(st["hand_rot"]),
             "grasp": near_current.float(),
-            "grip": (near_current & ((q[:, 7] + q[:, 8] - 2 * self._h).abs() <= GRIP_TOL)).float(),
+            "grip": (pads_on & ((q[:, 7] + q[:, 8] - 2 * self._h).abs() <= GRIP_TOL)).float(),
         }
         return torch.stack(tuple(raw.values()), 1) * self._scales, placed, new_sub_goals, success
 

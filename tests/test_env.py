@@ -338,7 +338,9 @@ def expected_terms(env, actions, ever, distance, grasp_scale, q_ref=None, grip_s
                # release (Tetris task): the grasp test point is the finger midpoint lowered by 4 cm
                "grasp": float((np.abs(ee - (0, 0, 0.04) - pos[c]) <= 0.03).all())}
         gap = d.qpos[m.joint("finger_joint1").qposadr[0]] + d.qpos[m.joint("finger_joint2").qposadr[0]]
-        raw["grip"] = raw["grasp"] * float(abs(gap - 2 * HALF) <= 0.004)  # the pads closed on the object
+        pads = 0.5 * (d.geom("left_pad").xpos + d.geom("right_pad").xpos)
+        # the pads closed on the object, their centre within 2 cm of its centre
+        raw["grip"] = float(abs(gap - 2 * HALF) <= 0.004 and np.linalg.norm(pads - pos[c]) <= 0.02)
         for k, v in raw.items():
             out[k][i] = v * {"grasp": grasp_scale, "grip": grip_scale}.get(k, LAMBDA.get(k))
         ever[i] |= placed
@@ -347,7 +349,8 @@ def expected_terms(env, actions, ever, distance, grasp_scale, q_ref=None, grip_s
 
 def _prepare_reward_cases(env):
     """env 0: as reset; 1: finger midpoint low over the table; 2: first object near its slot;
-    3: first object between the pads of the tilted gripper, closed on it (grasp and grip indicators)."""
+    3: first object between the pads of the tilted gripper, closed on it (grasp and grip indicators);
+    4: as 3 with the object 2.3 cm off the pads' centre across them: the pads closed on its edge (grasp, no grip)."""
     parked = lambda i, skip: {j: (*PARK[n], TABLE_TOP + HALF + 1e-3)  # noqa: E731
                               for n, j in enumerate(x for x in env.order[i].tolist() if x not in skip)}
     teleport(env, 1, parked(1, ()), robot_q=LOW_ARM)
@@ -362,25 +365,26 @@ def _prepare_reward_cases(env):
     axis = d.body("hand").xmat.reshape(3, 3)[:, 2]
     cube = ee + 0.034 * axis  # clear of the palm, between the open pads
     assert np.abs(cube - (ee - (0, 0, 0.04))).max() < 0.027, "test set-up: the cube is not at the grasp point"
-    first = env.order[3, 0].item()
-    teleport(env, 3, {**parked(3, (first,)), first: cube}, quats={first: d.body("hand").xquat.copy()},
-             robot_q=PINCH_ARM)
+    across = d.body("hand").xmat.reshape(3, 3)[:, 0]  # the pads' width (the fingers slide along the hand's y)
+    for i, at in ((3, cube), (4, cube - 0.023 * across)):
+        first = env.order[i, 0].item()
+        teleport(env, i, {**parked(i, (first,)), first: at}, quats={first: d.body("hand").xquat.copy()},
+                 robot_q=PINCH_ARM)
 
 
 @pytest.mark.parametrize("distance,joint_penalty", [("l1", "midrange"), ("l2sq", "midrange"), ("l1", "initial")])
 def test_reward_terms_match_a_hand_computation(distance, joint_penalty):
-    env = StackEnv(4, 3, seed=6, distance=distance, joint_penalty=joint_penalty, grasp_scale=2.0,
+    env = StackEnv(5, 3, seed=6, distance=distance, joint_penalty=joint_penalty, grasp_scale=2.0,
                    reward_scales={"grip": GRIP_SCALE})
     env.reset()
     q_initial = env.physics._qpos[:, robot_adr(env.model)].copy()
     _prepare_reward_cases(env)
     rng = np.random.default_rng(3)
-    ever = np.zeros((4, 3), bool)
+    ever = np.zeros((5, 3), bool)
     seen = {k: [] for k in [*LAMBDA, "grasp", "grip"]}
     for _ in range(2):
-        actions = rng.uniform(-1.5, 1.5, (4, 9))  # beyond [-1, 1]: the penalty uses the clipped action
-        actions[[1, 3]] = 0.0  # hold the prepared arms where they are
-        actions[3, 7:] = 0.0  # keep the pads on the cube
+        actions = rng.uniform(-1.5, 1.5, (5, 9))  # beyond [-1, 1]: the penalty uses the clipped action
+        actions[[1, 3, 4]] = 0.0  # hold the prepared arms where they are, the pads on the cube
         _, reward, _, _, infos = env.step(actions)
         expected, ever = expected_terms(env, actions, ever, distance, 2.0,
                                         None if joint_penalty == "midrange" else q_initial)
@@ -393,6 +397,9 @@ def test_reward_terms_match_a_hand_computation(distance, joint_penalty):
     assert seen["touching_table"][:, 1].tolist() == [-5.0, -5.0] and seen["touching_table"][:, 0].tolist() == [0, 0]
     assert seen["grasp"][0, 3] == 2.0 and seen["grasp"][0, 0] == 0.0
     assert seen["grip"][0, 3] == GRIP_SCALE and seen["grip"][0, 0] == 0.0
+    assert seen["grasp"][0, 4] == 2.0 and seen["grip"][0, 4] == 0.0  # closed on the edge: no grip, although
+    d, m = env.physics.mjdata(4), env.model  # the gap is the cube's width
+    assert abs(d.qpos[m.joint("finger_joint1").qposadr[0]] + d.qpos[m.joint("finger_joint2").qposadr[0]] - 2 * HALF) <= 0.004
     assert seen["sub_goal_bonus"][:, 2].tolist() == [150.0, 0.0]
     assert seen["objects_on_target"][:, 2].tolist() == [1.0, 1.0]
 

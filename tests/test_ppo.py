@@ -570,8 +570,8 @@ def test_resuming_a_finished_run_changes_nothing(tmp_path, capsys):
 def test_paper_preset_keeps_the_release_values():
     paper, cpu = ppo_stack.PRESETS["paper"], Args()
     # the release's (docs/reference.md: PPO, reward lambdas): discount 0.99, the paper's lambdas
-    assert (paper.gamma, paper.grasp_scale, paper.touching_table_scale, paper.grip_scale, paper.reward_scales) == \
-        (0.99, None, None, None, {})
+    assert (paper.gamma, paper.grasp_scale, paper.touching_table_scale, paper.grip_scale, paper.box_to_goal_scale,
+            paper.reward_scales) == (0.99, None, None, None, None, {})
     differs = {f.name for f in dataclasses.fields(Args) if getattr(paper, f.name) != getattr(cpu, f.name)}
     assert differs == {"preset", "num_envs", "minibatch_size", "backend", "total_timesteps", *ppo_stack.RELEASE_VALUES}
 
@@ -582,6 +582,7 @@ def test_reward_lambdas_reach_the_environment():
     assert env.reward_scales["touching_table"] == 2.5 and env.reward_scales["ee_to_box"] == 10.0
     assert env.reward_scales["grasp"] == Args().grasp_scale == 5.0
     assert env.reward_scales["grip"] == Args().grip_scale == 5.0  # the CPU preset's addition
+    assert env.reward_scales["box_to_goal"] == Args().box_to_goal_scale == 25.0
     paper = ppo_stack.make_env(dataclasses.replace(ppo_stack.PRESETS["paper"], backend="cpu"), num_envs=1, seed=0,
                                device="cpu", nthread=1)
     assert paper.reward_scales == stack_env.REWARD_SCALES  # the paper's lambdas, grasp 0 for cubes, no grip
@@ -652,15 +653,15 @@ COMMITTED_POLICY = REPO / "checkpoints" / "cpu_permute_seed1.pt"
 
 @pytest.mark.parametrize("name, settings", [
     # trained before the release's heights and current-object rule became the defaults, and before the grip term
-    ("cpu_permute_seed1.pt", ("resting", "first_pending", None)),
-    ("cpu_grip5_seed1.pt", ("release", "release", 5.0)),  # the CPU preset's run (grip set through reward_scales)
+    ("cpu_permute_seed1.pt", ("resting", "first_pending", None, None)),
+    ("cpu_grip5_seed1.pt", ("release", "release", 5.0, None)),  # the CPU preset's run (grip set through reward_scales)
 ])
 def test_committed_policy_loads_evaluates_and_still_reaches(name, settings, capsys):
     policy = COMMITTED_POLICY.parent / name
     assert policy.stat().st_size < 2_000_000  # a policy-only export
     args = ppo_stack.parse_args(["--eval", str(policy), "--episodes", "8", "--eval-stages", "1",
                                  "--seed", "3", "--torch-threads", "1", "--env-threads", "1"])
-    assert (args.heights, args.current_object, args.grip_scale) == settings  # each keeps the settings it trained with
+    assert (args.heights, args.current_object, args.grip_scale, args.box_to_goal_scale) == settings  # each keeps the settings it trained with
     assert (ppo_stack.Args().heights, ppo_stack.Args().current_object) == ("release", "release")
     successes, episodes, length, ee_dist = ppo_stack.evaluate(args)[1]
     assert episodes == 8 and 1 <= length <= 150
