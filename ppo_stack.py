@@ -107,8 +107,9 @@ class Args:
     grip_scale: Optional[float] = 5.0
     """lambda of the grip term (pads closed on the current object; not a term of the paper); CPU preset 5
     (None: 0, the paper's reward)"""
-    box_to_goal_scale: Optional[float] = 25.0
-    """lambda of the current object's distance to its goal; CPU preset 25 (None: the paper's 5)"""
+    box_to_goal_scale: Optional[float] = None
+    """lambda of the current object's distance to its goal (None: the paper's 5; README: 25 once the hand holds
+    the cube, not from the start)"""
     reward_scales: dict[str, float] = dataclasses.field(default_factory=dict)
     """other reward lambdas overridden by term name, e.g. --reward-scales ee_to_box 10 (default: the paper's)"""
     distance: Literal["l1", "l2sq"] = "l1"
@@ -188,8 +189,7 @@ class Args:
 
 # Where the CPU preset (the Args defaults) departs from the release's configuration; each departure was
 # measured at CPU scale (README, Training: the CPU-default table). The paper preset puts the release's values back.
-RELEASE_VALUES = dict(gamma=0.99, grasp_scale=None, touching_table_scale=None, grip_scale=None,
-                      box_to_goal_scale=None)  # None: the paper's
+RELEASE_VALUES = dict(gamma=0.99, grasp_scale=None, touching_table_scale=None, grip_scale=None)  # None: the paper's
 # Behaviour of runs made before these fields existed (their checkpoints lack them).
 LEGACY_VALUES = dict(heights="resting", current_object="first_pending")
 # The reward lambdas that have flags of their own (the rest go through --reward-scales): term -> Args field.

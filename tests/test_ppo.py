@@ -582,7 +582,9 @@ def test_reward_lambdas_reach_the_environment():
     assert env.reward_scales["touching_table"] == 2.5 and env.reward_scales["ee_to_box"] == 10.0
     assert env.reward_scales["grasp"] == Args().grasp_scale == 5.0
     assert env.reward_scales["grip"] == Args().grip_scale == 5.0  # the CPU preset's addition
-    assert env.reward_scales["box_to_goal"] == Args().box_to_goal_scale == 25.0
+    assert Args().box_to_goal_scale is None and env.reward_scales["box_to_goal"] == 5.0  # the paper's
+    env = ppo_stack.make_env(Args(box_to_goal_scale=25.0), num_envs=1, seed=0, device="cpu", nthread=1)
+    assert env.reward_scales["box_to_goal"] == 25.0
     paper = ppo_stack.make_env(dataclasses.replace(ppo_stack.PRESETS["paper"], backend="cpu"), num_envs=1, seed=0,
                                device="cpu", nthread=1)
     assert paper.reward_scales == stack_env.REWARD_SCALES  # the paper's lambdas, grasp 0 for cubes, no grip
