@@ -197,7 +197,8 @@ LAMBDA_FLAGS = {"grasp": "grasp_scale", "touching_table": "touching_table_scale"
                 "box_to_goal": "box_to_goal_scale"}
 
 # What may differ from the checkpoint's settings when a run is resumed or evaluated (the rest is the run's).
-RESUME_MAY_CHANGE = ("total_timesteps", "save_interval", "torch_threads", "env_threads")
+# A flagged lambda may change on resume: the reward from then on is the new one (README, Learning on a CPU).
+RESUME_MAY_CHANGE = ("total_timesteps", "save_interval", "torch_threads", "env_threads", *LAMBDA_FLAGS.values())
 EVAL_MAY_CHANGE = ("episodes", "eval_stages", "video", "seed", "torch_threads", "env_threads", "backend", "device")
 
 # One source of truth for defaults: a preset is the Args above with a few fields replaced.

@@ -644,6 +644,9 @@ def test_resume_and_eval_accept_only_the_flags_that_may_change(tmp_path):
             ppo_stack.parse_args(argv)
     longer = ppo_stack.parse_args(["--resume", last, "--total-timesteps", "1000"])
     assert longer.total_timesteps == 1000 and longer.learning_rate == Args().learning_rate
+    reweighted = ppo_stack.parse_args(["--resume", last, "--box-to-goal-scale", "25"])  # a lambda may change
+    assert reweighted.box_to_goal_scale == 25.0 and ppo_stack.reward_overrides(reweighted)["box_to_goal"] == 25.0
+    assert dataclasses.replace(reweighted, box_to_goal_scale=None) == ppo_stack.parse_args(["--resume", last])
     assert ppo_stack.parse_args(["--eval", last, "--episodes", "3", "--seed", "9"]).hidden == (32, 32)
 
 
