@@ -850,3 +850,31 @@ def test_current_object_rule_when_sub_goals_come_out_of_order(rule, current_afte
     obs, _, terminated, _, _ = env.step(zeros(env))
     assert env.ever_placed[0].tolist() == [True, True, False] and not terminated.item()
     assert int(obs[0, -1]) == index_after_both
+
+
+def test_grasp_probe_lift_carries_a_cube_the_stacker_grasped():
+    """tools/grasp_probe.py's scripted lift, taking over where the scripted stacker has closed on the cube:
+    the cube rises with the pads (a pinch that holds is counted as held)."""
+    import importlib.util
+    spec = importlib.util.spec_from_file_location("grasp_probe", REPO / "tools" / "grasp_probe.py")
+    probe = sys.modules["grasp_probe"] = importlib.util.module_from_spec(spec)  # dataclasses look it up
+    spec.loader.exec_module(probe)
+    env = StackEnv(6, 1, seed=4)
+    env.reset()
+    stacker = ScriptedStacker(env)
+    rows = torch.arange(env.num_envs)
+    taken, alive = torch.zeros(6, dtype=torch.bool), torch.ones(6, dtype=torch.bool)
+    goal, z0, rise = torch.zeros(6, 3), torch.zeros(6), torch.zeros(6)
+    for _ in range(120):
+        st = env._read_state()
+        kin = env.kinematics(st["q"], jacobian=True)
+        start = ~taken & (stacker.phase == ScriptedStacker.LIFT)
+        goal = torch.where(start[:, None], kin["grip"] + torch.tensor([0.0, 0.0, 0.10]), goal)
+        z0 = torch.where(start, st["obj_pos"][rows, env.order[:, 0], 2], z0)
+        taken |= start
+        action = torch.where(taken[:, None], probe.lift_action(env, st, kin, goal), stacker.act())
+        _, _, terminated, truncated, _ = env.step(action)
+        alive &= ~(terminated | truncated)
+        rise = torch.where(taken & alive, env._read_state()["obj_pos"][rows, env.order[:, 0], 2] - z0, rise)
+    assert taken.sum() >= 4, "test set-up: the stacker should close on most cubes within 120 steps"
+    assert (rise[taken] > 0.05).all(), rise[taken]
