@@ -659,7 +659,8 @@ COMMITTED_POLICY = REPO / "checkpoints" / "cpu_permute_seed1.pt"
 @pytest.mark.parametrize("name, settings", [
     # trained before the release's heights and current-object rule became the defaults, and before the grip term
     ("cpu_permute_seed1.pt", ("resting", "first_pending", None, None)),
-    ("cpu_grip5_seed1.pt", ("release", "release", 5.0, None)),  # the CPU preset's run (grip set through reward_scales)
+    ("cpu_grip5_seed1.pt", ("release", "release", 5.0, None)),  # grip set through reward_scales, its first definition
+    ("cpu_grip2cm_seed1.pt", ("release", "release", 5.0, None)),  # the CPU preset's run
 ])
 def test_committed_policy_loads_evaluates_and_still_reaches(name, settings, capsys):
     policy = COMMITTED_POLICY.parent / name

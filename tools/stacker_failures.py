@@ -1,0 +1,69 @@
+"""Why does the scripted stacker fail? Runs it like `python stack_env.py demo` and sorts each failed episode,
+from the state one step before it ran out of time, into:
+
+  base blocked  an object that is not the tower's first stands on the first slot's footprint (the goal is drawn
+                independently of the objects' cells, as in the release)
+  tower fell    a sub-goal was achieved earlier in the episode and its object is no longer in place
+  unfinished    neither: the tower was still being built (the controller's pace or a dropped object)
+
+    python tools/stacker_failures.py --episodes 100 --episode-length 600
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import sys
+from pathlib import Path
+
+import torch
+import tyro
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the environment beside this folder
+from stack_env import SUCCESS_TOL, ScriptedStacker, StackEnv  # noqa: E402
+
+
+@dataclasses.dataclass
+class Failures:
+    episodes: int = 100
+    episode_length: int = 600
+    num_objects: int = 3
+    num_envs: int = 25
+    seed: int = 0
+
+
+def main(c: Failures) -> None:
+    for name in ("episodes", "episode_length", "num_envs"):
+        if getattr(c, name) < 1:
+            raise SystemExit(f"--{name.replace('_', '-')} {getattr(c, name)}: must be >= 1")
+    env = StackEnv(min(c.num_envs, c.episodes), c.num_objects, c.seed, episode_length=c.episode_length,
+                   order="permute")  # as `python stack_env.py demo`
+    env.reset()
+    stacker = ScriptedStacker(env)
+    n, K = env.num_envs, env.num_objects
+    quota = c.episodes // n + (torch.arange(n) < c.episodes % n).long()  # each env's first episodes
+    taken = torch.zeros(n, dtype=torch.long)
+    kinds = {"success": 0, "base blocked": 0, "tower fell": 0, "unfinished": 0}
+    while int(taken.sum()) < c.episodes:
+        st = env._read_state()
+        ordered = st["obj_pos"].gather(1, env.order[..., None].expand(n, K, 3))
+        slots = env._slots()
+        placed = ((ordered - slots).abs() <= SUCCESS_TOL).all(-1)  # the success check, per tower position
+        others = ordered[:, 1:, :2] - env.goal[:, None, :2]
+        blocked = ((others.abs() < 2 * env._h).all(-1) & (ordered[:, 1:, 2] < slots[:, :1, 2] + env._h)).any(1)
+        fell = (env.ever_placed & ~placed).any(1)
+        _, _, terminated, truncated, _ = env.step(stacker.act())
+        done = terminated | truncated
+        count = done & (taken < quota)
+        for i in count.nonzero().squeeze(1).tolist():
+            kind = ("success" if terminated[i] else "base blocked" if blocked[i] else "tower fell" if fell[i]
+                    else "unfinished")
+            kinds[kind] += 1
+        taken += count.long()
+        stacker.reset(done)
+    print(f"scripted stacker, {c.num_objects} objects, {c.episode_length} steps, {c.episodes} episodes (seed {c.seed}):")
+    for kind, k in kinds.items():
+        print(f"  {kind:13s} {k:4d}  ({k / c.episodes:.2f})")
+
+
+if __name__ == "__main__":
+    main(tyro.cli(Failures))
