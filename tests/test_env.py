@@ -878,3 +878,24 @@ def test_grasp_probe_lift_carries_a_cube_the_stacker_grasped():
         rise = torch.where(taken & alive, env._read_state()["obj_pos"][rows, env.order[:, 0], 2] - z0, rise)
     assert taken.sum() >= 4, "test set-up: the stacker should close on most cubes within 120 steps"
     assert (rise[taken] > 0.05).all(), rise[taken]
+
+
+def test_stacker_failures_tells_a_blocked_base_from_a_fallen_tower():
+    """tools/stacker_failures.py's classes, on hand-placed states: 0 nothing wrong, 1 the second object stands on
+    the tower's base slot, 2 the first object's sub-goal was achieved and it has left its slot."""
+    import importlib.util
+    spec = importlib.util.spec_from_file_location("stacker_failures", REPO / "tools" / "stacker_failures.py")
+    tool = sys.modules["stacker_failures"] = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tool)
+    env = StackEnv(3, 3, seed=1)
+    env.reset()
+    env.goal[:] = torch.tensor(GOAL)
+    for i in range(3):
+        first, second, third = env.order[i].tolist()
+        at = {first: (*PARK[0], TABLE_TOP + HALF), second: (*PARK[1], TABLE_TOP + HALF), third: (*PARK[2], TABLE_TOP + HALF)}
+        if i == 1:
+            at[second] = np.add(GOAL, (0.01, 0.0, 0.0))
+        teleport(env, i, at)
+    env.ever_placed[2, 0] = True
+    blocked, fell = tool.blocked_and_fallen(env)
+    assert blocked.tolist() == [False, True, False] and fell.tolist() == [False, False, True]

@@ -31,6 +31,19 @@ class Failures:
     seed: int = 0
 
 
+def blocked_and_fallen(env: StackEnv) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per env, from the current state: another object stands on the first slot's footprint; a tower position
+    whose sub-goal was achieved in this episode is no longer in place."""
+    st = env._read_state()
+    n, K = env.num_envs, env.num_objects
+    ordered = st["obj_pos"].gather(1, env.order[..., None].expand(n, K, 3))
+    slots = env._slots()
+    placed = ((ordered - slots).abs() <= SUCCESS_TOL).all(-1)  # the success check, per tower position
+    on_base = ((ordered[:, 1:, :2] - env.goal[:, None, :2]).abs() < 2 * env._h).all(-1)
+    standing = ordered[:, 1:, 2] < slots[:, :1, 2] + env._h  # on the table, not on the tower
+    return (on_base & standing).any(1), (env.ever_placed & ~placed).any(1)
+
+
 def main(c: Failures) -> None:
     for name in ("episodes", "episode_length", "num_envs"):
         if getattr(c, name) < 1:
@@ -39,18 +52,12 @@ def main(c: Failures) -> None:
                    order="permute")  # as `python stack_env.py demo`
     env.reset()
     stacker = ScriptedStacker(env)
-    n, K = env.num_envs, env.num_objects
+    n = env.num_envs
     quota = c.episodes // n + (torch.arange(n) < c.episodes % n).long()  # each env's first episodes
     taken = torch.zeros(n, dtype=torch.long)
     kinds = {"success": 0, "base blocked": 0, "tower fell": 0, "unfinished": 0}
     while int(taken.sum()) < c.episodes:
-        st = env._read_state()
-        ordered = st["obj_pos"].gather(1, env.order[..., None].expand(n, K, 3))
-        slots = env._slots()
-        placed = ((ordered - slots).abs() <= SUCCESS_TOL).all(-1)  # the success check, per tower position
-        others = ordered[:, 1:, :2] - env.goal[:, None, :2]
-        blocked = ((others.abs() < 2 * env._h).all(-1) & (ordered[:, 1:, 2] < slots[:, :1, 2] + env._h)).any(1)
-        fell = (env.ever_placed & ~placed).any(1)
+        blocked, fell = blocked_and_fallen(env)  # one step before the episode may run out of time
         _, _, terminated, truncated, _ = env.step(stacker.act())
         done = terminated | truncated
         count = done & (taken < quota)
