@@ -875,15 +875,20 @@ class ScriptedStacker:
         R_des = _rot_z(self.yaw) @ torch.diag(torch.tensor([1.0, -1.0, -1.0], device=env.device))
         rot_err = 0.5 * torch.linalg.cross(R, R_des, dim=1).sum(2)
 
-        # damped least squares from the grip error to joint targets
-        err = target - grip
-        err = err * (self.MAX_ERROR / err.norm(dim=1, keepdim=True).clamp(min=self.MAX_ERROR))
-        dx = self.GAIN * torch.cat((err, 0.5 * rot_err), 1)[..., None]
-        JJt = jac @ jac.transpose(1, 2) + 0.05 ** 2 * torch.eye(6, device=env.device)
-        dq = (jac.transpose(1, 2) @ torch.linalg.solve(JJt, dx)).squeeze(-1)
         closed = (self.phase >= self.CLOSE) & (self.phase <= self.LOWER)
         finger_goal = torch.where(closed, 0.0, 0.04)[:, None].expand(N, 2)
-        q_goal = torch.cat((st["q"][:, :7] + dq, finger_goal), 1)
+        return self.joint_action(env, st["q"], jac, target - grip, 0.5 * rot_err, finger_goal)
+
+    @classmethod
+    def joint_action(cls, env: StackEnv, q: torch.Tensor, jac: torch.Tensor, grip_error: torch.Tensor,
+                     rot_error: torch.Tensor, finger_goal: torch.Tensor) -> torch.Tensor:
+        """Damped least squares from the grip error (capped) and the rotation error to joint targets, and the
+        actions that move the policy's joint targets there."""
+        err = grip_error * (cls.MAX_ERROR / grip_error.norm(dim=1, keepdim=True).clamp(min=cls.MAX_ERROR))
+        dx = cls.GAIN * torch.cat((err, rot_error), 1)[..., None]
+        JJt = jac @ jac.transpose(1, 2) + 0.05 ** 2 * torch.eye(6, device=env.device)
+        dq = (jac.transpose(1, 2) @ torch.linalg.solve(JJt, dx)).squeeze(-1)
+        q_goal = torch.cat((q[:, :7] + dq, finger_goal), 1)
         return ((q_goal - env.targets) / (env._speed * CONTROL_DT * ACTION_SCALE)).clamp(-1.0, 1.0)
 
 

@@ -23,7 +23,7 @@ import tyro
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the trainer beside this folder
 import ppo_stack as P  # noqa: E402
-from stack_env import ACTION_SCALE, CONTROL_DT, GRIP_TOL, ScriptedStacker, _yaw  # noqa: E402
+from stack_env import GRIP_TOL, ScriptedStacker, _yaw  # noqa: E402
 
 
 @dataclasses.dataclass
@@ -42,16 +42,9 @@ class Probe:
 
 
 def lift_action(env, st: dict, kin: dict, goal: torch.Tensor) -> torch.Tensor:
-    """The scripted stacker's controller: joint targets = q + gain * J^+ (goal - pads' centre), error capped,
-    orientation held, fingers closing."""
-    err = goal - kin["grip"]
-    err = err * (ScriptedStacker.MAX_ERROR / err.norm(dim=1, keepdim=True).clamp(min=ScriptedStacker.MAX_ERROR))
-    dx = ScriptedStacker.GAIN * torch.cat((err, torch.zeros_like(err)), 1)[..., None]
-    jac = kin["jac"]
-    jjt = jac @ jac.transpose(1, 2) + 0.05 ** 2 * torch.eye(6, device=env.device)
-    dq = (jac.transpose(1, 2) @ torch.linalg.solve(jjt, dx)).squeeze(-1)
-    arm = (st["q"][:, :7] + dq - env.targets[:, :7]) / (env._speed[:7] * CONTROL_DT * ACTION_SCALE)
-    return torch.cat((arm.clamp(-1.0, 1.0), -torch.ones(env.num_envs, 2, device=env.device)), 1)
+    """The scripted stacker's controller: the pads' centre to `goal`, no rotation, the fingers closing."""
+    zeros = torch.zeros_like(kin["grip"])
+    return ScriptedStacker.joint_action(env, st["q"], kin["jac"], goal - kin["grip"], zeros, zeros[:, :2])
 
 
 def pinch_features(env, st: dict, kin: dict, obj: torch.Tensor, quat: torch.Tensor) -> dict[str, torch.Tensor]:

@@ -19,7 +19,7 @@ import torch
 import tyro
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the environment beside this folder
-from stack_env import SUCCESS_TOL, ScriptedStacker, StackEnv  # noqa: E402
+from stack_env import ScriptedStacker, StackEnv  # noqa: E402
 
 
 @dataclasses.dataclass
@@ -38,7 +38,7 @@ def blocked_and_fallen(env: StackEnv) -> tuple[torch.Tensor, torch.Tensor]:
     n, K = env.num_envs, env.num_objects
     ordered = st["obj_pos"].gather(1, env.order[..., None].expand(n, K, 3))
     slots = env._slots()
-    placed = ((ordered - slots).abs() <= SUCCESS_TOL).all(-1)  # the success check, per tower position
+    placed = env._in_slot((ordered - slots).abs(), slots[..., 2], ordered[..., 2])  # the success check
     on_base = ((ordered[:, 1:, :2] - env.goal[:, None, :2]).abs() < 2 * env._h).all(-1)
     standing = ordered[:, 1:, 2] < slots[:, :1, 2] + env._h  # on the table, not on the tower
     return (on_base & standing).any(1), (env.ever_placed & ~placed).any(1)
