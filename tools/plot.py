@@ -1,0 +1,94 @@
+"""The learning curves of a training run, for the README: success per stage and of the curriculum window, the
+stage, the end-effector to object distance, the return and the grasp, grip and touching-table terms, against
+environment steps and wall time; stage changes are marked. Reads only the run's TensorBoard events.
+
+    python tools/plot.py runs/<run>             # writes runs/<run>/curves.png
+    python ppo_stack.py --plot runs/<run>       # the same, from the trainer's command line
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+
+
+def plot_run(run_dir: str, out: Optional[str] = None) -> Path:
+    """The learning curves of a run (for the README), against environment steps and wall time: success per
+    stage and of the curriculum window, the stage, the end-effector to object distance, the return, the grasp,
+    grip and touching-table terms; the stage changes are marked."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    acc = EventAccumulator(run_dir, size_guidance={"scalars": 0})
+    acc.Reload()
+    tags = acc.Tags()["scalars"]
+    if "curriculum/stage" not in tags:
+        raise ValueError(f"--plot {run_dir}: no training events there (TensorBoard files of a run)")
+    series = {t: (np.array([e.step for e in acc.Scalars(t)]), np.array([e.value for e in acc.Scalars(t)]))
+              for t in tags}
+    steps, stages = series["curriculum/stage"]
+    empty = (np.zeros(0), np.zeros(0))
+    window = series.get("curriculum/success_window", empty)  # absent where the window was empty (NaN)
+    if "charts/elapsed_s" in series:
+        clock_steps, minutes = series["charts/elapsed_s"][0], series["charts/elapsed_s"][1] / 60
+    else:  # older runs: the events' own clock (exact for a run that was never resumed)
+        wall = np.array([e.wall_time for e in acc.Scalars("curriculum/stage")])
+        clock_steps, minutes = steps, (wall - wall[0]) / 60
+    to_minutes = lambda x: np.interp(x, clock_steps, minutes)  # noqa: E731
+    fig, axes = plt.subplots(2, 3, figsize=(15, 7.5))
+    ax = axes[0, 0]
+    for t in sorted(t for t in tags if t.startswith("charts/success_stage_")):
+        ax.plot(*series[t], lw=0.6, alpha=0.5, label=f"stage {t.rsplit('_', 1)[1]}, per update")
+    ax.plot(*window, lw=1.5, color="k", label="window (stage rule)")
+    ax.axhline(0.9, color="red", lw=0.8, ls=":")
+    ax.set_title("success", fontsize=10)
+    ax.set_ylim(-0.02, 1.02)
+    ax.legend(fontsize=7)
+    axes[0, 1].step(steps, stages, where="post")
+    axes[0, 1].set_title("stage (active objects)", fontsize=10)
+    axes[0, 1].set_ylim(0.5, max(3, stages.max()) + 0.5)
+    axes[0, 1].set_yticks(range(1, int(max(3, stages.max())) + 1))
+    axes[0, 2].plot(*series.get("charts/ee_to_object", ([], [])), lw=1.2)
+    axes[0, 2].set_title("end-effector to current object at episode end (m)", fontsize=10)
+    axes[1, 0].plot(*series.get("charts/episodic_return", ([], [])), lw=1.2)
+    axes[1, 0].set_title("episode return (unscaled)", fontsize=10)
+    for t, label in (("reward/grasp", "grasp"), ("reward/grip", "grip"), ("reward/touching_table", "touching table"),
+                     ("reward/sub_goal_bonus", "sub-goal bonus")):
+        if t in series:
+            axes[1, 1].plot(*series[t], lw=1.0, label=label)
+    axes[1, 1].set_title("reward terms per episode", fontsize=10)
+    if axes[1, 1].get_legend_handles_labels()[0]:
+        axes[1, 1].legend(fontsize=7)
+    ax = axes[1, 2]
+    ax.plot(to_minutes(window[0]), window[1], color="k", lw=1.5)
+    ax.set_ylim(-0.02, 1.02)
+    ax.set_title("success (window) against wall time", fontsize=10)
+    ax.set_xlabel("wall time (minutes)")
+    for k, ax in enumerate(axes.flat):
+        if k != 5:
+            ax.set_xlabel("environment steps")
+            for i in range(1, len(stages)):
+                if stages[i] != stages[i - 1]:
+                    ax.axvline(steps[i], color="grey", ls="--", lw=0.8)
+        ax.grid(alpha=0.3)
+    top = ax.secondary_xaxis("top", functions=(lambda m: np.interp(m, minutes, clock_steps) / 1e6,
+                                               lambda x: to_minutes(x * 1e6)))
+    top.set_xlabel("million steps", fontsize=8)
+    fig.suptitle(Path(run_dir).name, fontsize=10)
+    fig.tight_layout()
+    path = Path(out) if out else Path(run_dir) / "curves.png"
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
+if __name__ == "__main__":
+    if len(sys.argv) != 2 or not Path(sys.argv[1]).is_dir():
+        raise SystemExit(f"usage: python tools/plot.py RUN_DIR (a directory of TensorBoard events); got {sys.argv[1:]}")
+    print(f"wrote {plot_run(sys.argv[1])}")
