@@ -120,6 +120,8 @@ class Args:
     """goal and spawn heights: the release's z = 0.193, or centred on a resting object (stack_env.StackEnv)"""
     current_object: Literal["release", "first_pending"] = "release"
     """current object: the number of sub-goals achieved (the release), or the first active one not yet placed"""
+    clip_observations: Optional[float] = 5.0
+    """clip the raw observation to +-this before normalising (the release's clipObservations 5; None: no clip)"""
     backend: Literal["cpu", "warp"] = "cpu"
     """physics backend of StackEnv: C MuJoCo on the CPU, or MuJoCo Warp on a GPU"""
     device: str = "auto"
@@ -191,7 +193,7 @@ class Args:
 # measured at CPU scale (README, Training: the CPU-default table). The paper preset puts the release's values back.
 RELEASE_VALUES = dict(gamma=0.99, grasp_scale=None, touching_table_scale=None, grip_scale=None)  # None: the paper's
 # Behaviour of runs made before these fields existed (their checkpoints lack them).
-LEGACY_VALUES = dict(heights="resting", current_object="first_pending")
+LEGACY_VALUES = dict(heights="resting", current_object="first_pending", clip_observations=None)
 # The reward lambdas that have flags of their own (the rest go through --reward-scales): term -> Args field.
 LAMBDA_FLAGS = {"grasp": "grasp_scale", "touching_table": "touching_table_scale", "grip": "grip_scale",
                 "box_to_goal": "box_to_goal_scale"}
@@ -267,6 +269,8 @@ def validate(args: Args) -> None:
         value = getattr(args, name)
         if value is not None and not (math.isfinite(value) and value >= 0):
             raise ValueError(f"--{name.replace('_', '-')} {value}: must be finite and >= 0, or None (the paper's)")
+    if args.clip_observations is not None and not (math.isfinite(args.clip_observations) and args.clip_observations > 0):
+        raise ValueError(f"--clip-observations {args.clip_observations}: must be finite and > 0, or None (no clip)")
     if args.seed < 0:
         raise ValueError(f"--seed {args.seed}: must be >= 0")
     if not 0.0 < args.stage_threshold <= 1.0:
@@ -718,7 +722,7 @@ def make_env(args: Args, num_envs: int, seed: int, device: str, nthread: int):
     return StackEnv(num_envs, num_objects=args.num_objects, seed=seed, shape=args.shapes,
                     random_orientation=args.random_orientation, episode_length=episode_length_for(args, 1),
                     reward_scales=reward_overrides(args), distance=args.distance, start_noise=args.start_noise,
-                    heights=args.heights, current_object=args.current_object,
+                    heights=args.heights, current_object=args.current_object, obs_clip=args.clip_observations,
                     backend=args.backend, device=device, nthread=nthread, **CURRICULA[args.curriculum])
 
 

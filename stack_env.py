@@ -386,6 +386,7 @@ class StackEnv:
                       achieved so far (capped at S - 1; the observation's index at K - 1, so with every
                       sub-goal achieved it names the object after the last active one); "first_pending":
                       the first active position not yet placed (the observation names that object too).
+      obs_clip        the release clips the raw observation to +-5 (clipObservations); None: no clip.
     """
 
     def __init__(self, num_envs: int, num_objects: int = 3, seed: int = 0, *,
@@ -398,13 +399,15 @@ class StackEnv:
                  substeps: int = 4, backend: Literal["cpu", "warp"] = "cpu", device: str = "cpu",
                  nthread: int = 0, active_objects: int | None = None, reward_scales: dict | None = None,
                  heights: Literal["release", "resting"] = "release",
-                 current_object: Literal["release", "first_pending"] = "release"):
+                 current_object: Literal["release", "first_pending"] = "release", obs_clip: float | None = 5.0):
         if not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
             raise ValueError(f"num_envs={num_envs!r} is not allowed; use an integer >= 1")
         if not isinstance(episode_length, (int, np.integer)) or episode_length < 1:
             raise ValueError(f"episode_length={episode_length!r} is not allowed; use an integer >= 1")
         if not isinstance(nthread, (int, np.integer)) or nthread < 0:
             raise ValueError(f"nthread={nthread!r} is not allowed; use an integer >= 0 (0: all cores)")
+        if obs_clip is not None and not (math.isfinite(obs_clip) and obs_clip > 0):
+            raise ValueError(f"obs_clip={obs_clip!r} is not allowed; use a finite value > 0, or None (no clip)")
         if not isinstance(substeps, (int, np.integer)) or substeps < 1:
             raise ValueError(f"substeps={substeps!r} is not allowed; use an integer >= 1")
         for name, value, allowed in (("reward_mode", reward_mode, ("gated", "absolute")),
@@ -425,6 +428,7 @@ class StackEnv:
         self.reward_mode, self.stop_on, self.pad_inactive, self.order_mode = reward_mode, stop_on, pad_inactive, order
         self.distance, self.start_noise, self.joint_penalty = distance, start_noise, joint_penalty
         self.air_goal_single, self.heights, self.current_object = air_goal_single, heights, current_object
+        self.obs_clip = obs_clip
         self.reward_scales = dict(REWARD_SCALES, grasp=float(grasp_scale))
         for name, value in (reward_scales or {}).items():  # the paper's lambdas, overridden by name
             if name not in REWARD_SCALES:
@@ -551,7 +555,12 @@ class StackEnv:
         parts = [q_scaled, 0.1 * st["dq"], st["hand_pos"], objects.flatten(1), self.goal, current.float()]
         if self.random_orientation:
             parts.append(mat_to_quat(st["hand_rot"]))
-        return torch.cat(parts, -1)
+        obs = torch.cat(parts, -1)
+        if self.obs_clip is None:
+            return obs
+        # the release's clipObservations, on the raw observation (only object angular velocities reach it);
+        # a non-finite value stays visible to step()'s divergence check
+        return torch.where(torch.isfinite(obs), obs.clamp(-self.obs_clip, self.obs_clip), obs)
 
     # -- the reward: every term of the paper's Table "Reward function set", named, gated or absolute ----
     def compute_reward(self, st: dict, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:

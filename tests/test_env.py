@@ -208,6 +208,29 @@ def test_observation_matches_the_mujoco_state():
     assert np.abs(obs[0, OBJ0 + 13 + 7:OBJ0 + 26].numpy()).min() > 0.1  # the flying object was seen moving
 
 
+def test_raw_observation_is_clipped_to_the_release_bound():
+    """The release's clipObservations 5 on the raw observation: a cube spinning at 20 rad/s reads 5 (the MuJoCo
+    state keeps 20); without the clip it reads the state. Nothing below the bound changes."""
+    seen = {}
+    for clip in (5.0, None):
+        env = StackEnv(1, 3, seed=3, obs_clip=clip)
+        env.reset()
+        teleport(env, 0, {1: (0.5, 0.2, 0.4)}, velocities={1: (0.0, 0.0, 0.0, 0.0, 0.0, 20.0)})
+        obs, *_ = env.step(np.zeros((1, 9)))
+        seen[clip] = obs[0].double().numpy()
+        vel = np.zeros(6)
+        mujoco.mj_objectVelocity(env.model, env.physics.mjdata(0), mujoco.mjtObj.mjOBJ_BODY,
+                                 env.model.body("object1").id, vel, 0)
+        assert vel[2] > 15  # still spinning fast after one step
+    spin = OBJ0 + 13 + 12  # object 1's angular velocity about z
+    assert seen[5.0][spin] == 5.0 and seen[None][spin] > 15
+    below = np.abs(seen[None]) < 5
+    np.testing.assert_array_equal(seen[5.0][below], seen[None][below])
+    assert np.abs(seen[5.0]).max() == 5.0
+    with pytest.raises(ValueError, match="obs_clip=-1.0 is not allowed"):
+        StackEnv(1, 3, obs_clip=-1.0)
+
+
 # ---------------------------------------------------------------------------------------------------
 # seeded determinism
 # ---------------------------------------------------------------------------------------------------

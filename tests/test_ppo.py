@@ -437,6 +437,7 @@ def test_stop_request_saves_last_checkpoint(tmp_path, monkeypatch):
     (["--learning-rate", "nan"], "--learning-rate nan: must be finite"),
     (["--reward-scale", "nan"], "--reward-scale nan: must be finite"),
     (["--seed", "-5"], "--seed -5: must be >= 0"),
+    (["--clip-observations", "0"], "--clip-observations 0.0: must be finite and > 0"),
     (["--grasp-scale", "-1"], "--grasp-scale -1.0: must be finite and >= 0"),
     (["--reward-scales", "grasp", "2"], "set this lambda with --grasp-scale"),
 ])
@@ -668,7 +669,9 @@ def test_committed_policy_loads_evaluates_and_still_reaches(name, settings, caps
     args = ppo_stack.parse_args(["--eval", str(policy), "--episodes", "8", "--eval-stages", "1",
                                  "--seed", "3", "--torch-threads", "1", "--env-threads", "1"])
     assert (args.heights, args.current_object, args.grip_scale, args.box_to_goal_scale) == settings  # each keeps the settings it trained with
+    assert args.clip_observations is None  # all trained before the raw-observation clip was followed
     assert (ppo_stack.Args().heights, ppo_stack.Args().current_object) == ("release", "release")
+    assert ppo_stack.Args().clip_observations == 5.0 and ppo_stack.PRESETS["paper"].clip_observations == 5.0
     successes, episodes, length, ee_dist = ppo_stack.evaluate(args)[1]
     assert episodes == 8 and 1 <= length <= 150
     # trained: the hand ends at the cube (README: ~0.1 m at the episodes' ends); untrained policies end ~0.6 m away
