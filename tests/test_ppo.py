@@ -662,6 +662,7 @@ COMMITTED_POLICY = REPO / "checkpoints" / "cpu_permute_seed1.pt"
     ("cpu_permute_seed1.pt", ("resting", "first_pending", None, None)),
     ("cpu_grip5_seed1.pt", ("release", "release", 5.0, None)),  # grip set through reward_scales, its first definition
     ("cpu_grip2cm_seed1.pt", ("release", "release", 5.0, None)),  # the CPU preset's run
+    ("cpu_b50warm_seed1.pt", ("release", "release", 5.0, 50.0)),  # that run, then box-to-goal 25 and 50 (warm starts)
 ])
 def test_committed_policy_loads_evaluates_and_still_reaches(name, settings, capsys):
     policy = COMMITTED_POLICY.parent / name
