@@ -906,8 +906,11 @@ def _yaw(quat: torch.Tensor) -> torch.Tensor:
     return torch.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
 
 
-def run_stacker(env: StackEnv, episodes: int, video: str | None = None, progress: bool = True) -> dict:
-    """Run the scripted stacker until `episodes` episodes have finished; success rate and lengths."""
+def run_stacker(env: StackEnv, episodes: int, video: str | None = None, progress: bool = True,
+                label=None) -> dict:
+    """Run the scripted stacker until `episodes` episodes have finished; success rate and lengths. With
+    `label(env) -> [num_envs]` (called before each step), "labels" holds its value for each counted episode
+    from the step in which the episode ended."""
     env.reset()
     stacker = ScriptedStacker(env)
     # Each env's first quota[i] episodes, the quotas summing to `episodes` (counting in finishing order
@@ -915,9 +918,10 @@ def run_stacker(env: StackEnv, episodes: int, video: str | None = None, progress
     n = env.num_envs
     quota = episodes // n + (torch.arange(n, device=env.device) < episodes % n).long()
     taken = torch.zeros(n, dtype=torch.long, device=env.device)
-    successes, lengths, frames = [], [], []
+    successes, lengths, labels, frames = [], [], [], []
     renderer = mujoco.Renderer(env.model, 480, 480) if video else None
     while (taken < quota).any():
+        before = label(env) if label is not None else None
         obs, reward, terminated, truncated, infos = env.step(stacker.act())
         done = terminated | truncated
         if done.any():
@@ -925,6 +929,8 @@ def run_stacker(env: StackEnv, episodes: int, video: str | None = None, progress
             ep = infos["episode"]
             successes += ep["success"][take].tolist()
             lengths += ep["l"][take].tolist()
+            if before is not None:
+                labels += before[take].tolist()
             taken += take.long()
             stacker.reset(done)
             if progress:
@@ -939,7 +945,8 @@ def run_stacker(env: StackEnv, episodes: int, video: str | None = None, progress
 
         imageio.mimsave(video, frames, fps=int(round(1 / CONTROL_DT)))
     return {"success_rate": float(np.mean(successes)), "successes": int(np.sum(successes)),
-            "episodes": episodes, "mean_length": float(np.mean(lengths)), "lengths": lengths}
+            "episodes": episodes, "mean_length": float(np.mean(lengths)), "lengths": lengths, "labels": labels,
+            "episode_successes": successes}
 
 
 # ---------------------------------------------------------------------------------------------------

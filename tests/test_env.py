@@ -712,6 +712,15 @@ def test_bug_run_stacker_rate_is_not_biased_towards_short_episodes(monkeypatch):
     assert len(odd["lengths"]) == 3 and odd["successes"] == 2 and sorted(odd["lengths"]) == [1, 1, 5]
 
 
+def test_run_stacker_labels_each_episode_from_the_step_it_ended(monkeypatch):
+    """label(env) is read before each step; an episode gets the value of the step in which it ended (env 0
+    ends every step, env 1 at its 5th)."""
+    monkeypatch.setattr(stack_env, "ScriptedStacker", _IdleStacker)
+    env = _FixedOutcomeEnv()
+    result = run_stacker(env, episodes=4, progress=False, label=lambda e: e.t * 10 + torch.arange(2))
+    pairs = sorted(zip(result["episode_successes"], result["labels"], result["lengths"]))
+    assert pairs == [(0.0, 41, 5), (0.0, 41, 5), (1.0, 0, 1), (1.0, 0, 1)]
+
 def test_bug_grasp_indicator_is_on_while_the_stacker_carries_the_object():
     """The grasp term (lambda 2 for tetrominoes) should fire when the hand holds the current object.
     Was broken: the finger sites are at the finger bodies' origins, ~4.9 cm above a held cube's centre."""

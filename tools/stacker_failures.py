@@ -19,7 +19,7 @@ import torch
 import tyro
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the environment beside this folder
-from stack_env import ScriptedStacker, StackEnv  # noqa: E402
+from stack_env import StackEnv, run_stacker  # noqa: E402
 
 
 @dataclasses.dataclass
@@ -50,23 +50,15 @@ def main(c: Failures) -> None:
             raise SystemExit(f"--{name.replace('_', '-')} {getattr(c, name)}: must be >= 1")
     env = StackEnv(min(c.num_envs, c.episodes), c.num_objects, c.seed, episode_length=c.episode_length,
                    order="permute")  # as `python stack_env.py demo`
-    env.reset()
-    stacker = ScriptedStacker(env)
-    n = env.num_envs
-    quota = c.episodes // n + (torch.arange(n) < c.episodes % n).long()  # each env's first episodes
-    taken = torch.zeros(n, dtype=torch.long)
+
+    def label(env):  # one step before the episode may run out of time: 2 base blocked, 1 tower fell, 0 neither
+        blocked, fell = blocked_and_fallen(env)
+        return torch.where(blocked, 2, fell.long())
+
+    r = run_stacker(env, c.episodes, progress=False, label=label)
     kinds = {"success": 0, "base blocked": 0, "tower fell": 0, "unfinished": 0}
-    while int(taken.sum()) < c.episodes:
-        blocked, fell = blocked_and_fallen(env)  # one step before the episode may run out of time
-        _, _, terminated, truncated, _ = env.step(stacker.act())
-        done = terminated | truncated
-        count = done & (taken < quota)
-        for i in count.nonzero().squeeze(1).tolist():
-            kind = ("success" if terminated[i] else "base blocked" if blocked[i] else "tower fell" if fell[i]
-                    else "unfinished")
-            kinds[kind] += 1
-        taken += count.long()
-        stacker.reset(done)
+    for success, k in zip(r["episode_successes"], r["labels"]):
+        kinds["success" if success else ("unfinished", "tower fell", "base blocked")[k]] += 1
     print(f"scripted stacker, {c.num_objects} objects, {c.episode_length} steps, {c.episodes} episodes (seed {c.seed}):")
     for kind, k in kinds.items():
         print(f"  {kind:13s} {k:4d}  ({k / c.episodes:.2f})")
