@@ -110,6 +110,8 @@ class Args:
     box_to_goal_scale: Optional[float] = None
     """lambda of the current object's distance to its goal (None: the paper's 5; README: 25 once the hand holds
     the cube, not from the start)"""
+    goal_achieved_scale: Optional[float] = None
+    """lambda of the goal-achieved term, paid on the step that ends the episode in success (None: the paper's 150)"""
     reward_scales: dict[str, float] = dataclasses.field(default_factory=dict)
     """other reward lambdas overridden by term name, e.g. --reward-scales ee_to_box 10 (default: the paper's)"""
     distance: Literal["l1", "l2sq"] = "l1"
@@ -196,7 +198,7 @@ RELEASE_VALUES = dict(gamma=0.99, grasp_scale=None, touching_table_scale=None, g
 LEGACY_VALUES = dict(heights="resting", current_object="first_pending", clip_observations=None)
 # The reward lambdas that have flags of their own (the rest go through --reward-scales): term -> Args field.
 LAMBDA_FLAGS = {"grasp": "grasp_scale", "touching_table": "touching_table_scale", "grip": "grip_scale",
-                "box_to_goal": "box_to_goal_scale"}
+                "box_to_goal": "box_to_goal_scale", "goal_achieved": "goal_achieved_scale"}
 
 # What may differ from the checkpoint's settings when a run is resumed or evaluated (the rest is the run's).
 # A flagged lambda may change on resume: the reward from then on is the new one (README, Learning on a CPU).
@@ -1200,15 +1202,7 @@ def evaluate(args: Args, env_fn: EnvFn = make_env) -> dict[int, tuple[int, int, 
     torch.set_num_threads(cpu_share(args.torch_threads))
     if args.video is not None:
         os.environ.setdefault("MUJOCO_GL", "egl")  # offscreen rendering on a headless machine
-    ckpt = load_checkpoint(args.eval, "--eval")
-    trained_stage = int(ckpt["curriculum"]["stage"])
-    env = env_fn(args, num_envs=args.episodes, seed=args.seed, device=resolve_device(args, 0),
-                 nthread=cpu_share(args.env_threads))
-    device = torch.device(env.device)
-    agent = Agent(env.obs_dim, env.single_action_space, hidden=default_hidden(args),
-                  normalize_obs=args.normalize_obs, normalize_value=args.normalize_value).to(device)
-    agent.load_state_dict(ckpt["agent"])
-    agent.eval()
+    agent, env, trained_stage = load_policy(args, env_fn)
     stages = range(1, args.num_objects + 1) if args.curriculum in STAGED_CURRICULA else [args.num_objects]
     if args.eval_stages is not None:
         stages = sorted(set(args.eval_stages))
@@ -1225,8 +1219,9 @@ def evaluate(args: Args, env_fn: EnvFn = make_env) -> dict[int, tuple[int, int, 
     print(f"[eval] {args.eval}: {args.episodes} episodes per stage, trained up to stage {trained_stage}")
     print(f"{'objects':>8}  {'success':>16}  {'mean_length':>11}  {'ee_to_object':>12}")
     for stage in stages:
-        results[stage] = run_episodes(agent, env, args, stage, args.seed + stage, frames, render)
-        s, n, length, ee_dist = results[stage]
+        r = run_episodes(agent, env, args, stage, args.seed + stage, frames, render)
+        results[stage] = s, n, length, ee_dist = (int(r["success"].sum()), env.num_envs, float(r["length"].mean()),
+                                                  float(r["ee_to_object"].mean()))
         print(f"{stage:>8}  {s / n:>6.2f} ({s:>3}/{n:<3})  {length:>11.1f}  {ee_dist:>10.3f} m")
     if args.video is not None:
         import imageio
@@ -1241,18 +1236,31 @@ def evaluate(args: Args, env_fn: EnvFn = make_env) -> dict[int, tuple[int, int, 
     return results
 
 
+def load_policy(args: Args, env_fn: EnvFn = make_env) -> tuple[Agent, object, int]:
+    """The --eval checkpoint's deterministic policy, an environment per episode built from its settings, and the
+    stage it trained up to."""
+    ckpt = load_checkpoint(args.eval, "--eval")
+    env = env_fn(args, num_envs=args.episodes, seed=args.seed, device=resolve_device(args, 0),
+                 nthread=cpu_share(args.env_threads))
+    agent = Agent(env.obs_dim, env.single_action_space, hidden=default_hidden(args),
+                  normalize_obs=args.normalize_obs, normalize_value=args.normalize_value).to(torch.device(env.device))
+    agent.load_state_dict(ckpt["agent"])
+    return agent.eval(), env, int(ckpt["curriculum"]["stage"])
+
+
 @torch.no_grad()
 def run_episodes(agent: Agent, env, args: Args, stage: int, seed: int, frames: list,
-                 render: Optional[Callable[[int], np.ndarray]] = None) -> tuple[int, int, float, float]:
-    """One episode per env at `stage` active objects; (successes, episodes, mean length, mean end-effector to
-    current object distance at the episodes' ends).
+                 render: Optional[Callable[[int], np.ndarray]] = None) -> dict[str, torch.Tensor]:
+    """One episode per env at `stage` active objects. Per env: success, length, the end-effector's distance to
+    the current object and that object's height over its resting height at the episode's end, and the goal.
     With `render`, frames of the first (up to 4) envs, tiled 2 x 2, are appended until their episodes end
     (an env that finished first shows its last frame)."""
     set_stage(env, args, stage)
     obs, _ = env.reset(seed=seed)
+    goal = env.goal.clone()
     n = env.num_envs
     done = torch.zeros(n, dtype=torch.bool, device=obs.device)
-    success, length, ee_dist = (torch.zeros(n, device=obs.device) for _ in range(3))
+    success, length, ee_dist, lift = (torch.zeros(n, device=obs.device) for _ in range(4))
     shown = min(4, n) if render is not None else 0
     last = [None] * shown
     for _ in range(env.episode_length + 1):
@@ -1265,9 +1273,10 @@ def run_episodes(agent: Agent, env, args: Args, stage: int, seed: int, frames: l
         success = torch.where(new, infos["episode"]["success"].float(), success)
         length = torch.where(new, infos["episode"]["l"].float(), length)
         ee_dist = torch.where(new, infos["episode"]["ee_to_object"].float(), ee_dist)
+        lift = torch.where(new, infos["episode"]["object_lift"].float(), lift)
         done |= new
         if bool(done.all()):
-            return int(success.sum()), n, float(length.mean()), float(ee_dist.mean())
+            return {"success": success, "length": length, "ee_to_object": ee_dist, "object_lift": lift, "goal": goal}
     raise RuntimeError(f"episodes did not end within the episode length {env.episode_length}")
 
 

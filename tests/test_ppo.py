@@ -50,6 +50,7 @@ class FakeStackEnv:
         self._pending = self.active_objects.clone()
         self.state = torch.zeros(num_envs, obs_dim)
         self.t = torch.zeros(num_envs, dtype=torch.long)
+        self.goal = torch.zeros(num_envs, 3)
         self.will_succeed = torch.zeros(num_envs, dtype=torch.bool)
         self.ep = {k: torch.zeros(num_envs) for k in ("r", "reward/dist", "reward/bonus")}
 
@@ -63,6 +64,7 @@ class FakeStackEnv:
         self.will_succeed[mask] = torch.rand(n, generator=self.gen) < p
         self.state[mask] = torch.randn(n, self.obs_dim, generator=self.gen)
         self.t[mask] = 0
+        self.goal[mask] = self.state[mask, :3]  # any values; no draw, so the episodes stay as they were
         for v in self.ep.values():
             v[mask] = 0
 
@@ -86,7 +88,8 @@ class FakeStackEnv:
             self.ep[f"reward/{k}"] += v
         done = terminated | truncated
         episode = {"l": self.t.float(), "success": terminated.float(), "stage": self.active_objects.float(),
-                   "ee_to_object": self.state[:, 0].abs(), **{k: v.clone() for k, v in self.ep.items()}}
+                   "ee_to_object": self.state[:, 0].abs(), "object_lift": self.state[:, 1].abs(),
+                   **{k: v.clone() for k, v in self.ep.items()}}
         infos = {"final_obs": self.state.clone(), "_final_obs": done, "episode": episode, "_episode": done,
                  "reward_terms": terms, "sim_resets": 0}
         self._reset(done)
@@ -648,6 +651,9 @@ def test_resume_and_eval_accept_only_the_flags_that_may_change(tmp_path):
     reweighted = ppo_stack.parse_args(["--resume", last, "--box-to-goal-scale", "25"])  # a lambda may change
     assert reweighted.box_to_goal_scale == 25.0 and ppo_stack.reward_overrides(reweighted)["box_to_goal"] == 25.0
     assert dataclasses.replace(reweighted, box_to_goal_scale=None) == ppo_stack.parse_args(["--resume", last])
+    success_worth = ppo_stack.parse_args(["--resume", last, "--goal-achieved-scale", "1000"])
+    assert ppo_stack.reward_overrides(success_worth)["goal_achieved"] == 1000.0
+    assert "goal_achieved" not in ppo_stack.reward_overrides(ppo_stack.parse_args(["--resume", last]))  # the paper's 150
     assert ppo_stack.parse_args(["--eval", last, "--episodes", "3", "--seed", "9"]).hidden == (32, 32)
 
 
@@ -663,6 +669,7 @@ COMMITTED_POLICY = REPO / "checkpoints" / "cpu_permute_seed1.pt"
     ("cpu_grip5_seed1.pt", ("release", "release", 5.0, None)),  # grip set through reward_scales, its first definition
     ("cpu_grip2cm_seed1.pt", ("release", "release", 5.0, None)),  # the CPU preset's run
     ("cpu_b50warm_seed1.pt", ("release", "release", 5.0, 50.0)),  # that run, then box-to-goal 25 and 50 (warm starts)
+    ("cpu_b50g1000warm_seed1.pt", ("release", "release", 5.0, 50.0)),  # and then goal achieved 1000
 ])
 def test_committed_policy_loads_evaluates_and_still_reaches(name, settings, capsys):
     policy = COMMITTED_POLICY.parent / name
@@ -678,3 +685,24 @@ def test_committed_policy_loads_evaluates_and_still_reaches(name, settings, caps
     # trained: the hand ends at the cube (README: ~0.1 m at the episodes' ends); untrained policies end ~0.6 m away
     assert ee_dist < 0.2, ee_dist
     assert capsys.readouterr().out.strip().splitlines()[-1].startswith("success_rate: ")
+
+
+def test_success_by_height_splits_the_eval_episodes(capsys):
+    """tools/success_by_height.py: bands partition the episodes (hand-made values), and on the committed policy
+    the total is what --eval reports for the same seed."""
+    import importlib.util
+    spec = importlib.util.spec_from_file_location("success_by_height", REPO / "tools" / "success_by_height.py")
+    tool = sys.modules["success_by_height"] = importlib.util.module_from_spec(spec)  # dataclasses look it up
+    spec.loader.exec_module(tool)
+    rows = tool.by_height(torch.tensor([0.02, 0.05, 0.07, 0.15, 0.3]), torch.tensor([1.0, 0, 1, 0, 0]),
+                          torch.tensor([0.0, 0.01, 0.0, 0.03, 0.05]), (0.06, 0.12, 0.20))
+    assert [(r["episodes"], r["successes"]) for r in rows] == [(2, 1), (1, 1), (1, 0), (1, 0)]
+    assert rows[0]["failed_lift"] == pytest.approx(0.01) and math.isnan(rows[1]["failed_lift"])
+    assert rows[3]["failed_lift"] == pytest.approx(0.05)
+    policy = str(COMMITTED_POLICY.parent / "cpu_b50warm_seed1.pt")
+    split = tool.main(tool.Split(policy, episodes=8, seed=3))
+    args = ppo_stack.parse_args(["--eval", policy, "--episodes", "8", "--eval-stages", "1", "--seed", "3"])
+    assert sum(r["episodes"] for r in split) == 8
+    assert sum(r["successes"] for r in split) == ppo_stack.evaluate(args)[1][0]
+    with pytest.raises(ValueError, match="rising bands"):
+        tool.main(tool.Split(policy, bands=(0.1, 0.05)))
