@@ -1219,7 +1219,7 @@ def evaluate(args: Args, env_fn: EnvFn = make_env) -> dict[int, tuple[int, int, 
     print(f"[eval] {args.eval}: {args.episodes} episodes per stage, trained up to stage {trained_stage}")
     print(f"{'objects':>8}  {'success':>16}  {'mean_length':>11}  {'ee_to_object':>12}")
     for stage in stages:
-        r = run_episodes(agent, env, args, stage, args.seed + stage, frames, render)
+        r = run_episodes(agent, env, args, stage, frames, render)
         results[stage] = s, n, length, ee_dist = (int(r["success"].sum()), env.num_envs, float(r["length"].mean()),
                                                   float(r["ee_to_object"].mean()))
         print(f"{stage:>8}  {s / n:>6.2f} ({s:>3}/{n:<3})  {length:>11.1f}  {ee_dist:>10.3f} m")
@@ -1249,14 +1249,14 @@ def load_policy(args: Args, env_fn: EnvFn = make_env) -> tuple[Agent, object, in
 
 
 @torch.no_grad()
-def run_episodes(agent: Agent, env, args: Args, stage: int, seed: int, frames: list,
+def run_episodes(agent: Agent, env, args: Args, stage: int, frames: list,
                  render: Optional[Callable[[int], np.ndarray]] = None) -> dict[str, torch.Tensor]:
-    """One episode per env at `stage` active objects. Per env: success, length, the end-effector's distance to
+    """One episode per env at `stage` active objects, reset with seed args.seed + stage. Per env: success, length, the end-effector's distance to
     the current object and that object's height over its resting height at the episode's end, and the goal.
     With `render`, frames of the first (up to 4) envs, tiled 2 x 2, are appended until their episodes end
     (an env that finished first shows its last frame)."""
     set_stage(env, args, stage)
-    obs, _ = env.reset(seed=seed)
+    obs, _ = env.reset(seed=args.seed + stage)
     goal = env.goal.clone()
     n = env.num_envs
     done = torch.zeros(n, dtype=torch.bool, device=obs.device)

@@ -721,6 +721,7 @@ def test_run_stacker_labels_each_episode_from_the_step_it_ended(monkeypatch):
     pairs = sorted(zip(result["episode_successes"], result["labels"], result["lengths"]))
     assert pairs == [(0.0, 41, 5), (0.0, 41, 5), (1.0, 0, 1), (1.0, 0, 1)]
 
+
 def test_bug_grasp_indicator_is_on_while_the_stacker_carries_the_object():
     """The grasp term (lambda 2 for tetrominoes) should fire when the hand holds the current object.
     Was broken: the finger sites are at the finger bodies' origins, ~4.9 cm above a held cube's centre."""

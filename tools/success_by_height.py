@@ -46,13 +46,13 @@ def by_height(height: torch.Tensor, success: torch.Tensor, lift: torch.Tensor, b
 
 
 def main(split: Split) -> list[dict]:
-    if split.episodes < 1 or list(split.bands) != sorted(split.bands):
-        raise ValueError(f"--episodes {split.episodes} --bands {split.bands}: need >= 1 episode and rising bands")
+    if list(split.bands) != sorted(split.bands):  # --episodes and the rest are checked by parse_args
+        raise ValueError(f"--bands {split.bands}: not allowed; use rising bands, each upper edge above the one before")
     args = P.parse_args(["--eval", split.checkpoint, "--episodes", str(split.episodes), "--eval-stages", "1",
                          "--seed", str(split.seed)])
     torch.set_num_threads(P.cpu_share(args.torch_threads))
     agent, env, _ = P.load_policy(args)
-    r = P.run_episodes(agent, env, args, 1, args.seed + 1, frames=[])  # the seed --eval uses for stage 1
+    r = P.run_episodes(agent, env, args, 1, frames=[])  # as --eval runs stage 1
     height = r["goal"][:, 2] - (TABLE_TOP + env._h)  # stage 1: the goal is the active object's slot
     rows = by_height(height.cpu(), r["success"].cpu(), r["object_lift"].cpu(), split.bands)
     print(f"{split.checkpoint}: {split.episodes} stage-1 episodes, seed {split.seed}")
