@@ -201,8 +201,11 @@ LAMBDA_FLAGS = {"grasp": "grasp_scale", "touching_table": "touching_table_scale"
                 "box_to_goal": "box_to_goal_scale", "goal_achieved": "goal_achieved_scale"}
 
 # What may differ from the checkpoint's settings when a run is resumed or evaluated (the rest is the run's).
-# A flagged lambda may change on resume: the reward from then on is the new one (README, Learning on a CPU).
-RESUME_MAY_CHANGE = ("total_timesteps", "save_interval", "torch_threads", "env_threads", *LAMBDA_FLAGS.values())
+# A flagged lambda, or the discount, may change on resume: the return from then on is the new one (README, Learning
+# on a CPU); the value normaliser and the critic adapt to it as they do to any change of the return. So may the
+# learning rate and its schedule (a change restarts the optimiser's rate at --learning-rate; make_run).
+RESUME_MAY_CHANGE = ("total_timesteps", "save_interval", "torch_threads", "env_threads", "gamma", "learning_rate",
+                     "lr_schedule", "kl_threshold", *LAMBDA_FLAGS.values())
 EVAL_MAY_CHANGE = ("episodes", "eval_stages", "video", "seed", "torch_threads", "env_threads", "backend", "device")
 
 # One source of truth for defaults: a preset is the Args above with a few fields replaced.
@@ -959,7 +962,11 @@ def make_run(args: Args, env_fn: EnvFn, rank: int, world: int, local_rank: int) 
     ckpt = torch.load(args.resume, map_location="cpu", weights_only=False) if args.resume else None
     if ckpt is not None:
         agent.load_state_dict(ckpt["agent"])
-        optimizer.load_state_dict(ckpt["optimizer"])
+        optimizer.load_state_dict(ckpt["optimizer"])  # with the rate it had reached (the adaptive schedule's)
+        saved = ckpt["args"]
+        if (args.learning_rate, args.lr_schedule) != (saved.get("learning_rate"), saved.get("lr_schedule")):
+            for group in optimizer.param_groups:  # a new rate or schedule on resume starts at --learning-rate
+                group["lr"] = args.learning_rate
         curriculum.load_state_dict(ckpt["curriculum"])
         run.global_step, run.update, run.elapsed = ckpt["global_step"], ckpt["update"], ckpt["elapsed"]
         run.best_score = tuple(ckpt["best_score"])

@@ -1,4 +1,4 @@
-"""Shared pytest setup: the project's modules import from the repository root, torch uses one thread
+"""Shared pytest setup: the project's modules import from the repository root (the scripted stacker from tools/), torch uses one thread
 (the physics threads are MuJoCo's and the machine has two shared cores)."""
 
 import sys
@@ -7,7 +7,8 @@ from pathlib import Path
 import torch
 
 REPO = Path(__file__).resolve().parents[1]
-if str(REPO) not in sys.path:
-    sys.path.insert(0, str(REPO))
+for path in (REPO / "tools", REPO):  # the design's modules, and tools/stacker.py (the scripted stacker)
+    if str(path) not in sys.path:
+        sys.path.insert(0, str(path))
 
 torch.set_num_threads(1)

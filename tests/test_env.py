@@ -20,7 +20,9 @@ import pytest
 import torch
 
 import stack_env
-from stack_env import ScriptedStacker, StackEnv, run_stacker
+import stacker as stacker_module
+from stack_env import StackEnv
+from stacker import ScriptedStacker, run_stacker
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -705,7 +707,7 @@ class _IdleStacker:
 def test_bug_run_stacker_rate_is_not_biased_towards_short_episodes(monkeypatch):
     """Half of the episode starts succeed, so the success rate is 0.5; run_stacker counts episodes in the
     order they finish, so an env with short (successful) episodes contributes more of them. (Fixed.)"""
-    monkeypatch.setattr(stack_env, "ScriptedStacker", _IdleStacker)
+    monkeypatch.setattr(stacker_module, "ScriptedStacker", _IdleStacker)
     result = run_stacker(_FixedOutcomeEnv(), episodes=4, progress=False)
     assert result["success_rate"] == pytest.approx(0.5)
     odd = run_stacker(_FixedOutcomeEnv(), episodes=3, progress=False)  # quotas 2 + 1: exactly 3 episodes
@@ -715,7 +717,7 @@ def test_bug_run_stacker_rate_is_not_biased_towards_short_episodes(monkeypatch):
 def test_run_stacker_labels_each_episode_from_the_step_it_ended(monkeypatch):
     """label(env) is read before each step; an episode gets the value of the step in which it ended (env 0
     ends every step, env 1 at its 5th)."""
-    monkeypatch.setattr(stack_env, "ScriptedStacker", _IdleStacker)
+    monkeypatch.setattr(stacker_module, "ScriptedStacker", _IdleStacker)
     env = _FixedOutcomeEnv()
     result = run_stacker(env, episodes=4, progress=False, label=lambda e: e.t * 10 + torch.arange(2))
     pairs = sorted(zip(result["episode_successes"], result["labels"], result["lengths"]))

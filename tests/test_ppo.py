@@ -10,6 +10,7 @@ import dataclasses
 import glob
 import math
 import os
+import shutil
 import signal
 import socket
 import subprocess
@@ -387,6 +388,22 @@ def test_resume_matches_uninterrupted_run(tmp_path):
     assert [r["global_step"] for r in resumed["history"]] == [r["global_step"] for r in full["history"][3:]]
 
 
+def test_resume_keeps_an_adapted_learning_rate_and_may_set_a_new_one(tmp_path):
+    env_fn = fake_env_fn()
+    common = dict(lr_schedule="adaptive", kl_threshold=0.01, total_timesteps=4 * 8 * 4)  # KL below: the rate rises
+    full = train(tiny_args(tmp_path, run_name="full", **common), env_fn=env_fn)
+    half = train(tiny_args(tmp_path, run_name="half", **dict(common, total_timesteps=2 * 8 * 4)), env_fn=env_fn)
+    assert half["history"][-1]["learning_rate"] != Args().learning_rate  # the schedule moved the rate
+    copy = tmp_path / "copy"
+    shutil.copytree(half["run_dir"], copy)
+    resumed = train(ppo_stack.parse_args(["--resume", str(half["run_dir"] / "final.pt"), "--total-timesteps", "128"]),
+                    env_fn=env_fn)
+    assert torch.equal(flat_state(resumed["agent"]), flat_state(full["agent"]))  # the adapted rate was kept
+    fixed = train(ppo_stack.parse_args(["--resume", str(copy / "final.pt"), "--total-timesteps", "128",
+                                        "--lr-schedule", "fixed", "--learning-rate", "1e-4"]), env_fn=env_fn)
+    assert [r["learning_rate"] for r in fixed["history"]] == [1e-4, 1e-4]  # a new rate from the first update
+
+
 def test_resume_matches_uninterrupted_run_with_stack_env(tmp_path):
     common = dict(hidden=(64, 64), minibatch_size=16)
     full = train(tiny_args(tmp_path, run_name="full", total_timesteps=4 * 8 * 4, **common))
@@ -639,7 +656,7 @@ def test_gpu_settings_on_a_cpu_machine_get_one_line(argv, tmp_path):
 def test_resume_and_eval_accept_only_the_flags_that_may_change(tmp_path):
     out = train(tiny_args(tmp_path, total_timesteps=8 * 8), env_fn=fake_env_fn())
     last = str(out["run_dir"] / "last.pt")
-    for argv, message in ((["--resume", last, "--learning-rate", "0.1"], "--learning-rate 0.1: --resume"),
+    for argv, message in ((["--resume", last, "--clip-coef", "0.1"], "--clip-coef 0.1: --resume"),
                           (["--resume", last, "--curriculum", "absolute"], "was run with --curriculum permute"),
                           (["--resume", last, "--num-envs", "8"], "was run with --num-envs 4"),
                           (["--eval", last, "--num-objects", "2"], "--num-objects 2: --eval"),
@@ -654,6 +671,9 @@ def test_resume_and_eval_accept_only_the_flags_that_may_change(tmp_path):
     success_worth = ppo_stack.parse_args(["--resume", last, "--goal-achieved-scale", "1000"])
     assert ppo_stack.reward_overrides(success_worth)["goal_achieved"] == 1000.0
     assert "goal_achieved" not in ppo_stack.reward_overrides(ppo_stack.parse_args(["--resume", last]))  # the paper's 150
+    assert ppo_stack.parse_args(["--resume", last, "--gamma", "0.99"]).gamma == 0.99  # the discount may change too
+    with pytest.raises(ValueError, match="--gamma 1.5: must be finite and in"):
+        ppo_stack.parse_args(["--resume", last, "--gamma", "1.5"])
     assert ppo_stack.parse_args(["--eval", last, "--episodes", "3", "--seed", "9"]).hidden == (32, 32)
 
 
@@ -670,6 +690,7 @@ COMMITTED_POLICY = REPO / "checkpoints" / "cpu_permute_seed1.pt"
     ("cpu_grip2cm_seed1.pt", ("release", "release", 5.0, None)),  # the CPU preset's run
     ("cpu_b50warm_seed1.pt", ("release", "release", 5.0, 50.0)),  # that run, then box-to-goal 25 and 50 (warm starts)
     ("cpu_b50g1000warm_seed1.pt", ("release", "release", 5.0, 50.0)),  # and then goal achieved 1000
+    ("cpu_adaptwarm_seed1.pt", ("release", "release", 5.0, 50.0)),  # and then the adaptive learning rate
 ])
 def test_committed_policy_loads_evaluates_and_still_reaches(name, settings, capsys):
     policy = COMMITTED_POLICY.parent / name
@@ -682,8 +703,10 @@ def test_committed_policy_loads_evaluates_and_still_reaches(name, settings, caps
     assert ppo_stack.Args().clip_observations == 5.0 and ppo_stack.PRESETS["paper"].clip_observations == 5.0
     successes, episodes, length, ee_dist = ppo_stack.evaluate(args)[1]
     assert episodes == 8 and 1 <= length <= 150
-    # trained: the hand ends at the cube (README: ~0.1 m at the episodes' ends); untrained policies end ~0.6 m away
-    assert ee_dist < 0.2, ee_dist
+    if name == "cpu_adaptwarm_seed1.pt":  # the best (README: 0.47 over 500 episodes); untrained policies never succeed
+        assert args.lr_schedule == "adaptive" and successes >= 1, successes
+    else:  # trained: the hand ends at the cube (README: ~0.1 m at the episodes' ends); untrained policies ~0.6 m away
+        assert ee_dist < 0.2, ee_dist
     assert capsys.readouterr().out.strip().splitlines()[-1].startswith("success_rate: ")
 
 

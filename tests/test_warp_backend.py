@@ -22,6 +22,7 @@ mjw = pytest.importorskip("mujoco_warp")
 import mujoco  # noqa: E402
 
 import stack_env  # noqa: E402
+from stacker import ScriptedStacker  # noqa: E402
 from warp_backend import WarpPhysics  # noqa: E402
 
 pytestmark = pytest.mark.warp
@@ -282,7 +283,7 @@ def test_scripted_stacker_builds_towers_on_warp():
     C MuJoCo and Warp both built 7 of these 8 towers."""
     env = stack_env.StackEnv(8, 3, seed=0, episode_length=400, air_goal_single=False, backend="warp", device="cpu")
     env.reset()
-    stacker = stack_env.ScriptedStacker(env)
+    stacker = ScriptedStacker(env)
     success = torch.full((env.num_envs,), -1.0)
     while (success < 0).any():
         _, _, terminated, truncated, infos = env.step(stacker.act())

@@ -23,7 +23,8 @@ import tyro
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the trainer beside this folder
 import ppo_stack as P  # noqa: E402
-from stack_env import GRIP_TOL, ScriptedStacker, _yaw  # noqa: E402
+from stack_env import GRIP_TOL  # noqa: E402
+from stacker import ScriptedStacker, _yaw  # noqa: E402
 
 
 @dataclasses.dataclass

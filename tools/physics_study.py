@@ -25,6 +25,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import stack_env as S  # noqa: E402
+from stacker import ScriptedStacker, run_stacker  # noqa: E402
 
 UPPER_LINKS = ("link1", "link2", "link3", "link4", "link5")
 VARIANTS = {  # name -> changes to franka_scene.xml's settings (4 substeps of 1/240 s, 30 / 10 iterations, 1e-8)
@@ -86,7 +87,7 @@ def make_env(v: dict, n: int, active: int = 3, **kw) -> S.StackEnv:
 def physics_rate(v: dict, steps: int = 300) -> float:
     """Physics env-steps per second at 256 envs while the stacker grasps, carries and stacks."""
     env = make_env(v, 256, episode_length=400)
-    stacker = S.ScriptedStacker(env)
+    stacker = ScriptedStacker(env)
     for _ in range(steps):
         env.step(stacker.act())
     return 256 * steps / env.physics.seconds
@@ -110,7 +111,7 @@ def shake(v: dict, n: int = 32) -> tuple[int, int]:
     """The stacker lifts the cube (stage 1), then joints 1 and 4 swing at full action for 60 control steps,
     fingers commanded shut: (cubes still within 2 cm of the pads' centre, cubes that were lifted)."""
     env = make_env(v, n, active=1, episode_length=400, air_goal_single=False)
-    stacker = S.ScriptedStacker(env)
+    stacker = ScriptedStacker(env)
     for _ in range(120):
         env.step(stacker.act())
         if (stacker.phase >= stacker.CARRY).all():
@@ -131,7 +132,7 @@ def shake(v: dict, n: int = 32) -> tuple[int, int]:
 
 def stacker_rate(v: dict, active: int, episode_length: int, episodes: int = 64) -> tuple[float, float]:
     env = make_env(v, 64, active=active, episode_length=episode_length, air_goal_single=active > 1)
-    r = S.run_stacker(env, episodes, progress=False)
+    r = run_stacker(env, episodes, progress=False)
     return r["success_rate"], r["mean_length"]
 
 
@@ -139,7 +140,7 @@ def profile(v: dict, repeats: int = 2) -> dict:
     """Single-thread microseconds per physics step by pipeline stage, over states of stacker episodes."""
     env = S.StackEnv(16, 3, seed=0, nthread=1, episode_length=400)
     env.reset(seed=0)
-    stacker, states = S.ScriptedStacker(env), []
+    stacker, states = ScriptedStacker(env), []
     for t in range(300):
         env.step(stacker.act())
         if t % 3 == 0:

@@ -19,7 +19,8 @@ import torch
 import tyro
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the environment beside this folder
-from stack_env import StackEnv, run_stacker  # noqa: E402
+from stack_env import StackEnv  # noqa: E402
+from stacker import run_stacker  # noqa: E402
 
 
 @dataclasses.dataclass

@@ -1,0 +1,312 @@
+"""The scripted stacker: a Jacobian controller that stacks the active objects through the policy's own
+interface, the proof that the world of stack_env.py is solvable and that its success detection is right;
+and the environment's command line:
+
+    python stack_env.py demo --episodes 100 [--num-objects 3] [--episode-length 150] [--video stack.mp4]
+    python stack_env.py bench [--num-envs 64 256 1024]      # env steps/s against the bare physics rate
+
+(`python tools/stacker.py demo|bench` is the same.) The tests and the tools import ScriptedStacker and
+run_stacker from here.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+import mujoco
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the environment beside this folder
+from stack_env import ACTION_SCALE, CONTROL_DT, TABLE_TOP, StackEnv  # noqa: E402
+
+
+# ---------------------------------------------------------------------------------------------------
+# The scripted stacker
+# ---------------------------------------------------------------------------------------------------
+def _rot_z(a: torch.Tensor) -> torch.Tensor:
+    c, s, o, i = torch.cos(a), torch.sin(a), torch.zeros_like(a), torch.ones_like(a)
+    return torch.stack((c, -s, o, s, c, o, o, o, i), -1).reshape(a.shape + (3, 3))
+
+
+class ScriptedStacker:
+    """Picks and stacks the active objects in the episode's order through the policy's own interface:
+    9 actions in [-1, 1] that move the joint targets, with the same limits a policy has.
+
+    A Cartesian P controller on the real grip point: joint targets = q + gain * J^+ (way point - grip),
+    with the error capped so that the position drives (stiffness 400, damping 80) move at a bounded
+    speed; the fingers open or close. One phase tensor per env, no Python loop over environments.
+    """
+
+    APPROACH, CLOSE, LIFT, CARRY, LOWER, RELEASE, RETREAT, DONE = range(8)
+    GAIN = 3.0  # the drives then close a grip error with a time constant of damping / (stiffness * gain)
+    MAX_ERROR = 0.08  # m of grip error acted on at once: caps the speed at ~ 5 * GAIN * MAX_ERROR m/s
+    HOVER = 0.05  # m above an object before descending
+    FUNNEL = 3.0  # m of height per m of horizontal error on the way down to a grasp or a slot
+    CARRY_Z = TABLE_TOP + 0.12  # carried object's centre clears the cubes on the table
+
+    def __init__(self, env: StackEnv):
+        self.env, dev = env, env.device
+        self.phase = torch.zeros(env.num_envs, dtype=torch.long, device=dev)
+        self.k = torch.zeros_like(self.phase)  # tower position being built
+        self.timer = torch.zeros_like(self.phase)
+        self.yaw = torch.zeros(env.num_envs, device=dev)
+        self.hold_at = torch.zeros(env.num_envs, 3, device=dev)
+        self.grip_to_object = torch.zeros(env.num_envs, 3, device=dev)
+
+    def reset(self, done: torch.Tensor | None = None) -> None:
+        mask = torch.ones_like(self.phase, dtype=torch.bool) if done is None else done
+        for x in (self.phase, self.k, self.timer):
+            x[mask] = 0
+
+    def act(self) -> torch.Tensor:
+        env, N = self.env, self.env.num_envs
+        rows = torch.arange(N, device=env.device)
+        st = env._read_state()
+        k = self.k.clamp(max=env.num_objects - 1)
+        obj_id = env.order[rows, k]
+        obj = st["obj_pos"][rows, obj_id]
+        slot = env._slots()[rows, k]
+        kin = env.kinematics(st["q"], jacobian=True)
+        grip, R, jac = kin["grip"], kin["hand_rot"], kin["jac"]
+        up = torch.tensor([0.0, 0.0, 1.0], device=env.device)
+        ph = self.phase
+        self.timer += 1
+
+        # way point of the grip point, per phase
+        carry_z = torch.maximum(slot[:, 2] + 2 * env._h + 0.02, torch.full_like(slot[:, 2], self.CARRY_Z))
+        # Funnels: descend as the horizontal error shrinks, so approach and descent are one motion.
+        def funnel(xy_goal, z_goal, z_top):
+            xy_err = (grip[:, :2] - xy_goal).norm(dim=1)
+            z = torch.minimum(z_goal + self.FUNNEL * (xy_err - 0.003).clamp(min=0), z_top)
+            return torch.cat((xy_goal, z[:, None]), 1)
+
+        way = {
+            self.APPROACH: funnel(obj[:, :2], obj[:, 2] + 0.006, obj[:, 2] + self.HOVER),
+            self.CLOSE: obj + 0.006 * up,
+            self.LIFT: torch.cat((self.hold_at[:, :2], carry_z[:, None]), 1),
+            self.CARRY: funnel(slot[:, :2] + self.grip_to_object[:, :2], slot[:, 2] + self.grip_to_object[:, 2] + 0.004, carry_z),
+            self.LOWER: slot + self.grip_to_object + 0.004 * up,
+            self.RELEASE: self.hold_at,
+            self.RETREAT: torch.cat((self.hold_at[:, :2], carry_z[:, None] + 0.03), 1),
+            self.DONE: self.hold_at,
+        }
+        target = torch.zeros_like(grip)
+        for phase, point in way.items():
+            target = torch.where((ph == phase)[:, None], point, target)
+
+        # transitions on the arm's state
+        err = target - grip
+        near = lambda tol_xy, tol_z: (err[:, :2].norm(dim=1) < tol_xy) & (err[:, 2].abs() < tol_z)  # noqa: E731
+        slow = st["dq"][:, :7].abs().amax(1) < 0.3
+        fingers = st["q"][:, 7:].sum(1)
+        nxt = ph.clone()
+        nxt = torch.where((ph == self.APPROACH) & near(0.006, 0.012), self.CLOSE, nxt)
+        nxt = torch.where((ph == self.CLOSE) & (self.timer > 2) & (fingers < 2 * env._h + 0.004), self.LIFT, nxt)
+        clear = obj[:, 2] > TABLE_TOP + 3 * env._h  # above the objects standing on the table
+        nxt = torch.where((ph == self.LIFT) & clear, self.CARRY, nxt)
+        nxt = torch.where((ph == self.CARRY) & near(0.006, 0.01), self.LOWER, nxt)
+        nxt = torch.where((ph == self.LOWER) & ((near(0.005, 0.005) & slow) | (self.timer > 8)), self.RELEASE, nxt)
+        nxt = torch.where((ph == self.RELEASE) & (fingers > 2 * env._h + 0.012), self.RETREAT, nxt)
+        retreated = (ph == self.RETREAT) & (grip[:, 2] > obj[:, 2] + env._h + 0.025)
+        last = self.k + 1 >= env.active_objects
+        nxt = torch.where(retreated & last, self.DONE, nxt)
+        nxt = torch.where(retreated & ~last, self.APPROACH, nxt)
+        self.k = torch.where(retreated & ~last, self.k + 1, self.k)
+        dropped = ((ph == self.LIFT) | (ph == self.CARRY) | (ph == self.LOWER)) & ((obj - grip).norm(dim=1) > 0.05)
+        nxt = torch.where(dropped, self.APPROACH, nxt)  # go back for it
+        grasped = (nxt == self.LIFT) & (ph == self.CLOSE)
+        self.grip_to_object = torch.where(grasped[:, None], grip - obj, self.grip_to_object)
+        changed = nxt != ph
+        self.hold_at = torch.where(changed[:, None], grip, self.hold_at)
+        self.timer = torch.where(changed, 0, self.timer)
+        self.phase = nxt
+
+        # yaw: fingers close across the object's faces (cube: any face pair, nearest to the hand's yaw)
+        obj_yaw = _yaw(st["obj_quat"][rows, obj_id])
+        hand_yaw = torch.atan2(R[:, 1, 0], R[:, 0, 0])
+        period = math.pi / 2 if env.shape == "cubes" else math.pi
+        yaw_goal = obj_yaw + period * torch.round((hand_yaw - obj_yaw) / period)
+        aim = self.phase == self.APPROACH
+        self.yaw = torch.where(aim, yaw_goal, torch.where(changed, hand_yaw, self.yaw))
+        R_des = _rot_z(self.yaw) @ torch.diag(torch.tensor([1.0, -1.0, -1.0], device=env.device))
+        rot_err = 0.5 * torch.linalg.cross(R, R_des, dim=1).sum(2)
+
+        closed = (self.phase >= self.CLOSE) & (self.phase <= self.LOWER)
+        finger_goal = torch.where(closed, 0.0, 0.04)[:, None].expand(N, 2)
+        return self.joint_action(env, st["q"], jac, target - grip, 0.5 * rot_err, finger_goal)
+
+    @classmethod
+    def joint_action(cls, env: StackEnv, q: torch.Tensor, jac: torch.Tensor, grip_error: torch.Tensor,
+                     rot_error: torch.Tensor, finger_goal: torch.Tensor) -> torch.Tensor:
+        """Damped least squares from the grip error (capped) and the rotation error to joint targets, and the
+        actions that move the policy's joint targets there."""
+        err = grip_error * (cls.MAX_ERROR / grip_error.norm(dim=1, keepdim=True).clamp(min=cls.MAX_ERROR))
+        dx = cls.GAIN * torch.cat((err, rot_error), 1)[..., None]
+        JJt = jac @ jac.transpose(1, 2) + 0.05 ** 2 * torch.eye(6, device=env.device)
+        dq = (jac.transpose(1, 2) @ torch.linalg.solve(JJt, dx)).squeeze(-1)
+        q_goal = torch.cat((q[:, :7] + dq, finger_goal), 1)
+        return ((q_goal - env.targets) / (env._speed * CONTROL_DT * ACTION_SCALE)).clamp(-1.0, 1.0)
+
+
+def _yaw(quat: torch.Tensor) -> torch.Tensor:
+    w, x, y, z = quat.unbind(-1)
+    return torch.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+
+
+def run_stacker(env: StackEnv, episodes: int, video: str | None = None, progress: bool = True,
+                label=None) -> dict:
+    """Run the scripted stacker until `episodes` episodes have finished; success rate and lengths. With
+    `label(env) -> [num_envs]` (called before each step), "labels" holds its value for each counted episode
+    from the step in which the episode ended."""
+    env.reset()
+    stacker = ScriptedStacker(env)
+    # Each env's first quota[i] episodes, the quotas summing to `episodes` (counting in finishing order
+    # would favour short ones).
+    n = env.num_envs
+    quota = episodes // n + (torch.arange(n, device=env.device) < episodes % n).long()
+    taken = torch.zeros(n, dtype=torch.long, device=env.device)
+    successes, lengths, labels, frames = [], [], [], []
+    renderer = mujoco.Renderer(env.model, 480, 480) if video else None
+    while (taken < quota).any():
+        before = label(env) if label is not None else None
+        obs, reward, terminated, truncated, infos = env.step(stacker.act())
+        done = terminated | truncated
+        if done.any():
+            take = done & (taken < quota)
+            ep = infos["episode"]
+            successes += ep["success"][take].tolist()
+            lengths += ep["l"][take].tolist()
+            if before is not None:
+                labels += before[take].tolist()
+            taken += take.long()
+            stacker.reset(done)
+            if progress:
+                print(f"episodes {len(successes)}/{episodes}  success {np.mean(successes):.2f}", end="\r")
+        if renderer is not None and taken[0] < min(int(quota[0]), 3):
+            frames.append(env.render(0, "front", renderer=renderer))
+    if progress:
+        print()
+    assert len(successes) == episodes
+    if video:
+        import imageio.v2 as imageio  # noqa: PLC0415
+
+        imageio.mimsave(video, frames, fps=int(round(1 / CONTROL_DT)))
+    return {"success_rate": float(np.mean(successes)), "successes": int(np.sum(successes)),
+            "episodes": episodes, "mean_length": float(np.mean(lengths)), "lengths": lengths, "labels": labels,
+            "episode_successes": successes}
+
+
+# ---------------------------------------------------------------------------------------------------
+# Command line: `python stack_env.py demo ...` and `python stack_env.py bench ...`
+# ---------------------------------------------------------------------------------------------------
+@dataclass
+class Demo:
+    """Run the scripted stacker: the proof that the world is solvable and success detection is right."""
+
+    episodes: int = 100
+    num_objects: int = 3
+    num_envs: int = 25
+    episode_length: int = 150
+    shapes: Literal["cubes", "tetrominoes"] = "cubes"
+    """object shapes (the trainer's --shapes)"""
+    seed: int = 0
+    video: str | None = None
+    """write an mp4 (front camera, 60 fps, the control rate) of env 0's first episodes, up to 3"""
+
+
+@dataclass
+class Bench:
+    """Environment steps per second (random actions, full observation and reward) against the bare
+    physics rate of the same model, same substeps and threads, measured in the same run."""
+
+    num_envs: tuple[int, ...] = (64, 256, 1024)
+    steps: int = 100
+    """control steps per measurement (below the episode length: no resets inside)"""
+    repeats: int = 5
+    """env / raw measurement pairs from the same state; rates and the ratio are medians over pairs"""
+    backend: Literal["cpu", "warp"] = "cpu"
+    device: str = "cpu"
+    nthread: int = 0
+
+
+def _check_cli(args) -> None:
+    """The command lines' own values, before any work (the environment checks the rest)."""
+    for name in ("episodes", "num_envs", "episode_length", "steps", "repeats"):
+        value = getattr(args, name, 1)
+        values = value if isinstance(value, tuple) else (value,)
+        if not values or min(values) < 1:
+            raise ValueError(f"--{name.replace('_', '-')} {value}: must be >= 1")
+    video = getattr(args, "video", None)
+    if video is not None and (Path(video).suffix.lower() != ".mp4" or not Path(video).parent.resolve().is_dir()):
+        raise ValueError(f"--video {video}: must end in .mp4, in a folder that exists")
+
+
+def demo(args: Demo) -> None:
+    env = StackEnv(min(args.num_envs, args.episodes), args.num_objects, args.seed, shape=args.shapes,
+                   episode_length=args.episode_length, order="permute")
+    r = run_stacker(env, args.episodes, video=args.video)
+    if args.video:
+        shown = min(3, -(-args.episodes // env.num_envs))  # env 0's quota, at most 3
+        print(f"video: {args.video} (env 0's first {shown} of the {args.episodes} episodes, 60 fps)")
+    print(f"success_rate: {r['success_rate']:.2f} ({r['successes']}/{r['episodes']}) mean_length: {r['mean_length']:.1f}")
+
+
+def bench(args: Bench) -> None:
+    torch.set_num_threads(1)  # the physics threads are MuJoCo's; torch's small ops run on this one
+    print(f"{'num_envs':>9} {'env steps/s':>12} {'raw physics env-steps/s':>24} {'ratio':>6}")
+    ratios = {}
+    for n in args.num_envs:
+        env = StackEnv(n, 3, seed=0, backend=args.backend, device=args.device, nthread=args.nthread,
+                       episode_length=args.steps + 1)
+        env.reset()
+        actions = 2 * torch.rand(args.steps, n, 9, device=env.device) - 1
+        env.step(actions[0])  # warm-up (and Warp's kernel compilation)
+        start = env.state_dict()
+        controls = [None] * args.steps
+
+        def run_env():
+            for i, a in enumerate(actions):
+                env.step(a)
+                controls[i] = env.targets  # a new tensor each step, no copy
+
+        def run_raw():  # the same physics from the same state with the same controls, nothing else
+            for ctrl in controls:
+                env.physics.raw_step(env.physics.substeps, ctrl)
+
+        seconds = {run_env: [], run_raw: []}
+        for _ in range(args.repeats):  # back-to-back pairs: the machines here drift by 2x within a minute
+            for fn in (run_env, run_raw):
+                env.load_state_dict(start)
+                t0 = time.perf_counter()
+                fn()
+                env.physics.synchronize()
+                seconds[fn].append(time.perf_counter() - t0)
+        env_rate, raw_rate = (n * args.steps / float(np.median(seconds[f])) for f in (run_env, run_raw))
+        ratios[n] = float(np.median(np.array(seconds[run_raw]) / np.array(seconds[run_env])))  # median of pairs
+        print(f"{n:>9} {env_rate:>12,.0f} {raw_rate:>24,.0f} {ratios[n]:>6.2f}")
+    key = 256 if 256 in ratios else args.num_envs[-1]
+    print(f"env/raw physics ratio at {key} envs: {ratios[key]:.2f}")
+
+
+def main() -> None:
+    import tyro
+
+    prog = Path(sys.argv[0]).name  # stack_env.py, or stacker.py when run from here
+    cmd = tyro.extras.subcommand_cli_from_dict({"demo": Demo, "bench": Bench}, prog=prog)
+    try:
+        _check_cli(cmd)
+        demo(cmd) if isinstance(cmd, Demo) else bench(cmd)
+    except ValueError as e:
+        raise SystemExit(f"{prog}: error: {e}")
+    except KeyboardInterrupt:
+        raise SystemExit(f"{prog}: interrupted")
+
+
+if __name__ == "__main__":
+    main()
