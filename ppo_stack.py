@@ -152,8 +152,9 @@ class Args:
     """MLP widths (default 256 256 256; one more 256 layer for tetrominoes, paper Increasing complexity)"""
     learning_rate: float = 5e-4
     """Adam learning rate (paper Table A2)"""
-    lr_schedule: Literal["fixed", "adaptive"] = "fixed"
-    """fixed (paper Table A2) or rl_games' adaptive-KL schedule (x/÷ 1.5 per epoch around --kl-threshold)"""
+    lr_schedule: Literal["fixed", "adaptive"] = "adaptive"
+    """rl_games' adaptive-KL schedule (x/÷ 1.5 per epoch around --kl-threshold; CPU preset, README) or fixed (the
+    release, paper Table A2)"""
     kl_threshold: float = 0.008
     """KL target of the adaptive schedule (paper Table A2)"""
     num_minibatches: int = 12
@@ -193,7 +194,8 @@ class Args:
 
 # Where the CPU preset (the Args defaults) departs from the release's configuration; each departure was
 # measured at CPU scale (README, Training: the CPU-default table). The paper preset puts the release's values back.
-RELEASE_VALUES = dict(gamma=0.99, grasp_scale=None, touching_table_scale=None, grip_scale=None)  # None: the paper's
+RELEASE_VALUES = dict(gamma=0.99, grasp_scale=None, touching_table_scale=None, grip_scale=None,  # None: the paper's
+                      lr_schedule="fixed")
 # Behaviour of runs made before these fields existed (their checkpoints lack them).
 LEGACY_VALUES = dict(heights="resting", current_object="first_pending", clip_observations=None)
 # The reward lambdas that have flags of their own (the rest go through --reward-scales): term -> Args field.
