@@ -890,10 +890,7 @@ def test_current_object_rule_when_sub_goals_come_out_of_order(rule, current_afte
 def test_grasp_probe_lift_carries_a_cube_the_stacker_grasped():
     """tools/grasp_probe.py's scripted lift, taking over where the scripted stacker has closed on the cube:
     the cube rises with the pads (a pinch that holds is counted as held)."""
-    import importlib.util
-    spec = importlib.util.spec_from_file_location("grasp_probe", REPO / "tools" / "grasp_probe.py")
-    probe = sys.modules["grasp_probe"] = importlib.util.module_from_spec(spec)  # dataclasses look it up
-    spec.loader.exec_module(probe)
+    import grasp_probe as probe  # tools/ is on the path (conftest.py)
     env = StackEnv(6, 1, seed=4)
     env.reset()
     stacker = ScriptedStacker(env)
@@ -918,10 +915,7 @@ def test_grasp_probe_lift_carries_a_cube_the_stacker_grasped():
 def test_stacker_failures_tells_a_blocked_base_from_a_fallen_tower():
     """tools/stacker_failures.py's classes, on hand-placed states: 0 nothing wrong, 1 the second object stands on
     the tower's base slot, 2 the first object's sub-goal was achieved and it has left its slot."""
-    import importlib.util
-    spec = importlib.util.spec_from_file_location("stacker_failures", REPO / "tools" / "stacker_failures.py")
-    tool = sys.modules["stacker_failures"] = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(tool)
+    import stacker_failures as tool  # tools/ is on the path (conftest.py)
     env = StackEnv(3, 3, seed=1)
     env.reset()
     env.goal[:] = torch.tensor(GOAL)

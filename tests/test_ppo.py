@@ -714,10 +714,7 @@ def test_committed_policy_loads_evaluates_and_still_reaches(name, settings, caps
 def test_success_by_height_splits_the_eval_episodes(capsys):
     """tools/success_by_height.py: bands partition the episodes (hand-made values), and on the committed policy
     the total is what --eval reports for the same seed."""
-    import importlib.util
-    spec = importlib.util.spec_from_file_location("success_by_height", REPO / "tools" / "success_by_height.py")
-    tool = sys.modules["success_by_height"] = importlib.util.module_from_spec(spec)  # dataclasses look it up
-    spec.loader.exec_module(tool)
+    import success_by_height as tool  # tools/ is on the path (conftest.py)
     rows = tool.by_height(torch.tensor([0.02, 0.05, 0.07, 0.15, 0.3]), torch.tensor([1.0, 0, 1, 0, 0]),
                           torch.tensor([0.0, 0.01, 0.0, 0.03, 0.05]), (0.06, 0.12, 0.20))
     assert [(r["episodes"], r["successes"]) for r in rows] == [(2, 1), (1, 1), (1, 0), (1, 0)]
