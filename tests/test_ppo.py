@@ -359,6 +359,19 @@ def test_plot_writes_png(tmp_path):
     assert path.exists() and path.stat().st_size > 10_000
 
 
+def test_plot_marks_the_settings_a_resume_changed(tmp_path):
+    from plot import setting_changes
+
+    out = train(tiny_args(tmp_path, total_timesteps=2 * 8 * 4, save_interval=1), env_fn=fake_env_fn())
+    last = str(out["run_dir"] / "last.pt")
+    more = ppo_stack.parse_args(["--resume", last, "--total-timesteps", str(3 * 8 * 4)])
+    train(more, env_fn=fake_env_fn())  # nothing changed but the budget: no mark
+    changed = ppo_stack.parse_args(["--resume", last, "--total-timesteps", str(4 * 8 * 4), "--box-to-goal-scale",
+                                    "25", "--lr-schedule", "fixed"])
+    train(changed, env_fn=fake_env_fn())
+    assert setting_changes(str(out["run_dir"])) == [(3 * 8 * 4 + 8 * 4, "--box-to-goal-scale 25.0 --lr-schedule fixed")]
+
+
 def test_plot_of_a_run_whose_window_was_empty_after_an_advance(tmp_path):
     # stage 1 always succeeds (3 steps), stage 2 never: after the advance no stage-2 episode ends within the
     # next rollout (H 8 < episode length 20), so the window is empty (not logged) for a while

@@ -1,6 +1,8 @@
 """The learning curves of a training run, for the README: success per stage and of the curriculum window, the
 stage, the end-effector to object distance, the return and the grasp, grip and touching-table terms, against
-environment steps and wall time; stage changes are marked. Reads only the run's TensorBoard events.
+environment steps and wall time; stage changes are marked, and so are the settings a resume changed (a run
+continued with `--resume ... --box-to-goal-scale 25` has them in its later events). Reads only the run's
+TensorBoard events.
 
     python tools/plot.py runs/<run>             # writes runs/<run>/curves.png
     python ppo_stack.py --plot runs/<run>       # the same, from the trainer's command line
@@ -8,11 +10,40 @@ environment steps and wall time; stage changes are marked. Reads only the run's 
 
 from __future__ import annotations
 
+import re
 import sys
 from pathlib import Path
 from typing import Optional
 
 import numpy as np
+
+
+# Fields a resume may change that do not change what is learned.
+BOOKKEEPING = ("resume", "total_timesteps", "save_interval", "torch_threads", "env_threads")
+
+
+def setting_changes(run_dir: str) -> list[tuple[int, str]]:
+    """(first step, "--flag value ...") for each start of the run (one events file each) whose settings differ
+    from the start before it, read from the hyperparameters table that every start logs."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    starts = []
+    for path in Path(run_dir).glob("events.out.tfevents*"):
+        acc = EventAccumulator(str(path), size_guidance={"scalars": 0, "tensors": 0})
+        acc.Reload()
+        tags = acc.Tags()
+        if "curriculum/stage" in tags["scalars"] and "hyperparameters/text_summary" in tags["tensors"]:
+            table = acc.Tensors("hyperparameters/text_summary")[0].tensor_proto.string_val[0].decode()
+            settings = dict(re.findall(r"^\|(\w+)\|(.*)\|$", table, re.M))
+            starts.append((acc.Scalars("curriculum/stage")[0].step, settings))
+    starts.sort(key=lambda s: s[0])  # by first step: file names order by the second, not by the start
+    changes = []
+    for (_, before), (step, settings) in zip(starts, starts[1:]):
+        new = [f"--{k.replace('_', '-')} {v}" for k, v in settings.items()  # (a field that older starts
+               if k not in BOOKKEEPING and k in before and before[k] != v]  # lacked is no change)
+        if new:
+            changes.append((step, " ".join(new)))
+    return changes
 
 
 def plot_run(run_dir: str, out: Optional[str] = None) -> Path:
@@ -41,6 +72,7 @@ def plot_run(run_dir: str, out: Optional[str] = None) -> Path:
         wall = np.array([e.wall_time for e in acc.Scalars("curriculum/stage")])
         clock_steps, minutes = steps, (wall - wall[0]) / 60
     to_minutes = lambda x: np.interp(x, clock_steps, minutes)  # noqa: E731
+    changes = setting_changes(run_dir)
     fig, axes = plt.subplots(2, 3, figsize=(15, 7.5))
     ax = axes[0, 0]
     for t in sorted(t for t in tags if t.startswith("charts/success_stage_")):
@@ -70,6 +102,10 @@ def plot_run(run_dir: str, out: Optional[str] = None) -> Path:
     ax.set_ylim(-0.02, 1.02)
     ax.set_title("success (window) against wall time", fontsize=10)
     ax.set_xlabel("wall time (minutes)")
+    for ax, to_x in ((axes[0, 0], lambda x: x), (axes[1, 2], to_minutes)):
+        for step, label in changes:  # where a resume changed the settings
+            ax.axvline(to_x(step), color="tab:purple", ls=":", lw=0.9)
+            ax.text(to_x(step), 1.0, " " + label, rotation=90, va="top", ha="right", fontsize=6, color="tab:purple")
     for k, ax in enumerate(axes.flat):
         if k != 5:
             ax.set_xlabel("environment steps")
