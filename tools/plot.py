@@ -39,8 +39,9 @@ def setting_changes(run_dir: str) -> list[tuple[int, str]]:
     starts.sort(key=lambda s: s[0])  # by first step: file names order by the second, not by the start
     changes = []
     for (_, before), (step, settings) in zip(starts, starts[1:]):
-        new = [f"--{k.replace('_', '-')} {v}" for k, v in settings.items()  # (a field that older starts
-               if k not in BOOKKEEPING and k in before and before[k] != v]  # lacked is no change)
+        # a field that the start before lacked (older code) counts where it is set to something other than None
+        new = [f"--{k.replace('_', '-')} {v}" for k, v in settings.items()
+               if k not in BOOKKEEPING and before.get(k, "None") != v]
         if new:
             changes.append((step, " ".join(new)))
     return changes
