@@ -705,7 +705,8 @@ COMMITTED_POLICY = REPO / "checkpoints" / "cpu_permute_seed1.pt"
     ("cpu_b50g1000warm_seed1.pt", ("release", "release", 5.0, 50.0)),  # and then goal achieved 1000
     ("cpu_adaptwarm_seed1.pt", ("release", "release", 5.0, 50.0)),  # and then the adaptive learning rate
     ("cpu_adaptwarm2_seed1.pt", ("release", "release", 5.0, 50.0)),  # continued with it
-    ("cpu_adaptwarm3_seed1.pt", ("release", "release", 5.0, 50.0)),  # and further (the best)
+    ("cpu_adaptwarm3_seed1.pt", ("release", "release", 5.0, 50.0)),  # and further
+    ("cpu_kl16warm_seed1.pt", ("release", "release", 5.0, 50.0)),  # then a KL target of 0.016 (the best)
 ])
 def test_committed_policy_loads_evaluates_and_still_reaches(name, settings, capsys):
     policy = COMMITTED_POLICY.parent / name
@@ -718,7 +719,7 @@ def test_committed_policy_loads_evaluates_and_still_reaches(name, settings, caps
     assert ppo_stack.Args().clip_observations == 5.0 and ppo_stack.PRESETS["paper"].clip_observations == 5.0
     successes, episodes, length, ee_dist = ppo_stack.evaluate(args)[1]
     assert episodes == 8 and 1 <= length <= 150
-    if name.startswith("cpu_adaptwarm"):  # the best (README: 0.47, 0.62, 0.75 of 500 episodes); untrained ones never succeed
+    if name.startswith(("cpu_adaptwarm", "cpu_kl16")):  # the best (README: 0.47-0.81 of 500); untrained: never
         assert args.lr_schedule == "adaptive" and successes >= 1, successes
     else:  # trained: the hand ends at the cube (README: ~0.1 m at the episodes' ends); untrained policies ~0.6 m away
         assert ee_dist < 0.2, ee_dist
