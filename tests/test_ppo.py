@@ -696,19 +696,19 @@ def test_resume_and_eval_accept_only_the_flags_that_may_change(tmp_path):
 COMMITTED_POLICY = REPO / "checkpoints" / "cpu_permute_seed1.pt"
 
 
-@pytest.mark.parametrize("name, settings", [
+@pytest.mark.parametrize("name, settings, succeeds", [
     # trained before the release's heights and current-object rule became the defaults, and before the grip term
-    ("cpu_permute_seed1.pt", ("resting", "first_pending", None, None)),
-    ("cpu_grip5_seed1.pt", ("release", "release", 5.0, None)),  # grip set through reward_scales, its first definition
-    ("cpu_grip2cm_seed1.pt", ("release", "release", 5.0, None)),  # the CPU preset's run
-    ("cpu_b50warm_seed1.pt", ("release", "release", 5.0, 50.0)),  # that run, then box-to-goal 25 and 50 (warm starts)
-    ("cpu_b50g1000warm_seed1.pt", ("release", "release", 5.0, 50.0)),  # and then goal achieved 1000
-    ("cpu_adaptwarm_seed1.pt", ("release", "release", 5.0, 50.0)),  # and then the adaptive learning rate
-    ("cpu_adaptwarm2_seed1.pt", ("release", "release", 5.0, 50.0)),  # continued with it
-    ("cpu_adaptwarm3_seed1.pt", ("release", "release", 5.0, 50.0)),  # and further
-    ("cpu_kl16warm_seed1.pt", ("release", "release", 5.0, 50.0)),  # then a KL target of 0.016 (the best)
+    ("cpu_permute_seed1.pt", ("resting", "first_pending", None, None), False),
+    ("cpu_grip5_seed1.pt", ("release", "release", 5.0, None), False),  # grip through reward_scales, first definition
+    ("cpu_grip2cm_seed1.pt", ("release", "release", 5.0, None), False),  # the CPU preset's run
+    ("cpu_b50warm_seed1.pt", ("release", "release", 5.0, 50.0), False),  # then box-to-goal 25 and 50 (warm starts)
+    ("cpu_b50g1000warm_seed1.pt", ("release", "release", 5.0, 50.0), False),  # and then goal achieved 1000
+    ("cpu_adaptwarm_seed1.pt", ("release", "release", 5.0, 50.0), True),  # and then the adaptive learning rate
+    ("cpu_adaptwarm2_seed1.pt", ("release", "release", 5.0, 50.0), True),  # continued with it
+    ("cpu_adaptwarm3_seed1.pt", ("release", "release", 5.0, 50.0), True),  # and further
+    ("cpu_kl16warm_seed1.pt", ("release", "release", 5.0, 50.0), True),  # then a KL target of 0.016 (the best)
 ])
-def test_committed_policy_loads_evaluates_and_still_reaches(name, settings, capsys):
+def test_committed_policy_loads_evaluates_and_still_reaches(name, settings, succeeds, capsys):
     policy = COMMITTED_POLICY.parent / name
     assert policy.stat().st_size < 2_000_000  # a policy-only export
     args = ppo_stack.parse_args(["--eval", str(policy), "--episodes", "8", "--eval-stages", "1",
@@ -719,7 +719,7 @@ def test_committed_policy_loads_evaluates_and_still_reaches(name, settings, caps
     assert ppo_stack.Args().clip_observations == 5.0 and ppo_stack.PRESETS["paper"].clip_observations == 5.0
     successes, episodes, length, ee_dist = ppo_stack.evaluate(args)[1]
     assert episodes == 8 and 1 <= length <= 150
-    if name.startswith(("cpu_adaptwarm", "cpu_kl16")):  # the best (README: 0.47-0.81 of 500); untrained: never
+    if succeeds:  # the best (README: 0.47-0.81 of 500 episodes); untrained policies never succeed
         assert args.lr_schedule == "adaptive" and successes >= 1, successes
     else:  # trained: the hand ends at the cube (README: ~0.1 m at the episodes' ends); untrained policies ~0.6 m away
         assert ee_dist < 0.2, ee_dist

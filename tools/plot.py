@@ -22,20 +22,25 @@ import numpy as np
 BOOKKEEPING = ("resume", "total_timesteps", "save_interval", "torch_threads", "env_threads")
 
 
+def _first_update(path: Path) -> Optional[tuple[int, dict]]:
+    """(step, settings) of an events file's first update; it is written after the start's settings table, so
+    reading stops there instead of loading the whole file."""
+    from tensorboard.backend.event_processing.event_file_loader import EventFileLoader
+
+    table = None
+    for event in EventFileLoader(str(path)).Load():
+        for value in event.summary.value:
+            if value.tag == "hyperparameters/text_summary":
+                table = value.tensor.string_val[0].decode()
+            elif value.tag == "curriculum/stage" and table is not None:
+                return event.step, dict(re.findall(r"^\|(\w+)\|(.*)\|$", table, re.M))
+    return None
+
+
 def setting_changes(run_dir: str) -> list[tuple[int, str]]:
     """(first step, "--flag value ...") for each start of the run (one events file each) whose settings differ
     from the start before it, read from the hyperparameters table that every start logs."""
-    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
-
-    starts = []
-    for path in Path(run_dir).glob("events.out.tfevents*"):
-        acc = EventAccumulator(str(path), size_guidance={"scalars": 0, "tensors": 0})
-        acc.Reload()
-        tags = acc.Tags()
-        if "curriculum/stage" in tags["scalars"] and "hyperparameters/text_summary" in tags["tensors"]:
-            table = acc.Tensors("hyperparameters/text_summary")[0].tensor_proto.string_val[0].decode()
-            settings = dict(re.findall(r"^\|(\w+)\|(.*)\|$", table, re.M))
-            starts.append((acc.Scalars("curriculum/stage")[0].step, settings))
+    starts = [start for start in map(_first_update, Path(run_dir).glob("events.out.tfevents*")) if start]
     starts.sort(key=lambda s: s[0])  # by first step: file names order by the second, not by the start
     changes = []
     for (_, before), (step, settings) in zip(starts, starts[1:]):
