@@ -1259,11 +1259,13 @@ def load_policy(args: Args, env_fn: EnvFn = make_env) -> tuple[Agent, object, in
 
 @torch.no_grad()
 def run_episodes(agent: Agent, env, args: Args, stage: int, frames: list,
-                 render: Optional[Callable[[int], np.ndarray]] = None) -> dict[str, torch.Tensor]:
+                 render: Optional[Callable[[int], np.ndarray]] = None,
+                 watch: Optional[Callable[[object, torch.Tensor], None]] = None) -> dict[str, torch.Tensor]:
     """One episode per env at `stage` active objects, reset with seed args.seed + stage. Per env: success, length, the end-effector's distance to
     the current object and that object's height over its resting height at the episode's end, and the goal.
     With `render`, frames of the first (up to 4) envs, tiled 2 x 2, are appended until their episodes end
-    (an env that finished first shows its last frame)."""
+    (an env that finished first shows its last frame). `watch(env, done)` is called before every step (tools that
+    follow the episodes, e.g. tools/success_by_height.py)."""
     set_stage(env, args, stage)
     obs, _ = env.reset(seed=args.seed + stage)
     goal = env.goal.clone()
@@ -1276,6 +1278,8 @@ def run_episodes(agent: Agent, env, args: Args, stage: int, frames: list,
         if shown and not bool(done[:shown].all()):
             last = [np.asarray(render(i)) if not done[i] else last[i] for i in range(shown)]
             frames.append(last[0] if shown == 1 else tile(last))
+        if watch is not None:
+            watch(env, done)
         action = agent.get_action_and_value(obs, deterministic=True)[0]
         obs, _, terminated, truncated, infos = env.step(action)
         new = (terminated | truncated) & ~done

@@ -726,6 +726,46 @@ def test_committed_policy_loads_evaluates_and_still_reaches(name, settings, succ
     assert capsys.readouterr().out.strip().splitlines()[-1].startswith("success_rate: ")
 
 
+def test_failure_kinds_sort_the_failed_episodes():
+    """tools/success_by_height.py: lifted beats pushed, which needs a shift over 5 cm; successes are not counted;
+    leaving the table is counted on top of the kind."""
+    import success_by_height as tool
+    from stack_env import TABLE_TOP
+    success = torch.tensor([1.0, 0, 0, 0, 0, 0])
+    lift = torch.tensor([0.10, 0.05, 0.05, 0.03, 0.01, 0.0])
+    shift = torch.tensor([0.30, 0.00, 0.20, 0.20, 0.04, 0.06])
+    low = torch.full((6,), TABLE_TOP + 0.03)
+    low[3] = TABLE_TOP - 0.1  # pushed off the table
+    assert tool.failure_kinds(success, lift, shift, low) == {"failed": 5, "lifted": 2, "pushed": 2, "untouched": 1,
+                                                             "off_table": 1}
+
+
+def test_follow_keeps_each_episodes_extremes_until_it_ends():
+    """tools/success_by_height.py's Follow, on states set by hand: the current object raised 10 cm in env 0 and
+    moved 10 cm sideways in env 1, whose episode has already ended (so it keeps what it had)."""
+    import success_by_height as tool
+    from stack_env import StackEnv
+    env = StackEnv(2, 3, seed=0, nthread=1)
+    env.reset(seed=0)
+    follow = tool.Follow()
+    follow(env, torch.tensor([False, False]))
+    lift0, low0 = follow.lift.clone(), follow.low.clone()
+    assert torch.all(follow.shift == 0) and torch.all(lift0.abs() < 0.02)  # resting (spawned 1.3 cm up)
+    adr = env._obj_q_adr.reshape(env.num_objects, 7)[env.order[:, 0]]  # [env, 7] of each env's current object
+    qpos = env.physics.qpos.clone()
+    qpos[0, adr[0, 2]] += 0.10
+    qpos[1, adr[1, 0]] += 0.10
+    env.physics.reset(torch.arange(2), qpos, torch.zeros(2, env.model.nv), env.targets)
+    follow(env, torch.tensor([False, True]))
+    assert follow.lift[0] == pytest.approx(float(lift0[0]) + 0.10, abs=1e-4)
+    assert follow.shift[0] == pytest.approx(0.0, abs=1e-4) and follow.low[0] == pytest.approx(float(low0[0]), abs=1e-6)
+    assert follow.shift[1] == 0 and follow.lift[1] == lift0[1]  # ended: not followed any more
+    qpos[0, adr[0, 2]] -= 0.10
+    env.physics.reset(torch.arange(2), qpos, torch.zeros(2, env.model.nv), env.targets)
+    follow(env, torch.tensor([False, True]))
+    assert follow.lift[0] == pytest.approx(float(lift0[0]) + 0.10, abs=1e-4)  # the highest, not the last
+
+
 def test_success_by_height_splits_the_eval_episodes(capsys):
     """tools/success_by_height.py: bands partition the episodes (hand-made values), and on the committed policy
     the total is what --eval reports for the same seed."""
@@ -736,9 +776,12 @@ def test_success_by_height_splits_the_eval_episodes(capsys):
     assert rows[0]["failed_lift"] == pytest.approx(0.01) and math.isnan(rows[1]["failed_lift"])
     assert rows[3]["failed_lift"] == pytest.approx(0.05)
     policy = str(COMMITTED_POLICY.parent / "cpu_b50warm_seed1.pt")
-    split = tool.main(tool.Split(policy, episodes=8, seed=3))
+    out = tool.main(tool.Split(policy, episodes=8, seed=3))
+    split, kinds = out["bands"], out["kinds"]
     args = ppo_stack.parse_args(["--eval", policy, "--episodes", "8", "--eval-stages", "1", "--seed", "3"])
     assert sum(r["episodes"] for r in split) == 8
-    assert sum(r["successes"] for r in split) == ppo_stack.evaluate(args)[1][0]
+    successes = ppo_stack.evaluate(args)[1][0]
+    assert sum(r["successes"] for r in split) == successes
+    assert kinds["failed"] == 8 - successes == kinds["lifted"] + kinds["pushed"] + kinds["untouched"]
     with pytest.raises(ValueError, match="rising bands"):
         tool.main(tool.Split(policy, bands=(0.1, 0.05)))

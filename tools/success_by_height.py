@@ -1,12 +1,18 @@
-"""Stage-1 success of a trained policy, split by how high its goal is.
+"""Stage-1 success of a trained policy, split by how high its goal is, and how its failed episodes failed.
 
 In stage 1 the single active object's goal is drawn at a uniform height between z = 0.193 and 0.45 (the
 release's air goal): for a cube, 1.3 to 27 cm above its centre when it rests on the table. This rolls a checkpoint out exactly as
 `ppo_stack.py --eval CKPT --eval-stages 1` does (same environments, seeds and deterministic actions, so the
 total is the same) and reports the success per band of goal height, with the object's height at the end of the
-failed episodes.
+failed episodes. It follows the current object through every episode and sorts each failed one into:
 
-    python tools/success_by_height.py checkpoints/cpu_b50warm_seed1.pt --episodes 500 --seed 7
+  lifted      the object was lifted more than 4 cm off the table at some step, but did not reach its goal
+  pushed      never lifted, but moved more than 5 cm over the table (knocked or pushed, not grasped)
+  untouched   neither: the hand never moved it that far
+
+with the closest the grip point (the pads' centre) came to the object, and how many objects left the table.
+
+    python tools/success_by_height.py checkpoints/cpu_kl16warm_seed1.pt --episodes 500 --seed 7
 """
 
 from __future__ import annotations
@@ -45,14 +51,53 @@ def by_height(height: torch.Tensor, success: torch.Tensor, lift: torch.Tensor, b
     return rows
 
 
-def main(split: Split) -> list[dict]:
+LIFTED, PUSHED = 0.04, 0.05  # m: lifted off the table (a cube tipped onto a corner rises 2.2 cm); moved over it
+
+
+class Follow:
+    """watch(env, done) for ppo_stack.run_episodes: per env, over its episode, the current object's highest lift
+    over its resting height, its largest horizontal shift from where it started, its lowest height, and the grip
+    point's smallest distance to it."""
+
+    def __init__(self):
+        self.start = None
+
+    def __call__(self, env, done: torch.Tensor) -> None:
+        st = env._read_state()
+        rows = torch.arange(env.num_envs, device=done.device)
+        position = env._current_position(env._active_mask())
+        obj = st["obj_pos"][rows, env.order[rows, position]]
+        lift, dist = obj[:, 2] - (TABLE_TOP + env._h), (st["grip"] - obj).norm(dim=1)
+        if self.start is None:
+            self.start, self.lift, self.shift = obj[:, :2].clone(), lift.clone(), torch.zeros_like(lift)
+            self.low, self.closest = obj[:, 2].clone(), dist.clone()
+        live = ~done
+        shift = (obj[:, :2] - self.start).norm(dim=1)
+        for name, value, pick in (("lift", lift, torch.maximum), ("shift", shift, torch.maximum),
+                                  ("low", obj[:, 2], torch.minimum), ("closest", dist, torch.minimum)):
+            old = getattr(self, name)
+            setattr(self, name, torch.where(live, pick(old, value), old))
+
+
+def failure_kinds(success: torch.Tensor, lift: torch.Tensor, shift: torch.Tensor, low: torch.Tensor) -> dict:
+    """Failed episodes by kind (see the module docstring), and how many of them lost the object off the table."""
+    failed = success == 0
+    lifted = failed & (lift > LIFTED)
+    pushed = failed & ~lifted & (shift > PUSHED)
+    return {"failed": int(failed.sum()), "lifted": int(lifted.sum()), "pushed": int(pushed.sum()),
+            "untouched": int((failed & ~lifted & ~pushed).sum()), "off_table": int((failed & (low < TABLE_TOP)).sum())}
+
+
+def main(split: Split) -> dict:
+    """{"bands": the rows of by_height, "kinds": failure_kinds of the failed episodes}."""
     if list(split.bands) != sorted(split.bands):  # --episodes and the rest are checked by parse_args
         raise ValueError(f"--bands {split.bands}: not allowed; use rising bands, each upper edge above the one before")
     args = P.parse_args(["--eval", split.checkpoint, "--episodes", str(split.episodes), "--eval-stages", "1",
                          "--seed", str(split.seed)])
     torch.set_num_threads(P.cpu_share(args.torch_threads))
     agent, env, _ = P.load_policy(args)
-    r = P.run_episodes(agent, env, args, 1, frames=[])  # as --eval runs stage 1
+    follow = Follow()
+    r = P.run_episodes(agent, env, args, 1, frames=[], watch=follow)  # as --eval runs stage 1
     height = r["goal"][:, 2] - (TABLE_TOP + env._h)  # stage 1: the goal is the active object's slot
     rows = by_height(height.cpu(), r["success"].cpu(), r["object_lift"].cpu(), split.bands)
     print(f"{split.checkpoint}: {split.episodes} stage-1 episodes, seed {split.seed}")
@@ -64,7 +109,13 @@ def main(split: Split) -> list[dict]:
         print(f"{band:>38}  {row['episodes']:>8}  {rate:>7.2f}  {row['failed_lift']:>20.3f}")
     total = int(r["success"].sum())
     print(f"all: {total}/{split.episodes} = {total / split.episodes:.2f}")
-    return rows
+    success = r["success"].cpu()
+    kinds = failure_kinds(success, follow.lift.cpu(), follow.shift.cpu(), follow.low.cpu())
+    closest = follow.closest.cpu()[success == 0]
+    print(f"failed {kinds['failed']}: lifted {kinds['lifted']}, pushed {kinds['pushed']}, untouched {kinds['untouched']} "
+          f"({kinds['off_table']} left the table); closest grip-object distance in them: median "
+          f"{closest.median().item() if len(closest) else float('nan'):.3f} m")
+    return {"bands": rows, "kinds": kinds}
 
 
 if __name__ == "__main__":
