@@ -717,12 +717,15 @@ class StackEnv:
         self._obs = obs
         return obs.clone(), reward, terminated, truncated, infos
 
+    def _current_object(self, st: dict) -> tuple[torch.Tensor, torch.Tensor]:
+        """(tower position [N], position [N, 3]) of each env's current object in the state `st`."""
+        rows = torch.arange(self.num_envs, device=self.device)
+        c = self._current_position(self._active_mask())
+        return c, st["obj_pos"][rows, self.order[rows, c]]
+
     def _step_infos(self, st, terms, placed, done, success, unstable) -> dict:
-        N = self.num_envs
-        rows = torch.arange(N, device=self.device)
-        active = self._active_mask()
-        c = self._current_position(active)
-        current = st["obj_pos"][rows, self.order[rows, c]]
+        rows = torch.arange(self.num_envs, device=self.device)
+        c, current = self._current_object(st)
         ee_to_object = (st["ee"] - current).norm(dim=-1)
         metrics = {"ee_to_object": ee_to_object,
                    "object_to_slot": (current - self._slots()[rows, c]).norm(dim=-1),

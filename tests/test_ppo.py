@@ -753,7 +753,7 @@ def test_follow_keeps_each_episodes_extremes_until_it_ends():
     follow(env, torch.tensor([False, False]))
     lift0, low0 = follow.lift.clone(), follow.low.clone()
     assert torch.all(follow.shift == 0) and torch.all(lift0.abs() < 0.02)  # resting (spawned 1.3 cm up)
-    adr = env._obj_q_adr.reshape(env.num_objects, 7)[env.order[:, 0]]  # [env, 7] of each env's current object
+    adr = env._obj_q_adr[env.order[:, 0]]  # [env, 7] qpos addresses of each env's current object
     qpos = env.physics.qpos.clone()
     qpos[0, adr[0, 2]] += 0.10
     qpos[1, adr[1, 0]] += 0.10

@@ -18,6 +18,7 @@ with the closest the grip point (the pads' centre) came to the object, and how m
 from __future__ import annotations
 
 import dataclasses
+import math
 import sys
 from pathlib import Path
 
@@ -64,13 +65,11 @@ class Follow:
 
     def __call__(self, env, done: torch.Tensor) -> None:
         st = env._read_state()
-        rows = torch.arange(env.num_envs, device=done.device)
-        position = env._current_position(env._active_mask())
-        obj = st["obj_pos"][rows, env.order[rows, position]]
+        _, obj = env._current_object(st)
         lift, dist = obj[:, 2] - (TABLE_TOP + env._h), (st["grip"] - obj).norm(dim=1)
-        if self.start is None:
-            self.start, self.lift, self.shift = obj[:, :2].clone(), lift.clone(), torch.zeros_like(lift)
-            self.low, self.closest = obj[:, 2].clone(), dist.clone()
+        if self.start is None:  # the first step: every extreme starts from it
+            inf = torch.full_like(lift, math.inf)
+            self.start, self.lift, self.shift, self.low, self.closest = obj[:, :2].clone(), -inf, -inf, inf, inf
         live = ~done
         shift = (obj[:, :2] - self.start).norm(dim=1)
         for name, value, pick in (("lift", lift, torch.maximum), ("shift", shift, torch.maximum),
