@@ -772,18 +772,20 @@ def test_success_by_height_splits_the_eval_episodes(capsys):
     """tools/success_by_height.py: bands partition the episodes (hand-made values), and on the committed policy
     the total is what --eval reports for the same seed."""
     import success_by_height as tool  # tools/ is on the path (conftest.py)
-    rows = tool.by_height(torch.tensor([0.02, 0.05, 0.07, 0.15, 0.3]), torch.tensor([1.0, 0, 1, 0, 0]),
+    rows = tool.by_band(torch.tensor([0.02, 0.05, 0.07, 0.15, 0.3]), torch.tensor([1.0, 0, 1, 0, 0]),
                           torch.tensor([0.0, 0.01, 0.0, 0.03, 0.05]), (0.06, 0.12, 0.20))
     assert [(r["episodes"], r["successes"]) for r in rows] == [(2, 1), (1, 1), (1, 0), (1, 0)]
     assert rows[0]["failed_lift"] == pytest.approx(0.01) and math.isnan(rows[1]["failed_lift"])
     assert rows[3]["failed_lift"] == pytest.approx(0.05)
     policy = str(COMMITTED_POLICY.parent / "cpu_b50warm_seed1.pt")
     out = tool.main(tool.Split(policy, episodes=8, seed=3))
-    split, kinds = out["bands"], out["kinds"]
+    split, carry, kinds = out["bands"], out["carry"], out["kinds"]
     args = ppo_stack.parse_args(["--eval", policy, "--episodes", "8", "--eval-stages", "1", "--seed", "3"])
-    assert sum(r["episodes"] for r in split) == 8
+    assert sum(r["episodes"] for r in split) == sum(r["episodes"] for r in carry) == 8
     successes = ppo_stack.evaluate(args)[1][0]
-    assert sum(r["successes"] for r in split) == successes
+    assert sum(r["successes"] for r in split) == sum(r["successes"] for r in carry) == successes
     assert kinds["failed"] == 8 - successes == kinds["lifted"] + kinds["pushed"] + kinds["untouched"]
     with pytest.raises(ValueError, match="rising bands"):
         tool.main(tool.Split(policy, bands=(0.1, 0.05)))
+    with pytest.raises(ValueError, match="--carry-bands"):
+        tool.main(tool.Split(policy, carry_bands=(0.2, 0.2)))

@@ -11,6 +11,7 @@ failed episodes. It follows the current object through every episode and sorts e
   untouched   neither: the hand never moved it that far
 
 with the closest the grip point (the pads' centre) came to the object, and how many objects left the table.
+It also splits the episodes by the carry: the horizontal distance from where the object starts to its goal.
 
     python tools/success_by_height.py checkpoints/cpu_kl16warm_seed1.pt --episodes 500 --seed 7
 """
@@ -38,18 +39,24 @@ class Split:
     seed: int = 7
     bands: tuple[float, ...] = (0.06, 0.12, 0.20)
     """upper edges (m) of the goal-height bands over a resting object; the last band is open"""
+    carry_bands: tuple[float, ...] = (0.2, 0.3, 0.4)
+    """upper edges (m) of the bands of horizontal distance from the object's start to its goal; the last is open"""
 
 
-def by_height(height: torch.Tensor, success: torch.Tensor, lift: torch.Tensor, bands) -> list[dict]:
-    """Rows per band (lower < height <= upper): episodes, successes, mean end lift of the failed ones."""
+def by_band(value: torch.Tensor, success: torch.Tensor, lift: torch.Tensor, bands) -> list[dict]:
+    """Rows per band (lower < value <= upper): episodes, successes, mean end lift of the failed ones."""
     edges = [-float("inf"), *bands, float("inf")]
     rows = []
     for lo, hi in zip(edges[:-1], edges[1:]):
-        m = (height > lo) & (height <= hi)
+        m = (value > lo) & (value <= hi)
         failed = m & (success == 0)
         rows.append({"band": (lo, hi), "episodes": int(m.sum()), "successes": int(success[m].sum()),
-                     "failed_lift": float(lift[failed].mean()) if failed.any() else float("nan")})
+                     "failed_lift": float(lift[failed].mean()) if failed.any() else float("nan"), "mask": m})
     return rows
+
+
+def band_name(lo: float, hi: float) -> str:
+    return f"<= {hi:.2f}" if lo == -float("inf") else (f"> {lo:.2f}" if hi == float("inf") else f"{lo:.2f}-{hi:.2f}")
 
 
 LIFTED, PUSHED = 0.04, 0.05  # m: lifted off the table (a cube tipped onto a corner rises 2.2 cm); moved over it
@@ -88,9 +95,10 @@ def failure_kinds(success: torch.Tensor, lift: torch.Tensor, shift: torch.Tensor
 
 
 def main(split: Split) -> dict:
-    """{"bands": the rows of by_height, "kinds": failure_kinds of the failed episodes}."""
-    if list(split.bands) != sorted(split.bands):  # --episodes and the rest are checked by parse_args
-        raise ValueError(f"--bands {split.bands}: not allowed; use rising bands, each upper edge above the one before")
+    """{"bands", "carry": the rows of by_band by goal height and by carry, "kinds": failure_kinds of the failures}."""
+    for flag, bands in (("--bands", split.bands), ("--carry-bands", split.carry_bands)):
+        if list(bands) != sorted(set(bands)):  # --episodes and the rest are checked by parse_args
+            raise ValueError(f"{flag} {bands}: not allowed; use rising bands, each upper edge above the one before")
     args = P.parse_args(["--eval", split.checkpoint, "--episodes", str(split.episodes), "--eval-stages", "1",
                          "--seed", str(split.seed)])
     torch.set_num_threads(P.cpu_share(args.torch_threads))
@@ -98,23 +106,30 @@ def main(split: Split) -> dict:
     follow = Follow()
     r = P.run_episodes(agent, env, args, 1, frames=[], watch=follow)  # as --eval runs stage 1
     height = r["goal"][:, 2] - (TABLE_TOP + env._h)  # stage 1: the goal is the active object's slot
-    rows = by_height(height.cpu(), r["success"].cpu(), r["object_lift"].cpu(), split.bands)
+    success = r["success"].cpu()
+    by_height = by_band(height.cpu(), success, r["object_lift"].cpu(), split.bands)
     print(f"{split.checkpoint}: {split.episodes} stage-1 episodes, seed {split.seed}")
     print(f"{'goal height over a resting object (m)':>38}  {'episodes':>8}  {'success':>7}  {'failed: end lift (m)':>20}")
-    for row in rows:
-        lo, hi = row["band"]
-        band = f"<= {hi:.2f}" if lo == -float("inf") else (f"> {lo:.2f}" if hi == float("inf") else f"{lo:.2f}-{hi:.2f}")
+    for row in by_height:
         rate = row["successes"] / row["episodes"] if row["episodes"] else float("nan")
-        print(f"{band:>38}  {row['episodes']:>8}  {rate:>7.2f}  {row['failed_lift']:>20.3f}")
+        print(f"{band_name(*row['band']):>38}  {row['episodes']:>8}  {rate:>7.2f}  {row['failed_lift']:>20.3f}")
     total = int(r["success"].sum())
     print(f"all: {total}/{split.episodes} = {total / split.episodes:.2f}")
-    success = r["success"].cpu()
-    kinds = failure_kinds(success, follow.lift.cpu(), follow.shift.cpu(), follow.low.cpu())
+    extremes = follow.lift.cpu(), follow.shift.cpu(), follow.low.cpu()
+    kinds = failure_kinds(success, *extremes)
+    carry = (r["goal"][:, :2] - follow.start).norm(dim=1).cpu()  # stage 1: from the object's start to its goal
+    by_carry = by_band(carry, success, r["object_lift"].cpu(), split.carry_bands)
+    print(f"{'carry, start to goal over the table (m)':>38}  {'episodes':>8}  {'success':>7}  {'failed: lifted / pushed':>23}")
+    for row in by_carry:
+        m = row["mask"]
+        k = failure_kinds(success[m], *(x[m] for x in extremes))
+        rate = row["successes"] / row["episodes"] if row["episodes"] else float("nan")
+        print(f"{band_name(*row['band']):>38}  {row['episodes']:>8}  {rate:>7.2f}  {k['lifted']:>11} / {k['pushed']:<9}")
     closest = follow.closest.cpu()[success == 0]
     print(f"failed {kinds['failed']}: lifted {kinds['lifted']}, pushed {kinds['pushed']}, untouched {kinds['untouched']} "
           f"({kinds['off_table']} left the table); closest grip-object distance in them: median "
           f"{closest.median().item() if len(closest) else float('nan'):.3f} m")
-    return {"bands": rows, "kinds": kinds}
+    return {"bands": by_height, "carry": by_carry, "kinds": kinds}
 
 
 if __name__ == "__main__":
