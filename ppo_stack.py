@@ -206,9 +206,11 @@ LAMBDA_FLAGS = {"grasp": "grasp_scale", "touching_table": "touching_table_scale"
 # A flagged lambda, or the discount, may change on resume: the return from then on is the new one (README, Learning
 # on a CPU); the value normaliser and the critic adapt to it as they do to any change of the return. So may the
 # learning rate and its schedule (a change restarts the optimiser's rate at --learning-rate; make_run), and the entropy
-# coefficient (a weight of the loss, like the KL target one of the step size).
+# coefficient (a weight of the loss, like the KL target one of the step size), and how the update cuts each rollout
+# (minibatches, epochs): no state depends on them.
 RESUME_MAY_CHANGE = ("total_timesteps", "save_interval", "torch_threads", "env_threads", "gamma", "learning_rate",
-                     "lr_schedule", "kl_threshold", "ent_coef", *LAMBDA_FLAGS.values())
+                     "lr_schedule", "kl_threshold", "ent_coef", "num_minibatches", "minibatch_size", "update_epochs",
+                     *LAMBDA_FLAGS.values())
 EVAL_MAY_CHANGE = ("episodes", "eval_stages", "video", "seed", "torch_threads", "env_threads", "backend", "device")
 
 # One source of truth for defaults: a preset is the Args above with a few fields replaced.

@@ -687,6 +687,8 @@ def test_resume_and_eval_accept_only_the_flags_that_may_change(tmp_path):
     assert ppo_stack.parse_args(["--resume", last, "--gamma", "0.99"]).gamma == 0.99  # the discount may change too
     bonus = ppo_stack.parse_args(["--resume", last, "--ent-coef", "0.005"])  # and the entropy coefficient
     assert bonus.ent_coef == 0.005 and ppo_stack.ppo_config(bonus, bonus.horizon, 1).ent_coef == 0.005
+    cut = ppo_stack.parse_args(["--resume", last, "--minibatch-size", "32", "--update-epochs", "3"])  # and the cuts
+    assert (ppo_stack.ppo_config(cut, cut.horizon, 1).minibatch_size, cut.update_epochs) == (32, 3)
     with pytest.raises(ValueError, match="--gamma 1.5: must be finite and in"):
         ppo_stack.parse_args(["--resume", last, "--gamma", "1.5"])
     assert ppo_stack.parse_args(["--eval", last, "--episodes", "3", "--seed", "9"]).hidden == (32, 32)
