@@ -44,13 +44,15 @@ class Split:
 
 
 def by_band(value: torch.Tensor, success: torch.Tensor, lift: torch.Tensor, bands) -> list[dict]:
-    """Rows per band (lower < value <= upper): episodes, successes, mean end lift of the failed ones."""
+    """Rows per band (lower < value <= upper): episodes, successes, their rate, mean end lift of the failed ones,
+    and the band's mask over the episodes."""
     edges = [-float("inf"), *bands, float("inf")]
     rows = []
     for lo, hi in zip(edges[:-1], edges[1:]):
         m = (value > lo) & (value <= hi)
         failed = m & (success == 0)
-        rows.append({"band": (lo, hi), "episodes": int(m.sum()), "successes": int(success[m].sum()),
+        n, k = int(m.sum()), int(success[m].sum())
+        rows.append({"band": (lo, hi), "episodes": n, "successes": k, "rate": k / n if n else float("nan"),
                      "failed_lift": float(lift[failed].mean()) if failed.any() else float("nan"), "mask": m})
     return rows
 
@@ -111,8 +113,7 @@ def main(split: Split) -> dict:
     print(f"{split.checkpoint}: {split.episodes} stage-1 episodes, seed {split.seed}")
     print(f"{'goal height over a resting object (m)':>38}  {'episodes':>8}  {'success':>7}  {'failed: end lift (m)':>20}")
     for row in by_height:
-        rate = row["successes"] / row["episodes"] if row["episodes"] else float("nan")
-        print(f"{band_name(*row['band']):>38}  {row['episodes']:>8}  {rate:>7.2f}  {row['failed_lift']:>20.3f}")
+        print(f"{band_name(*row['band']):>38}  {row['episodes']:>8}  {row['rate']:>7.2f}  {row['failed_lift']:>20.3f}")
     total = int(r["success"].sum())
     print(f"all: {total}/{split.episodes} = {total / split.episodes:.2f}")
     extremes = follow.lift.cpu(), follow.shift.cpu(), follow.low.cpu()
@@ -123,8 +124,7 @@ def main(split: Split) -> dict:
     for row in by_carry:
         m = row["mask"]
         k = failure_kinds(success[m], *(x[m] for x in extremes))
-        rate = row["successes"] / row["episodes"] if row["episodes"] else float("nan")
-        print(f"{band_name(*row['band']):>38}  {row['episodes']:>8}  {rate:>7.2f}  {k['lifted']:>11} / {k['pushed']:<9}")
+        print(f"{band_name(*row['band']):>38}  {row['episodes']:>8}  {row['rate']:>7.2f}  {k['lifted']:>11} / {k['pushed']:<9}")
     closest = follow.closest.cpu()[success == 0]
     print(f"failed {kinds['failed']}: lifted {kinds['lifted']}, pushed {kinds['pushed']}, untouched {kinds['untouched']} "
           f"({kinds['off_table']} left the table); closest grip-object distance in them: median "
