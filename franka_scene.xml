@@ -27,7 +27,8 @@
     constant: MuJoCo's mass-scaled default let a 30 N pinch push the pads 7 mm into a 0.2 kg cube and
     shoot it out; with this stiffness a pinched cube is penetrated by 0.3 mm.
   - finger pads: condim 4 (torsional friction) so a cube held off-centre does not spin in the grip;
-    friction 1.5 on the pads, 1.0 on cubes and table (MuJoCo takes the larger of the pair).
+    friction 1.5 on the pads, 1.0 on cubes and table. The pads have priority 1: a contact with a pad takes
+    the pad's stiffness, friction and condim (MuJoCo >= 4.1 has no solmix to weigh the pair's parameters).
   - the robot links carry gravcomp="1": the release disabled gravity on the Franka, which is what a
     real Panda's controller does too, so the position drives only track targets.
   - fingers: position actuators with kp 1000 (the release's 1e6 would need a far smaller timestep)
@@ -69,7 +70,7 @@
         <geom type="box" material="panda_dark"/>
         <position kp="1000" kv="20" forcerange="-30 30" ctrlrange="0 0.04"/>
         <default class="pad">
-          <geom material="pad" condim="4" friction="1.5 0.02 0.0001" solref="-50000 -300" solmix="1000"/>
+          <geom material="pad" condim="4" friction="1.5 0.02 0.0001" solref="-50000 -300" priority="1"/>
         </default>
       </default>
     </default>

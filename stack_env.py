@@ -190,7 +190,7 @@ class CpuPhysics:
     """C MuJoCo, `num_envs` copies of one model stepped on a persistent thread pool (mujoco.batch)."""
 
     def __init__(self, model: mujoco.MjModel, num_envs: int, substeps: int, nthread: int = 0):
-        from mujoco import batch as mj_batch  # noqa: PLC0415  (mujoco >= 4.0.1)
+        from mujoco import batch as mj_batch  # noqa: PLC0415
 
         self.model, self.num_envs, self.substeps = model, num_envs, substeps
         self.device = torch.device("cpu")
@@ -216,10 +216,17 @@ class CpuPhysics:
     def step(self, ctrl: torch.Tensor) -> torch.Tensor:
         self._ctrl[:] = ctrl.cpu().numpy()
         failed = np.zeros(self.num_envs, bool)
-        try:  # bare steps: the environment computes the poses it needs from qpos itself
-            self.batch.step(nstep=self.substeps)
-        except mujoco.batch.SimulationError as e:  # those sims kept their state; flag them
-            failed[np.asarray(e.ids)] = True
+        for _ in range(self.substeps):  # bare steps: the environment computes the poses it needs from qpos itself
+            # MuJoCo 4.1 crashes (segfault) when it steps a state that holds NaN or inf, so a sim whose state
+            # diverged is parked at the model's rest pose before the next substep and flagged.
+            bad = ~(np.isfinite(self._qpos).all(1) & np.isfinite(self._qvel).all(1))
+            if bad.any():
+                failed |= bad
+                self.batch.reset(np.flatnonzero(bad), stage=mujoco.mjtStage.mjSTAGE_NONE)
+            try:
+                self.batch.step(nstep=1)
+            except mujoco.batch.SimulationError as e:  # those sims kept their state; flag them
+                failed[np.asarray(e.ids)] = True
         self._refresh()
         # The scene disables MuJoCo's own auto-reset, so a diverged env keeps its NaN and shows here.
         # One comparison catches NaN (compares false), inf and absurd speeds alike.
