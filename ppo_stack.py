@@ -79,6 +79,10 @@ class Args:
     """write runs/<run>/last.pt every this many updates (also best.pt on improvement, final.pt at the end)"""
     resume: Optional[str] = None
     """continue from this checkpoint: model, optimiser, normalisers, curriculum, counters, RNG, envs"""
+    init_from: Optional[str] = None
+    """start a new run from this checkpoint's or policy export's weights and normalisers, at its stage, with its
+    settings as the defaults (any flag may change except the network's shape); a fresh optimiser at
+    --learning-rate, an empty success window, the step counter from 0"""
     # --- evaluation and plots ------------------------------------------------------------------
     eval: Optional[str] = None
     """evaluate this checkpoint (deterministic actions) instead of training"""
@@ -211,6 +215,8 @@ LAMBDA_FLAGS = {"grasp": "grasp_scale", "touching_table": "touching_table_scale"
 RESUME_MAY_CHANGE = ("total_timesteps", "save_interval", "torch_threads", "env_threads", "gamma", "learning_rate",
                      "lr_schedule", "kl_threshold", "ent_coef", "num_minibatches", "minibatch_size", "update_epochs",
                      *LAMBDA_FLAGS.values())
+# What --init-from must keep: what the network's shape (and its normalisers') depends on.
+INIT_MUST_KEEP = ("num_objects", "shapes", "random_orientation", "hidden", "normalize_obs", "normalize_value")
 EVAL_MAY_CHANGE = ("episodes", "eval_stages", "video", "seed", "torch_threads", "env_threads", "backend", "device")
 
 # One source of truth for defaults: a preset is the Args above with a few fields replaced.
@@ -303,8 +309,9 @@ def validate(args: Args) -> None:
         if args.minibatch_size is not None and not 1 <= args.minibatch_size <= h * args.num_envs:
             raise ValueError(f"--minibatch-size {args.minibatch_size}: must be from 1 to the rollout of H * num_envs = "
                              f"{h} * {args.num_envs} = {h * args.num_envs} samples (stage {stage})")
-    if args.eval is not None and args.resume is not None:
-        raise ValueError("--eval and --resume exclude each other")
+    given = [f"--{n.replace('_', '-')}" for n in ("resume", "eval", "init_from") if getattr(args, n) is not None]
+    if len(given) > 1:
+        raise ValueError(f"{' and '.join(given)} exclude each other: pass one checkpoint")
     if args.eval_stages is not None:
         allowed = range(1, args.num_objects + 1) if args.curriculum in STAGED_CURRICULA else [args.num_objects]
         bad = [s for s in args.eval_stages if s not in allowed]
@@ -387,10 +394,11 @@ class _Launch:
     preset: Optional[str] = None
     resume: Optional[str] = None
     eval: Optional[str] = None
+    init_from: Optional[str] = None
 
 
 def launch_flags(argv: list[str]) -> _Launch:
-    """--preset (checked; default cpu), --resume and --eval from argv, the other flags left alone."""
+    """--preset (checked; default cpu), --resume, --eval and --init-from from argv, the other flags left alone."""
     import tyro
 
     known = tyro.cli(_Launch, args=argv, return_unknown_args=True, add_help=False)[0]
@@ -404,15 +412,18 @@ def parse_args(argv: Optional[list[str]] = None) -> Args:
     (so a resumed run keeps its settings unless a flag overrides one)."""
     argv = list(sys.argv[1:] if argv is None else argv)
     known = launch_flags(argv)
-    checkpoint = known.resume or known.eval
+    given = [f for f, v in (("--resume", known.resume), ("--eval", known.eval), ("--init-from", known.init_from)) if v]
+    if len(given) > 1:
+        raise ValueError(f"{' and '.join(given)} exclude each other: pass one checkpoint")
+    checkpoint = known.resume or known.eval or known.init_from
+    flag = given[0] if given else None
     if checkpoint is not None and known.preset is not None:
-        raise ValueError("--preset cannot be combined with --resume/--eval: the checkpoint's settings are the defaults")
-    flag = "--resume" if known.resume else "--eval"
+        raise ValueError(f"--preset cannot be combined with {flag}: the checkpoint's settings are the defaults")
     if checkpoint is not None:
         ckpt = load_checkpoint(checkpoint, flag)
         if known.resume and ckpt.get("policy_only"):
             raise ValueError(f"--resume {checkpoint}: a policy-only export (no optimiser or environment state) "
-                             f"can be evaluated with --eval, not resumed")
+                             f"can be evaluated with --eval, or trained on with --init-from, not resumed")
         saved = ckpt["args"]
         saved = {k: v for k, v in saved.items() if k in {f.name for f in dataclasses.fields(Args)}}
         # a checkpoint from before a field existed trained with the value that field now names
@@ -422,9 +433,14 @@ def parse_args(argv: Optional[list[str]] = None) -> Args:
             if term in scales:
                 saved[field] = scales.pop(term)
         saved["reward_scales"] = scales
-        saved.update(resume=None, eval=None, video=None, eval_stages=None)
+        saved.update(resume=None, eval=None, init_from=None, video=None, eval_stages=None)
         if saved.get("hidden") is not None:
             saved["hidden"] = tuple(saved["hidden"])
+        if known.init_from:  # a new run: its own name, length and counters; it starts where the checkpoint stood
+            fresh = PRESETS[saved.get("preset", "cpu")]
+            saved.update(run_name=None, total_timesteps=fresh.total_timesteps, max_stage=None,
+                         start_stage=int(ckpt["curriculum"]["stage"]) if saved.get("curriculum") in STAGED_CURRICULA
+                         else None)
         defaults = Args(**saved)
     else:
         defaults = PRESETS[known.preset or "cpu"]
@@ -432,11 +448,16 @@ def parse_args(argv: Optional[list[str]] = None) -> Args:
 
     args = tyro.cli(Args, default=defaults, args=argv, description=__doc__.split("\n\n")[0])
     if checkpoint is not None:
-        changeable = RESUME_MAY_CHANGE if known.resume else EVAL_MAY_CHANGE
+        changeable = {"--resume": RESUME_MAY_CHANGE, "--eval": EVAL_MAY_CHANGE}.get(flag)
         for f in dataclasses.fields(Args):
             new, old = getattr(args, f.name), getattr(defaults, f.name)
-            if f.name not in changeable and f.name not in ("resume", "eval") and new != old:
-                name = f.name.replace("_", "-")
+            if f.name in ("resume", "eval", "init_from") or new == old:
+                continue
+            name = f.name.replace("_", "-")
+            if changeable is None and f.name in INIT_MUST_KEEP:
+                raise ValueError(f"--{name} {new}: --init-from {checkpoint} has a network for --{name} {old}, and "
+                                 f"--init-from keeps {', '.join('--' + c.replace('_', '-') for c in INIT_MUST_KEEP)}")
+            if changeable is not None and f.name not in changeable:
                 raise ValueError(f"--{name} {new}: {flag} {checkpoint} was run with --{name} {old}, and with {flag} "
                                  f"only {', '.join('--' + c.replace('_', '-') for c in changeable)} may be given")
     validate(args)
@@ -975,6 +996,8 @@ def make_run(args: Args, env_fn: EnvFn, rank: int, world: int, local_rank: int) 
         curriculum.load_state_dict(ckpt["curriculum"])
         run.global_step, run.update, run.elapsed = ckpt["global_step"], ckpt["update"], ckpt["elapsed"]
         run.best_score = tuple(ckpt["best_score"])
+    if args.init_from:  # weights and normalisers only (parse_args set the stage and kept the network's shape)
+        agent.load_state_dict(torch.load(args.init_from, map_location="cpu", weights_only=False)["agent"])
     set_stage(env, args, curriculum.stage)
     obs = restore_rank_state(ckpt, rank, world, env, device) if ckpt is not None else None
     run.obs = obs if obs is not None else env.reset(seed=env_seed + run.global_step)[0]
@@ -1097,6 +1120,7 @@ def start_banner(args: Args, run: Run, run_dir: Optional[Path], world: int) -> s
             f"{torch.get_num_threads()}, {world} process(es) | {args.num_envs} envs x H {h} = {per_update} "
             f"samples per update, {max(1, round(rollout / mb))} minibatches of ~{mb:,}, {args.update_epochs} epochs | "
             f"{'resuming at ' + format(run.global_step, ',') + ' steps, ' if run.global_step else ''}"
+            f"{'weights from ' + args.init_from + f', stage {run.curriculum.stage}, ' if args.init_from else ''}"
             f"{updates:,} updates to {run.global_step + updates * rollout:,} steps (--total-timesteps "
             f"{args.total_timesteps:,})")
 

@@ -574,6 +574,36 @@ def test_policy_export_is_small_evaluates_and_cannot_be_resumed(tmp_path, capsys
     assert all(torch.equal(v, out["agent"].state_dict()[k]) for k, v in saved["agent"].items())
 
 
+def test_init_from_starts_a_new_run_from_a_policys_weights_at_its_stage(tmp_path):
+    env_fn = fake_env_fn({1: 1.0, 2: 0.0, 3: 0.0})
+    out = train(tiny_args(tmp_path, num_envs=8, minibatch_size=32, total_timesteps=2 * 8 * 8), env_fn=env_fn)
+    policy = ppo_stack.export_policy(str(out["run_dir"] / "final.pt"), str(tmp_path / "stage2.pt"))
+    argv = ["--init-from", str(policy), "--run-name", "fine", "--total-timesteps", str(8 * 8), "--ent-coef", "0.01",
+            "--learning-rate", "1e-4", "--num-envs", "8"]
+    args = ppo_stack.parse_args(argv)
+    # the export's settings are the defaults; the run is new (own name, length), at the export's stage
+    assert (args.start_stage, args.run_name, args.total_timesteps, args.ent_coef) == (2, "fine", 64, 0.01)
+    assert (args.hidden, args.seed, args.horizon, args.runs_dir) == ((32, 32), 3, 8, str(tmp_path / "runs"))
+    run = ppo_stack.make_run(args, env_fn, 0, 1, 0)
+    saved = torch.load(policy, weights_only=False)["agent"]
+    assert all(torch.equal(v, run.agent.state_dict()[k]) for k, v in saved.items())  # weights and normalisers
+    assert run.optimizer.state_dict()["state"] == {} and run.optimizer.param_groups[0]["lr"] == 1e-4
+    assert (run.global_step, run.update, run.curriculum.stage, len(run.curriculum.successes)) == (0, 0, 2, 0)
+    fine = train(args, env_fn=env_fn)
+    assert [(r["global_step"], r["stage"]) for r in fine["history"]] == [(64, 2)]
+    assert not torch.equal(flat_state(fine["agent"]), flat_state(out["agent"]))  # it trained on
+    for extra, message in ((["--hidden", "16"], "--init-from .* keeps .*--hidden"),
+                           (["--num-objects", "2"], "network for --num-objects 3"),
+                           (["--resume", str(out["run_dir"] / "last.pt")], "--resume and --init-from exclude"),
+                           (["--preset", "paper"], "--preset cannot be combined with --init-from")):
+        with pytest.raises(ValueError, match=message):
+            ppo_stack.parse_args(argv + extra)
+    with pytest.raises(ValueError, match="--eval and --init-from exclude each other"):
+        ppo_stack.validate(dataclasses.replace(args, eval=str(policy)))
+    with pytest.raises(ValueError, match="--init-from .*does not exist"):
+        ppo_stack.parse_args(["--init-from", str(tmp_path / "none.pt")])
+
+
 def test_a_run_directory_holds_one_run(tmp_path):
     args = tiny_args(tmp_path, total_timesteps=8 * 8)
     train(args, env_fn=fake_env_fn())
