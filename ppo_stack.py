@@ -142,7 +142,10 @@ class Args:
     max_stage: Optional[int] = None
     """last stage of the staged curricula (default --num-objects; Table 4 trains up to 2 active objects)"""
     stage_threshold: float = 0.9
-    """advance S when the success over the last num_envs episodes of stage S reaches this (paper: 90 %)"""
+    """advance S when the success over the last --stage-window episodes of stage S reaches this (paper: 90 %)"""
+    stage_window: Optional[int] = None
+    """episodes in the stage's success window (None: num_envs, the release's rule; at 256 envs its standard error
+    is 0.024 at a success of 0.83, so such a policy can cross 0.9 by chance: README, Learning on a CPU)"""
     horizon: int = 150
     """horizon length H: rollout steps per env per update (paper Table A2: 150)"""
     episode_length: int = 150
@@ -211,10 +214,10 @@ LAMBDA_FLAGS = {"grasp": "grasp_scale", "touching_table": "touching_table_scale"
 # on a CPU); the value normaliser and the critic adapt to it as they do to any change of the return. So may the
 # learning rate and its schedule (a change restarts the optimiser's rate at --learning-rate; make_run), and the entropy
 # coefficient (a weight of the loss, like the KL target one of the step size), and how the update cuts each rollout
-# (minibatches, epochs): no state depends on them.
+# (minibatches, epochs): no state depends on them. A new success window keeps the last --stage-window recorded episodes.
 RESUME_MAY_CHANGE = ("total_timesteps", "save_interval", "torch_threads", "env_threads", "gamma", "learning_rate",
                      "lr_schedule", "kl_threshold", "ent_coef", "num_minibatches", "minibatch_size", "update_epochs",
-                     *LAMBDA_FLAGS.values())
+                     "stage_window", *LAMBDA_FLAGS.values())
 # What --init-from must keep: what the network's shape (and its normalisers') depends on.
 INIT_MUST_KEEP = ("num_objects", "shapes", "random_orientation", "hidden", "normalize_obs", "normalize_value")
 EVAL_MAY_CHANGE = ("episodes", "eval_stages", "video", "seed", "torch_threads", "env_threads", "backend", "device")
@@ -289,6 +292,8 @@ def validate(args: Args) -> None:
         raise ValueError(f"--clip-observations {args.clip_observations}: must be finite and > 0, or None (no clip)")
     if args.seed < 0:
         raise ValueError(f"--seed {args.seed}: must be >= 0")
+    if args.stage_window is not None and args.stage_window < 1:
+        raise ValueError(f"--stage-window {args.stage_window}: must be >= 1, or None (num_envs episodes)")
     if not 0.0 < args.stage_threshold <= 1.0:
         raise ValueError(f"--stage-threshold {args.stage_threshold}: must be in (0, 1]")
     if args.hidden is not None and (len(args.hidden) == 0 or min(args.hidden) < 1):
@@ -707,7 +712,7 @@ def ppo_update(model: nn.Module, optimizer: torch.optim.Optimizer, batch: dict[s
 # ----------------------------------------------------------------------------------------------
 class StageCurriculum:
     """Stage S = number of active objects. The success of each finished episode of stage S enters a window
-    of the last `window` (= num_envs) such episodes; S advances when the window is full and its mean reaches
+    of the last `window` (--stage-window, default num_envs) such episodes; S advances when the window is full and its mean reaches
     `threshold` (paper: 90 %). Episodes of an older stage still finishing after an advance are ignored.
     Checked once per update on statistics gathered from every rank, so all ranks advance together."""
 
@@ -978,7 +983,7 @@ def make_run(args: Args, env_fn: EnvFn, rank: int, world: int, local_rank: int) 
     # fused: one kernel for the whole parameter update (about 10 % of the update's time on 2 CPU cores)
     optimizer = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-8, fused=True)
     torch.manual_seed(args.seed + rank)  # per-rank action sampling from here on
-    curriculum = StageCurriculum(first_stage(args), last_stage(args), window=args.num_envs,
+    curriculum = StageCurriculum(first_stage(args), last_stage(args), window=args.stage_window or args.num_envs,
                                  threshold=args.stage_threshold, enabled=args.curriculum in STAGED_CURRICULA)
     # DDP averages the gradients over ranks and broadcasts rank 0's parameters now. The normalisers are buffers
     # that every rank updates with the same all-reduced statistics, so they need no broadcast.

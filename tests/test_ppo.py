@@ -604,6 +604,26 @@ def test_init_from_starts_a_new_run_from_a_policys_weights_at_its_stage(tmp_path
         ppo_stack.parse_args(["--init-from", str(tmp_path / "none.pt")])
 
 
+def test_stage_window_sets_how_many_episodes_decide_an_advance_and_may_change_on_resume(tmp_path):
+    env_fn = fake_env_fn({1: 1.0, 2: 0.0, 3: 0.0})
+    assert ppo_stack.make_run(tiny_args(tmp_path), env_fn, 0, 1, 0).curriculum.successes.maxlen == 4  # num_envs
+    # 8 envs finish 16, 24, 8, ... stage-1 successes in their updates (episodes of 3 steps, rollouts of 8 steps)
+    for window, advanced in ((16, [2, 2, 2]), (17, [1, 2, 2]), (41, [1, 1, 2])):
+        out = train(tiny_args(tmp_path, run_name=f"w{window}", num_envs=8, minibatch_size=32, stage_window=window,
+                              total_timesteps=3 * 8 * 8), env_fn=env_fn)
+        assert [r["next_stage"] for r in out["history"]] == advanced
+    half = train(tiny_args(tmp_path, run_name="half", num_envs=8, minibatch_size=32, stage_window=10 ** 6,
+                           total_timesteps=8 * 8), env_fn=env_fn)
+    assert half["curriculum"].stage == 1  # the window never fills
+    args = ppo_stack.parse_args(["--resume", str(half["run_dir"] / "last.pt"), "--stage-window", "8",
+                                 "--total-timesteps", str(2 * 8 * 8)])
+    run = ppo_stack.make_run(args, env_fn, 0, 1, 0)
+    assert run.curriculum.successes.maxlen == 8 and run.curriculum.full  # the last 8 recorded episodes
+    assert train(args, env_fn=env_fn)["curriculum"].stage == 2
+    with pytest.raises(ValueError, match="--stage-window 0: must be >= 1"):
+        ppo_stack.validate(tiny_args(tmp_path, stage_window=0))
+
+
 def test_a_run_directory_holds_one_run(tmp_path):
     args = tiny_args(tmp_path, total_timesteps=8 * 8)
     train(args, env_fn=fake_env_fn())
