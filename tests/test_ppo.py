@@ -592,6 +592,11 @@ def test_init_from_starts_a_new_run_from_a_policys_weights_at_its_stage(tmp_path
     fine = train(args, env_fn=env_fn)
     assert [(r["global_step"], r["stage"]) for r in fine["history"]] == [(64, 2)]
     assert not torch.equal(flat_state(fine["agent"]), flat_state(out["agent"]))  # it trained on
+    more = ppo_stack.parse_args(["--resume", str(fine["run_dir"] / "last.pt"), "--total-timesteps", str(2 * 8 * 8)])
+    assert more.init_from is None and more.start_stage == 2
+    train(more, env_fn=env_fn)
+    from plot import setting_changes
+    assert setting_changes(str(fine["run_dir"])) == []  # where the run began is not a change of its settings
     for extra, message in ((["--hidden", "16"], "--init-from .* keeps .*--hidden"),
                            (["--num-objects", "2"], "network for --num-objects 3"),
                            (["--resume", str(out["run_dir"] / "last.pt")], "--resume and --init-from exclude"),

@@ -18,8 +18,8 @@ from typing import Optional
 import numpy as np
 
 
-# Fields a resume may change that do not change what is learned.
-BOOKKEEPING = ("resume", "total_timesteps", "save_interval", "torch_threads", "env_threads")
+# Fields a resume may change (init_from: where a run began, cleared on resume) that do not change what is learned.
+BOOKKEEPING = ("resume", "init_from", "total_timesteps", "save_interval", "torch_threads", "env_threads")
 
 
 def _first_update(path: Path) -> Optional[tuple[int, dict]]:
