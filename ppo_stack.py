@@ -143,9 +143,9 @@ class Args:
     """last stage of the staged curricula (default --num-objects; Table 4 trains up to 2 active objects)"""
     stage_threshold: float = 0.9
     """advance S when the success over the last --stage-window episodes of stage S reaches this (paper: 90 %)"""
-    stage_window: Optional[int] = None
-    """episodes in the stage's success window (None: num_envs, the release's rule; at 256 envs its standard error
-    is 0.024 at a success of 0.83, so such a policy can cross 0.9 by chance: README, Learning on a CPU)"""
+    stage_window: Optional[int] = 2048
+    """episodes in the stage's success window; CPU preset 2048 (None: num_envs, the release's rule; at 256 envs its
+    standard error is 0.024 at a success of 0.83, and such a policy crossed 0.9 by chance: README, Learning on a CPU)"""
     horizon: int = 150
     """horizon length H: rollout steps per env per update (paper Table A2: 150)"""
     episode_length: int = 150
@@ -202,7 +202,7 @@ class Args:
 # Where the CPU preset (the Args defaults) departs from the release's configuration; each departure was
 # measured at CPU scale (README, Training: the CPU-default table). The paper preset puts the release's values back.
 RELEASE_VALUES = dict(gamma=0.99, grasp_scale=None, touching_table_scale=None, grip_scale=None,  # None: the paper's
-                      lr_schedule="fixed")
+                      lr_schedule="fixed", stage_window=None)
 # Behaviour of runs made before these fields existed (their checkpoints lack them).
 LEGACY_VALUES = dict(heights="resting", current_object="first_pending", clip_observations=None)
 # The reward lambdas that have flags of their own (the rest go through --reward-scales): term -> Args field.

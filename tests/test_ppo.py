@@ -119,7 +119,7 @@ def fake_env_fn(success_prob=None, success_length=3):
 def tiny_args(tmp_path, **kw) -> Args:
     base = dict(num_envs=4, horizon=8, episode_length=8, minibatch_size=16, update_epochs=2, hidden=(32, 32),
                 total_timesteps=2 * 8 * 4, runs_dir=str(tmp_path / "runs"), run_name="tiny", torch_threads=1,
-                env_threads=1, seed=3)
+                env_threads=1, seed=3, stage_window=None)
     base.update(kw)
     return Args(**base)
 
@@ -612,6 +612,7 @@ def test_init_from_starts_a_new_run_from_a_policys_weights_at_its_stage(tmp_path
 def test_stage_window_sets_how_many_episodes_decide_an_advance_and_may_change_on_resume(tmp_path):
     env_fn = fake_env_fn({1: 1.0, 2: 0.0, 3: 0.0})
     assert ppo_stack.make_run(tiny_args(tmp_path), env_fn, 0, 1, 0).curriculum.successes.maxlen == 4  # num_envs
+    assert ppo_stack.Args().stage_window == 2048 and ppo_stack.PRESETS["paper"].stage_window is None  # the release's
     # 8 envs finish 16, 24, 8, ... stage-1 successes in their updates (episodes of 3 steps, rollouts of 8 steps)
     for window, advanced in ((16, [2, 2, 2]), (17, [1, 2, 2]), (41, [1, 1, 2])):
         out = train(tiny_args(tmp_path, run_name=f"w{window}", num_envs=8, minibatch_size=32, stage_window=window,
