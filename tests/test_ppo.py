@@ -769,6 +769,7 @@ COMMITTED_POLICY = REPO / "checkpoints" / "cpu_permute_seed1.pt"
     ("cpu_kl16warm_seed1.pt", ("release", "release", 5.0, 50.0), True),  # then a KL target of 0.016
     ("cpu_ent20warm_seed1.pt", ("release", "release", 5.0, 50.0), True),  # then an entropy bonus of 0.02 (the best)
     ("cpu_g99advance_seed1.pt", ("release", "release", 5.0, 50.0), True),  # --init-from it, discount 0.99: stage 2
+    ("cpu_ap10advance_seed1.pt", ("release", "release", 5.0, 50.0), True),  # and action penalty 0.1: the best
 ])
 def test_committed_policy_loads_evaluates_and_still_reaches(name, settings, succeeds, capsys):
     policy = COMMITTED_POLICY.parent / name
@@ -781,7 +782,7 @@ def test_committed_policy_loads_evaluates_and_still_reaches(name, settings, succ
     assert ppo_stack.Args().clip_observations == 5.0 and ppo_stack.PRESETS["paper"].clip_observations == 5.0
     successes, episodes, length, ee_dist = ppo_stack.evaluate(args)[1]
     assert episodes == 8 and 1 <= length <= 150
-    if succeeds:  # the best (README: 0.47-0.84 of 500 episodes); untrained policies never succeed
+    if succeeds:  # the best (README: 0.47-0.87 of 500 episodes); untrained policies never succeed
         assert args.lr_schedule == "adaptive" and successes >= 1, successes
     else:  # trained: the hand ends at the cube (README: ~0.1 m at the episodes' ends); untrained policies ~0.6 m away
         assert ee_dist < 0.2, ee_dist
