@@ -446,6 +446,8 @@ def parse_args(argv: Optional[list[str]] = None) -> Args:
             saved.update(run_name=None, total_timesteps=fresh.total_timesteps, max_stage=None,
                          start_stage=int(ckpt["curriculum"]["stage"]) if saved.get("curriculum") in STAGED_CURRICULA
                          else None)
+            if "stage_window" not in ckpt["args"]:  # the stage rule is the new run's, not part of the policy's world
+                saved["stage_window"] = fresh.stage_window
         defaults = Args(**saved)
     else:
         defaults = PRESETS[known.preset or "cpu"]

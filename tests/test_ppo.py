@@ -605,6 +605,11 @@ def test_init_from_starts_a_new_run_from_a_policys_weights_at_its_stage(tmp_path
             ppo_stack.parse_args(argv + extra)
     with pytest.raises(ValueError, match="--eval and --init-from exclude each other"):
         ppo_stack.validate(dataclasses.replace(args, eval=str(policy)))
+    older = torch.load(policy, weights_only=False)
+    del older["args"]["stage_window"]  # an export from before the field: the new run gets the preset's window
+    torch.save(older, tmp_path / "older.pt")
+    assert ppo_stack.parse_args(["--init-from", str(tmp_path / "older.pt")]).stage_window == 2048
+    assert ppo_stack.parse_args(["--eval", str(tmp_path / "older.pt")]).stage_window is None  # as it trained
     with pytest.raises(ValueError, match="--init-from .*does not exist"):
         ppo_stack.parse_args(["--init-from", str(tmp_path / "none.pt")])
 
