@@ -218,6 +218,8 @@ LAMBDA_FLAGS = {"grasp": "grasp_scale", "touching_table": "touching_table_scale"
 RESUME_MAY_CHANGE = ("total_timesteps", "save_interval", "torch_threads", "env_threads", "gamma", "learning_rate",
                      "lr_schedule", "kl_threshold", "ent_coef", "num_minibatches", "minibatch_size", "update_epochs",
                      "stage_window", *LAMBDA_FLAGS.values())
+# The flags that name a checkpoint; at most one is given.
+CHECKPOINT_FLAGS = ("resume", "eval", "init_from")
 # What --init-from must keep: what the network's shape (and its normalisers') depends on.
 INIT_MUST_KEEP = ("num_objects", "shapes", "random_orientation", "hidden", "normalize_obs", "normalize_value")
 EVAL_MAY_CHANGE = ("episodes", "eval_stages", "video", "seed", "torch_threads", "env_threads", "backend", "device")
@@ -314,9 +316,7 @@ def validate(args: Args) -> None:
         if args.minibatch_size is not None and not 1 <= args.minibatch_size <= h * args.num_envs:
             raise ValueError(f"--minibatch-size {args.minibatch_size}: must be from 1 to the rollout of H * num_envs = "
                              f"{h} * {args.num_envs} = {h * args.num_envs} samples (stage {stage})")
-    given = [f"--{n.replace('_', '-')}" for n in ("resume", "eval", "init_from") if getattr(args, n) is not None]
-    if len(given) > 1:
-        raise ValueError(f"{' and '.join(given)} exclude each other: pass one checkpoint")
+    checkpoint_flag(args)
     if args.eval_stages is not None:
         allowed = range(1, args.num_objects + 1) if args.curriculum in STAGED_CURRICULA else [args.num_objects]
         bad = [s for s in args.eval_stages if s not in allowed]
@@ -331,6 +331,15 @@ def validate(args: Args) -> None:
             raise ValueError(f"--video {args.video}: must end in .mp4 or .gif, in a folder that exists")
     if args.plot is not None and not (os.path.isdir(args.plot) and list(Path(args.plot).glob("events.out.tfevents*"))):
         raise ValueError(f"--plot {args.plot}: not a run directory (no TensorBoard events in it)")
+
+
+def checkpoint_flag(args) -> Optional[str]:
+    """The one of --resume/--eval/--init-from that args (Args or _Launch) gives, or None; two are refused."""
+    given = [n for n in CHECKPOINT_FLAGS if getattr(args, n) is not None]
+    if len(given) > 1:
+        raise ValueError(f"{' and '.join('--' + n.replace('_', '-') for n in given)} exclude each other: pass one "
+                         f"checkpoint")
+    return given[0] if given else None
 
 
 def minibatch_for(args: Args, horizon: int) -> int:
@@ -417,11 +426,9 @@ def parse_args(argv: Optional[list[str]] = None) -> Args:
     (so a resumed run keeps its settings unless a flag overrides one)."""
     argv = list(sys.argv[1:] if argv is None else argv)
     known = launch_flags(argv)
-    given = [f for f, v in (("--resume", known.resume), ("--eval", known.eval), ("--init-from", known.init_from)) if v]
-    if len(given) > 1:
-        raise ValueError(f"{' and '.join(given)} exclude each other: pass one checkpoint")
-    checkpoint = known.resume or known.eval or known.init_from
-    flag = given[0] if given else None
+    given = checkpoint_flag(known)
+    checkpoint = getattr(known, given) if given else None
+    flag = "--" + given.replace("_", "-") if given else None
     if checkpoint is not None and known.preset is not None:
         raise ValueError(f"--preset cannot be combined with {flag}: the checkpoint's settings are the defaults")
     if checkpoint is not None:
@@ -438,7 +445,7 @@ def parse_args(argv: Optional[list[str]] = None) -> Args:
             if term in scales:
                 saved[field] = scales.pop(term)
         saved["reward_scales"] = scales
-        saved.update(resume=None, eval=None, init_from=None, video=None, eval_stages=None)
+        saved.update(dict.fromkeys(CHECKPOINT_FLAGS), video=None, eval_stages=None)
         if saved.get("hidden") is not None:
             saved["hidden"] = tuple(saved["hidden"])
         if known.init_from:  # a new run: its own name, length and counters; it starts where the checkpoint stood
@@ -458,7 +465,7 @@ def parse_args(argv: Optional[list[str]] = None) -> Args:
         changeable = {"--resume": RESUME_MAY_CHANGE, "--eval": EVAL_MAY_CHANGE}.get(flag)
         for f in dataclasses.fields(Args):
             new, old = getattr(args, f.name), getattr(defaults, f.name)
-            if f.name in ("resume", "eval", "init_from") or new == old:
+            if f.name in CHECKPOINT_FLAGS or new == old:
                 continue
             name = f.name.replace("_", "-")
             if changeable is None and f.name in INIT_MUST_KEEP:
