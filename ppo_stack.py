@@ -112,8 +112,7 @@ class Args:
     """lambda of the grip term (pads closed on the current object; not a term of the paper); CPU preset 5
     (None: 0, the paper's reward)"""
     box_to_goal_scale: Optional[float] = None
-    """lambda of the current object's distance to its goal (None: the paper's 5; README: 25 once the hand holds
-    the cube, not from the start)"""
+    """lambda of the current object's distance to its goal (None: the paper's 5)"""
     goal_achieved_scale: Optional[float] = None
     """lambda of the goal-achieved term, paid on the step that ends the episode in success (None: the paper's 150)"""
     reward_scales: dict[str, float] = dataclasses.field(default_factory=dict)
@@ -144,8 +143,8 @@ class Args:
     stage_threshold: float = 0.9
     """advance S when the success over the last --stage-window episodes of stage S reaches this (paper: 90 %)"""
     stage_window: Optional[int] = 2048
-    """episodes in the stage's success window; CPU preset 2048 (None: num_envs, the release's rule; at 256 envs its
-    standard error is 0.024 at a success of 0.83, and such a policy crossed 0.9 by chance: README, Learning on a CPU)"""
+    """episodes in the stage's success window; CPU preset 2048 (None: num_envs, the release's rule, which a 256-env
+    run can cross by chance: README, Learning on a CPU)"""
     horizon: int = 150
     """horizon length H: rollout steps per env per update (paper Table A2: 150)"""
     episode_length: int = 150
@@ -499,15 +498,9 @@ def all_gather_rows(x: torch.Tensor) -> torch.Tensor:
     """Concatenate every rank's [k_r, F] rows in rank order (k_r may differ between ranks)."""
     if not dist_on():
         return x
-    sizes = [torch.zeros(1, dtype=torch.long, device=x.device) for _ in range(world_size())]
-    dist.all_gather(sizes, torch.tensor([x.shape[0]], device=x.device))
-    k_max = max(int(s) for s in sizes)
-    padded = torch.zeros(k_max, *x.shape[1:], dtype=x.dtype, device=x.device)
-    padded[: x.shape[0]] = x
-    chunks = [torch.empty_like(padded) for _ in range(world_size())]
-    dist.all_gather(chunks, padded)
-    return torch.cat([c[: int(s)] for c, s in zip(chunks, sizes)])
-
+    parts = [None] * world_size()
+    dist.all_gather_object(parts, x.cpu())
+    return torch.cat(parts).to(x.device)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -1242,116 +1235,17 @@ def log_update(writer, record: dict, step: int) -> None:
             writer.add_scalar(tag, v, step)
 
 
-# ----------------------------------------------------------------------------------------------
-# Evaluation (paper Table 3 columns Acc. and Ep. L.)
-# ----------------------------------------------------------------------------------------------
-def evaluate(args: Args, env_fn: EnvFn = make_env) -> dict[int, tuple[int, int, float, float]]:
-    """Success and mean episode length of the deterministic policy at every number of active objects.
-    Returns {S: (successes, episodes, mean_length, mean final end-effector distance)}; the last printed line is for the checkpoint's stage."""
-    validate(args)
-    torch.set_num_threads(cpu_share(args.torch_threads))
-    if args.video is not None:
-        os.environ.setdefault("MUJOCO_GL", "egl")  # offscreen rendering on a headless machine
-    agent, env, trained_stage = load_policy(args, env_fn)
-    stages = range(1, args.num_objects + 1) if args.curriculum in STAGED_CURRICULA else [args.num_objects]
-    if args.eval_stages is not None:
-        stages = sorted(set(args.eval_stages))
-    frames: list[np.ndarray] = []
-    render = None
-    if args.video is not None:
-        import mujoco
-
-        tiles = min(4, env.num_envs)  # the first envs' episodes side by side, 2 x 2
-        size = 480 if tiles == 1 else 240
-        renderer = mujoco.Renderer(env.model, size, size)  # one renderer for the whole video
-        render = lambda i: env.render(env_id=i, camera="front", renderer=renderer)  # noqa: E731
-    results = {}
-    print(f"[eval] {args.eval}: {args.episodes} episodes per stage, trained up to stage {trained_stage}")
-    print(f"{'objects':>8}  {'success':>16}  {'mean_length':>11}  {'ee_to_object':>12}")
-    for stage in stages:
-        r = run_episodes(agent, env, args, stage, frames, render)
-        results[stage] = s, n, length, ee_dist = (int(r["success"].sum()), env.num_envs, float(r["length"].mean()),
-                                                  float(r["ee_to_object"].mean()))
-        print(f"{stage:>8}  {s / n:>6.2f} ({s:>3}/{n:<3})  {length:>11.1f}  {ee_dist:>10.3f} m")
-    if args.video is not None:
-        import imageio
-
-        if args.video.lower().endswith(".gif"):  # every other frame at 30 fps: real time, half the size
-            imageio.mimwrite(args.video, frames[::2], duration=1000 / 30, loop=0)
-        else:
-            imageio.mimwrite(args.video, frames, fps=60)  # the control rate
-        print(f"[eval] wrote {args.video} ({len(frames)} frames of envs 0-{min(4, args.episodes) - 1})")
-    s, n, length, _ = results[trained_stage if trained_stage in results else stages[-1]]
-    print(f"success_rate: {s / n:.2f} ({s}/{n}) mean_length: {length:.1f}")
-    return results
-
-
-def load_policy(args: Args, env_fn: EnvFn = make_env) -> tuple[Agent, object, int]:
-    """The --eval checkpoint's deterministic policy, an environment per episode built from its settings, and the
-    stage it trained up to."""
-    ckpt = load_checkpoint(args.eval, "--eval")
-    env = env_fn(args, num_envs=args.episodes, seed=args.seed, device=resolve_device(args, 0),
-                 nthread=cpu_share(args.env_threads))
-    agent = Agent(env.obs_dim, env.single_action_space, hidden=default_hidden(args),
-                  normalize_obs=args.normalize_obs, normalize_value=args.normalize_value).to(torch.device(env.device))
-    agent.load_state_dict(ckpt["agent"])
-    return agent.eval(), env, int(ckpt["curriculum"]["stage"])
-
-
-@torch.no_grad()
-def run_episodes(agent: Agent, env, args: Args, stage: int, frames: list,
-                 render: Optional[Callable[[int], np.ndarray]] = None,
-                 watch: Optional[Callable[[object, torch.Tensor], None]] = None) -> dict[str, torch.Tensor]:
-    """One episode per env at `stage` active objects, reset with seed args.seed + stage. Per env: success, length, the end-effector's distance to
-    the current object and that object's height over its resting height at the episode's end, and the goal.
-    With `render`, frames of the first (up to 4) envs, tiled 2 x 2, are appended until their episodes end
-    (an env that finished first shows its last frame). `watch(env, done)` is called before every step (tools that
-    follow the episodes, e.g. tools/success_by_height.py)."""
-    set_stage(env, args, stage)
-    obs, _ = env.reset(seed=args.seed + stage)
-    goal = env.goal.clone()
-    n = env.num_envs
-    done = torch.zeros(n, dtype=torch.bool, device=obs.device)
-    success, length, ee_dist, lift = (torch.zeros(n, device=obs.device) for _ in range(4))
-    shown = min(4, n) if render is not None else 0
-    last = [None] * shown
-    for _ in range(env.episode_length + 1):
-        if shown and not bool(done[:shown].all()):
-            last = [np.asarray(render(i)) if not done[i] else last[i] for i in range(shown)]
-            frames.append(last[0] if shown == 1 else tile(last))
-        if watch is not None:
-            watch(env, done)
-        action = agent.get_action_and_value(obs, deterministic=True)[0]
-        obs, _, terminated, truncated, infos = env.step(action)
-        new = (terminated | truncated) & ~done
-        success = torch.where(new, infos["episode"]["success"].float(), success)
-        length = torch.where(new, infos["episode"]["l"].float(), length)
-        ee_dist = torch.where(new, infos["episode"]["ee_to_object"].float(), ee_dist)
-        lift = torch.where(new, infos["episode"]["object_lift"].float(), lift)
-        done |= new
-        if bool(done.all()):
-            return {"success": success, "length": length, "ee_to_object": ee_dist, "object_lift": lift, "goal": goal}
-    raise RuntimeError(f"episodes did not end within the episode length {env.episode_length}")
-
-
-def tile(images: list[np.ndarray]) -> np.ndarray:
-    """Up to 4 equal images in a 2 x 2 grid (missing ones black)."""
-    blank = np.zeros_like(images[0])
-    images = images + [blank] * (4 - len(images))
-    return np.concatenate([np.concatenate(images[:2], 1), np.concatenate(images[2:], 1)], 0)
-
-
-def plot_run(run_dir: str, out: Optional[str] = None) -> Path:
-    """--plot: tools/plot.py beside this file draws the curves (it needs only the run's TensorBoard events)."""
+def load_tool(name: str, flag: str):
+    """tools/<name>.py beside this file: --eval runs tools/eval_policy.py, --plot tools/plot.py."""
     import importlib.util
 
-    path = Path(__file__).resolve().parent / "tools" / "plot.py"
+    path = Path(__file__).resolve().parent / "tools" / f"{name}.py"
     if not path.is_file():
-        raise ValueError(f"--plot {run_dir}: needs {path} (the checkout's tools folder)")
-    spec = importlib.util.spec_from_file_location("plot", path)
+        raise ValueError(f"{flag}: needs {path} (the checkout's tools folder)")
+    spec = importlib.util.spec_from_file_location(name, path)
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
-    return module.plot_run(run_dir, out)
+    return module
 
 
 def main(argv: Optional[list[str]] = None) -> None:
@@ -1361,13 +1255,14 @@ def main(argv: Optional[list[str]] = None) -> None:
             check_machine(args)  # before any work
         if args.plot is None and args.eval is None:
             check_run_dir(args)
+        tool = load_tool("plot", "--plot") if args.plot else load_tool("eval_policy", "--eval") if args.eval else None
     except ValueError as e:
         raise SystemExit(f"ppo_stack.py: error: {e}")
     if args.plot is not None:
-        print(f"[ppo] wrote {plot_run(args.plot)}")
+        print(f"[ppo] wrote {tool.plot_run(args.plot)}")
     elif args.eval is not None:
         try:
-            evaluate(args)
+            tool.evaluate(args)
         except KeyboardInterrupt:
             raise SystemExit("ppo_stack.py: evaluation interrupted; nothing was written")
     else:
@@ -1377,4 +1272,5 @@ def main(argv: Optional[list[str]] = None) -> None:
 
 
 if __name__ == "__main__":
+    sys.modules.setdefault("ppo_stack", sys.modules[__name__])  # the tools that --eval loads import this module
     main()

@@ -23,8 +23,10 @@ import pytest
 import torch
 
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
+sys.path[:0] = [str(REPO), str(REPO / "tools")]  # here too: the torchrun test's script imports this file
 
+import eval_policy  # noqa: E402  (tools/)
+import plot  # noqa: E402  (tools/)
 import ppo_stack  # noqa: E402
 import stack_env  # noqa: E402
 from ppo_stack import Agent, Args, PPOConfig, StageCurriculum, compute_gae, ppo_update, train  # noqa: E402
@@ -346,7 +348,7 @@ def test_eval_counts_one_episode_per_env_and_ends_with_summary_line(tmp_path, ca
     assert out["curriculum"].stage == 2
     args = ppo_stack.parse_args(["--eval", str(out["run_dir"] / "final.pt"), "--episodes", "10"])
     capsys.readouterr()
-    results = ppo_stack.evaluate(args, env_fn=env_fn)
+    results = eval_policy.evaluate(args, env_fn=env_fn)
     assert {k: v[:3] for k, v in results.items()} == {1: (10, 10, 3.0), 2: (0, 10, 8.0), 3: (0, 10, 8.0)}
     assert all(math.isfinite(v[3]) and v[3] >= 0 for v in results.values())  # distance at the episodes' ends
     lines = capsys.readouterr().out.strip().splitlines()
@@ -355,7 +357,7 @@ def test_eval_counts_one_episode_per_env_and_ends_with_summary_line(tmp_path, ca
 
 def test_plot_writes_png(tmp_path):
     out = train(tiny_args(tmp_path, total_timesteps=3 * 8 * 4), env_fn=fake_env_fn())
-    path = ppo_stack.plot_run(str(out["run_dir"]))
+    path = plot.plot_run(str(out["run_dir"]))
     assert path.exists() and path.stat().st_size > 10_000
 
 
@@ -379,7 +381,7 @@ def test_plot_of_a_run_whose_window_was_empty_after_an_advance(tmp_path):
                 env_fn=fake_env_fn({1: 1.0, 2: 0.0, 3: 0.0}))
     assert [r["stage"] for r in out["history"]][-1] == 2
     assert any(not math.isfinite(r["success_window"]) for r in out["history"])
-    assert ppo_stack.plot_run(str(out["run_dir"])).stat().st_size > 10_000
+    assert plot.plot_run(str(out["run_dir"])).stat().st_size > 10_000
 
 
 def flat_state(agent) -> torch.Tensor:
@@ -565,7 +567,7 @@ def test_policy_export_is_small_evaluates_and_cannot_be_resumed(tmp_path, capsys
     saved = torch.load(policy, weights_only=False)
     assert saved["policy_only"] and "optimizer" not in saved and "ranks" not in saved
     args = ppo_stack.parse_args(["--eval", str(policy), "--episodes", "6", "--eval-stages", "1"])
-    assert ppo_stack.evaluate(args, env_fn=env_fn)[1][:3] == (6, 6, 3.0)
+    assert eval_policy.evaluate(args, env_fn=env_fn)[1][:3] == (6, 6, 3.0)
     with pytest.raises(ValueError, match="policy-only"):
         ppo_stack.parse_args(["--resume", str(policy)])
     exported = ppo_stack.export_policy(str(out["run_dir"] / "final.pt"), str(tmp_path / "final_policy.pt"))
@@ -785,13 +787,27 @@ def test_committed_policy_loads_evaluates_and_still_reaches(name, settings, succ
     assert args.clip_observations is None  # all trained before the raw-observation clip was followed
     assert (ppo_stack.Args().heights, ppo_stack.Args().current_object) == ("release", "release")
     assert ppo_stack.Args().clip_observations == 5.0 and ppo_stack.PRESETS["paper"].clip_observations == 5.0
-    successes, episodes, length, ee_dist = ppo_stack.evaluate(args)[1]
+    successes, episodes, length, ee_dist = eval_policy.evaluate(args)[1]
     assert episodes == 8 and 1 <= length <= 150
     if succeeds:  # the best (README: 0.47-0.87 of 500 episodes); untrained policies never succeed
         assert args.lr_schedule == "adaptive" and successes >= 1, successes
     else:  # trained: the hand ends at the cube (README: ~0.1 m at the episodes' ends); untrained policies ~0.6 m away
         assert ee_dist < 0.2, ee_dist
     assert capsys.readouterr().out.strip().splitlines()[-1].startswith("success_rate: ")
+
+
+def test_eval_from_the_command_line_runs_the_tool_beside_the_trainer(tmp_path):
+    """python ppo_stack.py --eval: the trainer parses the flags and tools/eval_policy.py evaluates, sharing one
+    copy of the trainer's module (the one run as __main__)."""
+    policy = str(COMMITTED_POLICY.parent / "cpu_ap10advance_seed1.pt")
+    r = subprocess.run([sys.executable, str(REPO / "ppo_stack.py"), "--eval", policy, "--episodes", "2",
+                        "--eval-stages", "1", "--torch-threads", "1", "--env-threads", "1"], cwd=tmp_path,
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    lines = r.stdout.strip().splitlines()
+    assert lines[0].startswith(f"[eval] {policy}: 2 episodes per stage") and len(lines) == 4, r.stdout
+    assert lines[-1].startswith("success_rate: ") and lines[-1].split()[2].endswith("/2)"), lines[-1]
+    assert not any(tmp_path.iterdir())  # nothing written
 
 
 def test_failure_kinds_sort_the_failed_episodes():
@@ -848,7 +864,7 @@ def test_success_by_height_splits_the_eval_episodes(capsys):
     split, carry, kinds = out["bands"], out["carry"], out["kinds"]
     args = ppo_stack.parse_args(["--eval", policy, "--episodes", "8", "--eval-stages", "1", "--seed", "3"])
     assert sum(r["episodes"] for r in split) == sum(r["episodes"] for r in carry) == 8
-    successes = ppo_stack.evaluate(args)[1][0]
+    successes = eval_policy.evaluate(args)[1][0]
     assert sum(r["successes"] for r in split) == sum(r["successes"] for r in carry) == successes
     assert kinds["failed"] == 8 - successes == kinds["lifted"] + kinds["pushed"] + kinds["untouched"]
     with pytest.raises(ValueError, match="rising bands"):

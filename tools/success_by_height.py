@@ -28,6 +28,7 @@ import tyro
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the trainer beside this folder
 import ppo_stack as P  # noqa: E402
+import eval_policy as E  # noqa: E402  (beside this file)
 from stack_env import TABLE_TOP  # noqa: E402
 
 
@@ -65,7 +66,7 @@ LIFTED, PUSHED = 0.04, 0.05  # m: lifted off the table (a cube tipped onto a cor
 
 
 class Follow:
-    """watch(env, done) for ppo_stack.run_episodes: per env, over its episode, the current object's highest lift
+    """watch(env, done) for eval_policy.run_episodes: per env, over its episode, the current object's highest lift
     over its resting height, its largest horizontal shift from where it started, its lowest height, and the grip
     point's smallest distance to it."""
 
@@ -104,9 +105,9 @@ def main(split: Split) -> dict:
     args = P.parse_args(["--eval", split.checkpoint, "--episodes", str(split.episodes), "--eval-stages", "1",
                          "--seed", str(split.seed)])
     torch.set_num_threads(P.cpu_share(args.torch_threads))
-    agent, env, _ = P.load_policy(args)
+    agent, env, _ = E.load_policy(args)
     follow = Follow()
-    r = P.run_episodes(agent, env, args, 1, frames=[], watch=follow)  # as --eval runs stage 1
+    r = E.run_episodes(agent, env, args, 1, frames=[], watch=follow)  # as --eval runs stage 1
     height = r["goal"][:, 2] - (TABLE_TOP + env._h)  # stage 1: the goal is the active object's slot
     success = r["success"].cpu()
     by_height = by_band(height.cpu(), success, r["object_lift"].cpu(), split.bands)
