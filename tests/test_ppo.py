@@ -778,6 +778,7 @@ COMMITTED_POLICY = REPO / "checkpoints" / "cpu_permute_seed1.pt"
     ("cpu_g99advance_seed1.pt", ("release", "release", 5.0, 50.0), True),  # --init-from it, discount 0.99: stage 2
     ("cpu_ap10advance_seed1.pt", ("release", "release", 5.0, 50.0), True),  # and action penalty 0.1: stage 2
     ("cpu_ap10polish_seed1.pt", ("release", "release", 5.0, 50.0), True),  # --init-from it, kept on stage 1: the best
+    ("cpu_ap10advance_seed2.pt", ("release", "release", 5.0, 50.0), True),  # the action penalty's run, seed 2: stage 2
 ])
 def test_committed_policy_loads_evaluates_and_still_reaches(name, settings, succeeds, capsys):
     policy = COMMITTED_POLICY.parent / name
