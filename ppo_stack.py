@@ -111,6 +111,9 @@ class Args:
     grip_scale: Optional[float] = 5.0
     """lambda of the grip term (pads closed on the current object; not a term of the paper); CPU preset 5
     (None: 0, the paper's reward)"""
+    action_penalty_scale: Optional[float] = None
+    """lambda of the action penalty on the actions and the joints' distance from the start pose (None: the paper's
+    0.01; 0.1 made the stage-1 climb past 0.83 from a policy that grasps: README, Learning on a CPU)"""
     box_to_goal_scale: Optional[float] = None
     """lambda of the current object's distance to its goal (None: the paper's 5)"""
     goal_achieved_scale: Optional[float] = None
@@ -206,7 +209,8 @@ RELEASE_VALUES = dict(gamma=0.99, grasp_scale=None, touching_table_scale=None, g
 LEGACY_VALUES = dict(heights="resting", current_object="first_pending", clip_observations=None)
 # The reward lambdas that have flags of their own (the rest go through --reward-scales): term -> Args field.
 LAMBDA_FLAGS = {"grasp": "grasp_scale", "touching_table": "touching_table_scale", "grip": "grip_scale",
-                "box_to_goal": "box_to_goal_scale", "goal_achieved": "goal_achieved_scale"}
+                "action_penalty": "action_penalty_scale", "box_to_goal": "box_to_goal_scale",
+                "goal_achieved": "goal_achieved_scale"}
 
 # What may differ from the checkpoint's settings when a run is resumed or evaluated (the rest is the run's).
 # A flagged lambda, or the discount, may change on resume: the return from then on is the new one (README, Learning

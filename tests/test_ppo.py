@@ -668,7 +668,7 @@ def test_paper_preset_keeps_the_release_values():
     paper, cpu = ppo_stack.PRESETS["paper"], Args()
     # the release's (docs/reference.md: PPO, reward lambdas): discount 0.99, the paper's lambdas
     assert (paper.gamma, paper.grasp_scale, paper.touching_table_scale, paper.grip_scale, paper.box_to_goal_scale,
-            paper.reward_scales) == (0.99, None, None, None, None, {})
+            paper.action_penalty_scale, paper.reward_scales) == (0.99, None, None, None, None, None, {})
     differs = {f.name for f in dataclasses.fields(Args) if getattr(paper, f.name) != getattr(cpu, f.name)}
     assert differs == {"preset", "num_envs", "minibatch_size", "backend", "total_timesteps", *ppo_stack.RELEASE_VALUES}
 
@@ -679,6 +679,9 @@ def test_reward_lambdas_reach_the_environment():
     assert env.reward_scales["touching_table"] == 2.5 and env.reward_scales["ee_to_box"] == 10.0
     assert env.reward_scales["grasp"] == Args().grasp_scale == 5.0
     assert env.reward_scales["grip"] == Args().grip_scale == 5.0  # the CPU preset's addition
+    assert Args().action_penalty_scale is None and env.reward_scales["action_penalty"] == 0.01  # the paper's
+    env = ppo_stack.make_env(Args(action_penalty_scale=0.1), num_envs=1, seed=0, device="cpu", nthread=1)
+    assert env.reward_scales["action_penalty"] == 0.1
     assert Args().box_to_goal_scale is None and env.reward_scales["box_to_goal"] == 5.0  # the paper's
     env = ppo_stack.make_env(Args(box_to_goal_scale=25.0), num_envs=1, seed=0, device="cpu", nthread=1)
     assert env.reward_scales["box_to_goal"] == 25.0
@@ -787,6 +790,8 @@ def test_committed_policy_loads_evaluates_and_still_reaches(name, settings, succ
                                  "--seed", "3", "--torch-threads", "1", "--env-threads", "1"])
     assert (args.heights, args.current_object, args.grip_scale, args.box_to_goal_scale) == settings  # each keeps the settings it trained with
     assert args.clip_observations is None  # all trained before the raw-observation clip was followed
+    # the action penalty's lambda, set through --reward-scales before it had a flag, is read into the flag's field
+    assert (args.action_penalty_scale, args.reward_scales) == (0.1 if "ap10" in name else None, {})
     assert (ppo_stack.Args().heights, ppo_stack.Args().current_object) == ("release", "release")
     assert ppo_stack.Args().clip_observations == 5.0 and ppo_stack.PRESETS["paper"].clip_observations == 5.0
     successes, episodes, length, ee_dist = eval_policy.evaluate(args)[1]
