@@ -113,7 +113,7 @@ class Args:
     (None: 0, the paper's reward)"""
     action_penalty_scale: Optional[float] = None
     """lambda of the action penalty on the actions and the joints' distance from the start pose (None: the paper's
-    0.01; 0.1 made the stage-1 climb past 0.83 from a policy that grasps: README, Learning on a CPU)"""
+    0.01)"""
     box_to_goal_scale: Optional[float] = None
     """lambda of the current object's distance to its goal (None: the paper's 5)"""
     goal_achieved_scale: Optional[float] = None
