@@ -928,3 +928,51 @@ def test_stacker_failures_tells_a_blocked_base_from_a_fallen_tower():
     env.ever_placed[2, 0] = True
     blocked, fell = tool.blocked_and_fallen(env)
     assert blocked.tolist() == [False, True, False] and fell.tolist() == [False, False, True]
+
+
+def test_pace_floor_drive_model_matches_a_fine_integration():
+    """tools/pace_floor.py's closed form of the fastest rest-to-rest joint move, against integrating the
+    first-order drive in 1/6000 s steps: same stop time (to the control step) and distance (within 0.5 %)."""
+    import pace_floor as tool  # tools/ is on the path (conftest.py)
+    steps, reach = tool.drive_table(max_steps=30)
+    h, sub = tool.CONTROL_DT / 100, 100
+    for n in (1, 3, 8, 20):
+        q = u = peak = 0.0
+        taken = 0
+        for sign in (1.0, -1.0):
+            while True:
+                for _ in range(sub):
+                    u += sign * tool.TARGET_RATE * h
+                    q += (u - q) / tool.DRIVE_LAG * h
+                    peak = max(peak, q)  # where the joint stops (it moves back after, as the target does)
+                taken += 1
+                if (sign > 0 and taken >= n) or (sign < 0 and u <= q):
+                    break
+        i = int(np.searchsorted(steps, taken))
+        assert steps[i] == taken, (n, taken, steps[: i + 2])
+        assert abs(reach[i] - peak) <= 5e-3 * peak, (n, reach[i], peak)
+    # a move lasts as long as its slowest joint; no move costs nothing
+    dq = np.zeros((3, 7))
+    dq[1, 2], dq[2, 2], dq[2, 5] = 0.2, 0.2, -1.0
+    assert tool.joint_move_steps(dq, (steps, reach)).tolist() == [0, steps[np.searchsorted(reach, 0.2)],
+                                                                   steps[np.searchsorted(reach, 1.0)]]
+
+
+def test_pace_floor_inverse_kinematics_and_push_table():
+    """tools/pace_floor.py: the inverse kinematics puts the grip within 1 mm of a reachable point with the hand
+    pointing down; a rest-to-rest move is priced by the cheapest push, with a cruise where pushes fall short."""
+    import pace_floor as tool  # tools/ is on the path (conftest.py)
+    env = StackEnv(2, 3, seed=0)
+    env.reset()
+    goal = torch.tensor([[0.5, 0.1, 0.25], [0.6, -0.2, 0.19]])
+    q, err = tool.inverse_kinematics(env, goal)
+    assert (err < 1e-3).all(), err
+    kin = env.kinematics(torch.cat((q, torch.zeros(2, 2)), 1), jacobian=True)
+    assert (stack_env.pointing_down_error(kin["hand_rot"]) < 1e-2).all()
+    table = {"push_steps": np.array([1, 2]), "push_distance": np.array([0.01, 0.04]),
+             "push_speed": np.array([0.6, 1.2]), "brake_steps": np.array([1, 2]),
+             "brake_distance": np.array([0.005, 0.02])}
+    # 0.012 m: the 1-step push and its braking reach 0.015 (2 steps); 0.05 m: the 2-step push reaches 0.06
+    # (4 steps); 0.09 m: 4 steps plus 0.03 m at 1.2 m/s (1.5 steps), against 2 + 0.075 m at 0.6 m/s.
+    got = tool.move_steps(np.array([0.0, 0.012, 0.05, 0.09]), table)
+    assert np.allclose(got, [0.0, 2.0, 4.0, 5.5]), got

@@ -1,0 +1,226 @@
+"""How fast can any controller stack through the policy's interface? Floors on the episode length, from the arm.
+
+    python tools/pace_floor.py [--envs 128] [--episodes 2000] [--seed 0]
+
+The arm is driven as a policy drives it: 9 actions in [-1, 1] that move the joint position targets by at
+most 0.125 rad per control step (7.5 rad/s), position drives of stiffness 400 and damping 80 (the drive
+trails a moving target by damping / stiffness = 0.2 s) with the Panda's force limits. Two floors, each for
+the moves a pick-and-place must make from rest to rest (grip to the first object, object to its slot, slot
+to the next object, ...), plus one step to close the fingers and one to open them, the last object counted
+3 cm before its slot (the success tolerance):
+  joint  each joint's fastest rest-to-rest move between the postures that put the grip at the way points
+         (inverse kinematics, hand pointing down), under a first-order model of the drive with no inertia
+         and no force limit; a move lasts as long as its slowest joint. Optimistic in its model.
+  push   measured on the scene: from the reset poses, the targets move at the full rate along the joint
+         direction that moves the grip straight along a horizontal direction (the dominant joint at 1),
+         then the same backwards until the grip stops; a move of D metres costs the fewest push + braking
+         steps that cover it, with a cruise at the speed reached in between (medians over directions).
+Both leave out everything a real controller also needs (lifting clear of the other cubes, aligning the
+fingers, settling before a release), so they are floors, not a pace.
+"""
+
+from __future__ import annotations
+
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the environment beside this folder
+from stack_env import ACTION_SCALE, CONTROL_DT, SUCCESS_TOL, StackEnv  # noqa: E402
+from stacker import _rot_z  # noqa: E402
+
+CLOSE_STEPS, OPEN_STEPS = 1, 1  # the finger targets move 1.25 cm per step: one step closes on a cube
+TARGET_RATE = ACTION_SCALE  # rad/s: an arm joint's target moves at most 7.5 * dt per step (speed scale 1)
+DRIVE_LAG = 80.0 / 400.0  # s: damping / stiffness of the arm's position drives (franka_scene.xml)
+GRASP_ABOVE = 0.006  # m: the grip point's height above an object's centre when it closes (the stacker's)
+
+
+@dataclass
+class Args:
+    envs: int = 128
+    """reset poses and directions measured (one per environment)"""
+    episodes: int = 2000
+    """episodes drawn from the reset distribution for the floor"""
+    seed: int = 0
+
+
+# ---------------------------------------------------------------------------------------------------
+# The joint floor
+# ---------------------------------------------------------------------------------------------------
+def drive_table(max_steps: int = 80) -> tuple[np.ndarray, np.ndarray]:
+    """One joint under a first-order drive (q' = (target - q) / DRIVE_LAG, from rest) whose target runs
+    forward at TARGET_RATE for n control steps, then backwards at the same rate until the joint stops.
+    Returns the whole control steps each such move takes, and the farthest distance (rad) covered within
+    that many steps.
+
+    Closed form, with R the rate, T the lag and t1 the forward time: the joint trails the target by
+    e1 = R T (1 - exp(-t1 / T)) when the target turns; the lag then closes as e(s) = (e1 + R T) exp(-s / T) - R T,
+    so the joint stops (e = 0) after s* = T ln(2 - exp(-t1 / T)), at the target's position R (t1 - s*).
+    """
+    R, T = TARGET_RATE, DRIVE_LAG
+    t1 = np.arange(1, max_steps + 1) * CONTROL_DT
+    s_stop = T * np.log(2 - np.exp(-t1 / T))
+    steps = np.arange(1, max_steps + 1) + np.ceil(s_stop / CONTROL_DT - 1e-9).astype(int)
+    reach = R * (t1 - s_stop)
+    order = np.argsort(steps, kind="stable")
+    return steps[order], np.maximum.accumulate(reach[order])
+
+
+def joint_move_steps(dq: np.ndarray, table: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+    """Rest-to-rest steps of joint moves dq [M, 7]: the slowest joint's fastest move."""
+    steps, reach = table
+    a = np.abs(dq)
+    if a.max(initial=0.0) > reach[-1]:
+        raise ValueError(f"a joint move of {a.max():.2f} rad is beyond the table's {reach[-1]:.2f} rad")
+    return np.where(a < 1e-6, 0, steps[np.searchsorted(reach, a)]).max(1)
+
+
+def inverse_kinematics(env: StackEnv, grip: torch.Tensor, iters: int = 300) -> tuple[torch.Tensor, torch.Tensor]:
+    """Arm postures [M, 7] that put the grip point at `grip` [M, 3] with the hand pointing down at the home
+    pose's yaw (damped least squares from the home pose, within the joint limits); and the position error."""
+    q = env.q_home.expand(len(grip), 9).clone()
+    R = env.kinematics(q, jacobian=True)["hand_rot"]
+    R_goal = _rot_z(torch.atan2(R[:, 1, 0], R[:, 0, 0])) @ torch.diag(torch.tensor([1.0, -1.0, -1.0]))
+    for _ in range(iters):
+        kin = env.kinematics(q, jacobian=True)
+        err = torch.cat((grip - kin["grip"], 0.5 * torch.linalg.cross(kin["hand_rot"], R_goal, dim=1).sum(2)), 1)
+        J = kin["jac"]
+        dq = (J.transpose(1, 2) @ torch.linalg.solve(J @ J.transpose(1, 2) + 1e-4 * torch.eye(6), err[..., None])).squeeze(-1)
+        q[:, :7] = torch.minimum(torch.maximum(q[:, :7] + dq, env.q_low[:7]), env.q_high[:7])
+    return q[:, :7], (grip - env.kinematics(q)["grip"]).norm(dim=1)
+
+
+def way_points(env: StackEnv, objects: int) -> list[torch.Tensor]:
+    """Each environment's grip way points as reset: [object 0, slot 0, object 1, slot 1, ...], the grip at
+    GRASP_ABOVE over the centres, the last slot's point moved SUCCESS_TOL towards its object (success
+    counts from there)."""
+    st = env._read_state()
+    ordered = st["obj_pos"].gather(1, env.order[..., None].expand(-1, -1, 3))
+    slots = env._slots()
+    up = torch.tensor([0.0, 0.0, GRASP_ABOVE])
+    points = []
+    for k in range(objects):
+        pick, place = ordered[:, k] + up, slots[:, k] + up
+        if k == objects - 1:
+            d = pick - place
+            place = place + d * (SUCCESS_TOL / d.norm(dim=1, keepdim=True).clamp(min=SUCCESS_TOL))
+        points += [pick, place]
+    return points
+
+
+def joint_floors(env: StackEnv, objects: int) -> tuple[np.ndarray, float]:
+    """The joint floor of each environment's first episode, and the largest inverse-kinematics error (m)."""
+    table = drive_table()
+    q_prev = env._read_state()["q"][:, :7]
+    floor, worst = np.zeros(env.num_envs), 0.0
+    for i, point in enumerate(way_points(env, objects)):
+        q, err = inverse_kinematics(env, point)
+        worst = max(worst, float(err.max()))
+        fingers = CLOSE_STEPS if i % 2 == 0 else (OPEN_STEPS if i < 2 * objects - 1 else 0)
+        floor += joint_move_steps((q - q_prev).numpy(), table) + fingers
+        q_prev = q
+    return floor, worst
+
+
+# ---------------------------------------------------------------------------------------------------
+# The push floor
+# ---------------------------------------------------------------------------------------------------
+def _push(env: StackEnv, d: torch.Tensor, sign: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """One control step of the full-rate push along the horizontal directions d [N, 3]; returns the grip's
+    position and velocity after it, each projected on d."""
+    st = env._read_state()
+    jac = env.kinematics(st["q"], jacobian=True)["jac"]
+    twist = torch.cat((d, torch.zeros_like(d)), 1)[..., None]
+    dq = (jac.transpose(1, 2) @ torch.linalg.solve(jac @ jac.transpose(1, 2) + 0.05 ** 2 * torch.eye(6), twist)).squeeze(-1)
+    env.step(torch.cat((sign * dq / dq.abs().amax(1, keepdim=True), torch.zeros(len(d), 2)), 1))
+    st = env._read_state()
+    kin = env.kinematics(st["q"], jacobian=True)
+    return (kin["grip"] * d).sum(1), ((kin["jac"] @ st["dq"][:, :7, None]).squeeze(-1)[:, :3] * d).sum(1)
+
+
+def move_table(envs: int, seed: int, max_push: int = 20, max_brake: int = 30) -> dict[str, np.ndarray]:
+    """For n = 1..max_push steps of push from rest: the median push distance, and the median steps and
+    distance of the full-rate braking that follows it (over `envs` reset poses and directions)."""
+    push_d, push_v, brake_n, brake_d = [], [], [], []
+    for n in range(1, max_push + 1):
+        env = StackEnv(envs, 3, seed, episode_length=10 ** 6)
+        env.reset()
+        g = torch.Generator().manual_seed(seed)
+        angle = 2 * np.pi * torch.rand(envs, generator=g)
+        d = torch.stack((torch.cos(angle), torch.sin(angle), torch.zeros(envs)), 1)
+        x0 = (env.kinematics(env._read_state()["q"])["grip"] * d).sum(1)
+        for _ in range(n):
+            x, v = _push(env, d, 1.0)
+        x_push, v_push = x - x0, v
+        stop_n = torch.full((envs,), float(max_brake))
+        stop_x = torch.full((envs,), float("nan"))
+        for t in range(1, max_brake + 1):
+            x, v = _push(env, d, -1.0)
+            new = stop_x.isnan() & (v <= 0)
+            stop_n = torch.where(new, float(t), stop_n)
+            stop_x = torch.where(new, x - x0 - x_push, stop_x)
+        if stop_x.isnan().any():
+            raise RuntimeError(f"{int(stop_x.isnan().sum())} pushes of {n} steps did not stop in {max_brake} steps")
+        push_d.append(float(x_push.median()))
+        push_v.append(float(v_push.median()))
+        brake_n.append(float(stop_n.median()))
+        brake_d.append(float(stop_x.median()))
+    return {"push_steps": np.arange(1, max_push + 1), "push_distance": np.array(push_d), "push_speed": np.array(push_v),
+            "brake_steps": np.array(brake_n), "brake_distance": np.array(brake_d)}
+
+
+def move_steps(distance: np.ndarray, table: dict[str, np.ndarray]) -> np.ndarray:
+    """Fewest steps for rest-to-rest moves of `distance` metres [M]: push n steps then brake, with a cruise at
+    the speed reached in between where push and braking alone fall short (a straight push from one pose
+    leaves the workspace after ~15 steps, so long moves are priced at the speeds measured before that)."""
+    reach = table["push_distance"] + table["brake_distance"]  # [n]
+    steps = table["push_steps"] + table["brake_steps"]
+    d = np.asarray(distance, dtype=float)[:, None]
+    cruise = np.clip(d - reach, 0.0, None) / table["push_speed"] * 60.0  # steps at the speed reached; 60 Hz
+    return np.where(d[:, 0] <= 0, 0.0, (steps + cruise).min(1))
+
+
+def push_floors(env: StackEnv, objects: int, table: dict[str, np.ndarray]) -> np.ndarray:
+    """The push floor of each environment's first episode (as reset)."""
+    at = env.kinematics(env._read_state()["q"])["grip"]
+    floor = np.zeros(env.num_envs)
+    for i, point in enumerate(way_points(env, objects)):
+        fingers = CLOSE_STEPS if i % 2 == 0 else (OPEN_STEPS if i < 2 * objects - 1 else 0)
+        floor += move_steps((point - at).norm(dim=1).numpy(), table) + fingers
+        at = point
+    return floor
+
+
+def main() -> None:
+    import tyro
+
+    args = tyro.cli(Args)
+    for name in ("envs", "episodes"):
+        if getattr(args, name) < 1:
+            raise SystemExit(f"pace_floor.py: error: --{name} {getattr(args, name)}: must be >= 1")
+    torch.set_num_threads(1)
+    steps, reach = drive_table()
+    print("joint: one joint's fastest rest-to-rest move of " + ", ".join(
+        f"{x} rad in {steps[np.searchsorted(reach, x)]} steps" for x in (0.2, 0.5, 1.0, 2.0)))
+    table = move_table(args.envs, args.seed)
+    print("push: steps of push | distance (m) | then braking: steps, distance (m)   (medians)")
+    for n in (4, 8, 12, 15, 20):
+        print(f"{n:>25} | {table['push_distance'][n - 1]:>12.3f} | {table['brake_steps'][n - 1]:>6.0f}, "
+              f"{table['brake_distance'][n - 1]:.3f}")
+    print("push: rest-to-rest moves of " + ", ".join(
+        f"{d} m in {move_steps(np.array([d]), table)[0]:.0f} steps" for d in (0.1, 0.2, 0.3, 0.5)))
+    for objects, length in ((3, 150), (2, 100), (1, 150)):
+        env = StackEnv(args.episodes, 3, args.seed + 1, episode_length=length, active_objects=objects)
+        env.reset()
+        joint, ik_err = joint_floors(env, objects)
+        for name, f in (("joint", joint), ("push", push_floors(env, objects, table))):
+            print(f"{objects} object(s), {length} steps, {name} floor: mean {f.mean():.1f}, 90th percentile "
+                  f"{np.quantile(f, 0.9):.0f}; episodes whose floor fits: {(f <= length).mean():.2f}"
+                  + (f" (inverse kinematics within {ik_err * 1000:.1f} mm)" if name == "joint" else ""))
+
+
+if __name__ == "__main__":
+    main()
