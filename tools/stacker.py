@@ -2,7 +2,7 @@
 interface, the proof that the world of stack_env.py is solvable and that its success detection is right;
 and the environment's command line:
 
-    python stack_env.py demo --episodes 100 [--num-objects 3] [--episode-length 150] [--video stack.mp4]
+    python stack_env.py demo --episodes 100 [--num-objects 3] [--episode-length 400] [--video stack.mp4]
     python stack_env.py bench [--num-envs 64 256 1024]      # env steps/s against the bare physics rate
 
 (`python tools/stacker.py demo|bench` is the same.) The tests and the tools import ScriptedStacker and
@@ -212,7 +212,9 @@ class Demo:
     episodes: int = 100
     num_objects: int = 3
     num_envs: int = 25
-    episode_length: int = 150
+    episode_length: int = 400
+    """the stacker builds a 3-cube tower in ~300 steps; within the paper's 150 it builds none (README, "How fast
+    could any controller be here?")"""
     shapes: Literal["cubes", "tetrominoes"] = "cubes"
     """object shapes (the trainer's --shapes)"""
     seed: int = 0
