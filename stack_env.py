@@ -215,20 +215,22 @@ class CpuPhysics:
 
     def step(self, ctrl: torch.Tensor) -> torch.Tensor:
         self._ctrl[:] = ctrl.cpu().numpy()
-        failed = np.zeros(self.num_envs, bool)
-        for _ in range(self.substeps):  # bare steps: the environment computes the poses it needs from qpos itself
-            # MuJoCo 4.1 crashes (segfault) when it steps a state that holds NaN or inf, so a sim whose state
-            # diverged is parked at the model's rest pose before the next substep and flagged.
-            bad = ~(np.isfinite(self._qpos).all(1) & np.isfinite(self._qvel).all(1))
-            if bad.any():
-                failed |= bad
-                self.batch.reset(np.flatnonzero(bad), stage=mujoco.mjtStage.mjSTAGE_NONE)
-            try:
-                self.batch.step(nstep=1)
-            except mujoco.batch.SimulationError as e:  # those sims kept their state; flag them
-                failed[np.asarray(e.ids)] = True
+        # MuJoCo 4.1 crashes (segfault) when it steps a state that holds NaN or inf. A state written from
+        # outside is checked here, and a sim that holds one is parked at the model's rest pose and flagged.
+        # Within the call, rollout stops stepping a sim as soon as its warning counters rise (a diverging
+        # step warns), so a diverged state is never stepped; those sims are flagged too. (The counters do
+        # not rise in normal stepping; a reset clears them.)
+        failed = ~(np.isfinite(self._qpos).all(1) & np.isfinite(self._qvel).all(1))
+        if failed.any():
+            self.batch.reset(np.flatnonzero(failed), stage=mujoco.mjtStage.mjSTAGE_NONE)
+        warnings = self.batch.warning[..., 1].sum(1)
+        try:
+            self.batch.rollout(self.substeps, record=())  # bare steps: the environment computes poses from qpos
+        except mujoco.batch.SimulationError as e:  # those sims kept their state; flag them
+            failed[np.asarray(e.ids)] = True
+        failed |= self.batch.warning[..., 1].sum(1) != warnings
         self._refresh()
-        # The scene disables MuJoCo's own auto-reset, so a diverged env keeps its NaN and shows here.
+        # The scene disables MuJoCo's own auto-reset, so a diverged env keeps its state and shows here.
         # One comparison catches NaN (compares false), inf and absurd speeds alike.
         ok = (self.qvel.abs().amax(1) <= MAX_QVEL) & (self.qpos.abs().amax(1) < math.inf)
         return ~ok | torch.from_numpy(failed)

@@ -593,6 +593,8 @@ def test_set_active_objects_takes_effect_at_the_next_reset():
 def _inject(env, how, i):
     if how == "qvel":
         env.physics._qvel[i, 3] = np.nan
+    elif how == "diverge":  # finite but absurd speeds: the state turns NaN within the control step's substeps
+        env.physics._qvel[i] = 1e8 * np.linspace(-0.5, 0.5, env.model.nv)
     else:  # NaN position of an object, written through the physics seam
         qpos = env.physics._qpos[i].copy()
         qpos[obj_adr(env.model, 0)] = np.nan
@@ -628,6 +630,12 @@ def test_bug_nan_in_the_first_step_of_an_episode_is_detected(how):
     """Was broken: MuJoCo's own auto-reset (mjWARN_BADQVEL/BADQPOS resets the MjData to qpos0) hides the
     divergence from CpuPhysics.step, whose clock check needs time_before > 0; see the report."""
     _check_recovery(how, steps_before=0)
+
+
+def test_a_sim_that_diverges_within_a_step_is_flagged_and_never_stepped_diverged():
+    """A state that turns NaN between substeps: MuJoCo 4.1 crashes the process when it steps one (stepping
+    the 4 substeps in one plain call does, on this state), so CpuPhysics must stop that sim within the call."""
+    _check_recovery("diverge", steps_before=2)
 
 
 # ---------------------------------------------------------------------------------------------------
