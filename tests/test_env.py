@@ -30,6 +30,7 @@ REPO = Path(__file__).resolve().parents[1]
 STACKER_EPISODE_LENGTH = 400
 STACKER_TOWER_THRESHOLD = 0.5
 STACKER_SINGLE_THRESHOLD = 0.8
+STACKER_TETROMINO_THRESHOLD = 0.5
 
 # docs/reference.md numbers
 Q_HOME = np.array([0.1, 0.348, -0.103, -1.95, 0.0, 2.26, 0.785398, 0.024, 0.024])
@@ -657,6 +658,10 @@ def first_episodes(env):
             final = infos["final_obs"][i]
             pos = final[OBJ0:OBJ0 + 13 * env.num_objects].reshape(-1, 13)[:, :3]
             goal = final[-4:-1]
+            if env.shape == "tetrominoes":  # the release's rule: every piece over the goal, each higher than the last
+                assert ((pos[:, :2] - goal[:2]).abs() <= TOL).all(), f"env {i}: a piece is off the goal"
+                assert (pos[:, 2].sort().values.diff() > 0.01).all(), f"env {i}: the pieces are not stacked"
+                continue
             for k in range(int(infos["episode"]["stage"][i])):
                 slot = goal + torch.tensor([0.0, 0.0, k * SLOT_H])
                 assert ((pos - slot).abs() <= TOL).all(1).any(), f"env {i}: no object in slot {k}"
@@ -677,6 +682,15 @@ def test_stacker_three_cube_tower():
     success, length = first_episodes(env)
     print(f"3-cube tower: success {success.mean():.2f}, lengths {length.tolist()}")
     assert success.mean() >= STACKER_TOWER_THRESHOLD, (success.tolist(), length.tolist())
+
+
+def test_stacker_tetromino_tower():
+    """L, T and I pieces stacked under the release's tetromino rule: the pads close where the piece has no foot
+    or stem beside the bar (ScriptedStacker.TETROMINO_GRASP), and each piece is let go resting on the one below."""
+    env = StackEnv(8, 3, seed=0, shape="tetrominoes", episode_length=STACKER_EPISODE_LENGTH)
+    success, length = first_episodes(env)
+    print(f"tetromino tower: success {success.mean():.2f}, lengths {length.tolist()}")
+    assert success.mean() >= STACKER_TETROMINO_THRESHOLD, (success.tolist(), length.tolist())
 
 
 class _FixedOutcomeEnv:

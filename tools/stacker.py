@@ -23,7 +23,8 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the environment beside this folder
-from stack_env import ACTION_SCALE, CONTROL_DT, TABLE_TOP, StackEnv  # noqa: E402
+from stack_env import (ACTION_SCALE, CONTROL_DT, TABLE_TOP, TETROMINO_ORDER, TETROMINO_UNIT, StackEnv,  # noqa: E402
+                       quat_rotate)
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -49,6 +50,14 @@ class ScriptedStacker:
     HOVER = 0.05  # m above an object before descending
     FUNNEL = 3.0  # m of height per m of horizontal error on the way down to a grasp or a slot
     CARRY_Z = TABLE_TOP + 0.12  # carried object's centre clears the cubes on the table
+    TOWER_RADIUS = 0.1  # m from the goal within which the pads may touch the tower (a piece's half-length + a finger)
+    OPEN = 0.075  # m between the fingers before retreating from a placed object: wide open (0.08), since a piece
+    # that turned in the grip is wider across the pads than it is square (a 10 degree I is 6.3 cm across)
+    PAD_CLEARANCE = 0.025  # m of grip height over a top that clears it (the pads reach 1.25 cm below the grip)
+    # Where the pads close on each tetromino, from its centroid in its own frame (units of its unit cube), the
+    # fingers closing along the piece's y: on the long bar, clear of the foot (L) or the stem (T) that a pad
+    # would land on at the centroid (pads 0.5 units wide, fingers open 1.06 units either side of the grip).
+    TETROMINO_GRASP = {"L": (-0.25, -0.25), "T": (-1.0, -0.25), "I": (0.0, 0.0)}
 
     def __init__(self, env: StackEnv):
         self.env, dev = env, env.device
@@ -58,6 +67,9 @@ class ScriptedStacker:
         self.yaw = torch.zeros(env.num_envs, device=dev)
         self.hold_at = torch.zeros(env.num_envs, 3, device=dev)
         self.grip_to_object = torch.zeros(env.num_envs, 3, device=dev)
+        grasp = [self.TETROMINO_GRASP[TETROMINO_ORDER[i % 3]] if env.shape == "tetrominoes" else (0.0, 0.0)
+                 for i in range(env.num_objects)]
+        self.grasp_offset = TETROMINO_UNIT * torch.tensor([(u, v, 0.0) for u, v in grasp], device=dev)  # [K, 3]
 
     def reset(self, done: torch.Tensor | None = None) -> None:
         mask = torch.ones_like(self.phase, dtype=torch.bool) if done is None else done
@@ -71,6 +83,7 @@ class ScriptedStacker:
         k = self.k.clamp(max=env.num_objects - 1)
         obj_id = env.order[rows, k]
         obj = st["obj_pos"][rows, obj_id]
+        grasp_at = obj + quat_rotate(st["obj_quat"][rows, obj_id], self.grasp_offset[obj_id])  # where the pads close
         slot = env._slots()[rows, k]
         kin = env.kinematics(st["q"], jacobian=True)
         grip, R, jac = kin["grip"], kin["hand_rot"], kin["jac"]
@@ -86,12 +99,23 @@ class ScriptedStacker:
             z = torch.minimum(z_goal + self.FUNNEL * (xy_err - 0.003).clamp(min=0), z_top)
             return torch.cat((xy_goal, z[:, None]), 1)
 
+        # Where the object is let go: over the slot, resting on the object below it (the release's goal height
+        # is 1.3 cm above a resting cube's centre, 2.4 cm above a tetromino's); the first at its slot, which
+        # may be in the air in stage 1.
+        below = st["obj_pos"][rows, env.order[rows, (k - 1).clamp(min=0)]]
+        seat = torch.cat((slot[:, :2], torch.where(k > 0, below[:, 2] + 2 * env._h, slot[:, 2])[:, None]), 1)
+        # Leaving the tower, the pads stay above its top until they are clear of its footprint (long pieces)
+        near_tower = (k > 0) & ((grip[:, :2] - env.goal[:, :2]).norm(dim=1) < self.TOWER_RADIUS) & (
+            (grasp_at[:, :2] - env.goal[:, :2]).norm(dim=1) >= self.TOWER_RADIUS)
+        over_tower = torch.where(near_tower, slot[:, 2] - env._h + self.PAD_CLEARANCE, -math.inf)
+        approach = funnel(grasp_at[:, :2], grasp_at[:, 2] + 0.006, grasp_at[:, 2] + self.HOVER)
+        approach[:, 2] = torch.maximum(approach[:, 2], over_tower)
         way = {
-            self.APPROACH: funnel(obj[:, :2], obj[:, 2] + 0.006, obj[:, 2] + self.HOVER),
-            self.CLOSE: obj + 0.006 * up,
+            self.APPROACH: approach,
+            self.CLOSE: grasp_at + 0.006 * up,
             self.LIFT: torch.cat((self.hold_at[:, :2], carry_z[:, None]), 1),
-            self.CARRY: funnel(slot[:, :2] + self.grip_to_object[:, :2], slot[:, 2] + self.grip_to_object[:, 2] + 0.004, carry_z),
-            self.LOWER: slot + self.grip_to_object + 0.004 * up,
+            self.CARRY: funnel(seat[:, :2] + self.grip_to_object[:, :2], seat[:, 2] + self.grip_to_object[:, 2] + 0.004, carry_z),
+            self.LOWER: seat + self.grip_to_object + 0.004 * up,
             self.RELEASE: self.hold_at,
             self.RETREAT: torch.cat((self.hold_at[:, :2], carry_z[:, None] + 0.03), 1),
             self.DONE: self.hold_at,
@@ -112,13 +136,13 @@ class ScriptedStacker:
         nxt = torch.where((ph == self.LIFT) & clear, self.CARRY, nxt)
         nxt = torch.where((ph == self.CARRY) & near(0.006, 0.01), self.LOWER, nxt)
         nxt = torch.where((ph == self.LOWER) & ((near(0.005, 0.005) & slow) | (self.timer > 8)), self.RELEASE, nxt)
-        nxt = torch.where((ph == self.RELEASE) & (fingers > 2 * env._h + 0.012), self.RETREAT, nxt)
+        nxt = torch.where((ph == self.RELEASE) & (fingers > self.OPEN), self.RETREAT, nxt)
         retreated = (ph == self.RETREAT) & (grip[:, 2] > obj[:, 2] + env._h + 0.025)
         last = self.k + 1 >= env.active_objects
         nxt = torch.where(retreated & last, self.DONE, nxt)
         nxt = torch.where(retreated & ~last, self.APPROACH, nxt)
         self.k = torch.where(retreated & ~last, self.k + 1, self.k)
-        dropped = ((ph == self.LIFT) | (ph == self.CARRY) | (ph == self.LOWER)) & ((obj - grip).norm(dim=1) > 0.05)
+        dropped = ((ph == self.LIFT) | (ph == self.CARRY) | (ph == self.LOWER)) & ((grasp_at - grip).norm(dim=1) > 0.05)
         nxt = torch.where(dropped, self.APPROACH, nxt)  # go back for it
         grasped = (nxt == self.LIFT) & (ph == self.CLOSE)
         self.grip_to_object = torch.where(grasped[:, None], grip - obj, self.grip_to_object)
