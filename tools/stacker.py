@@ -100,10 +100,13 @@ class ScriptedStacker:
             return torch.cat((xy_goal, z[:, None]), 1)
 
         # Where the object is let go: over the slot, resting on the object below it (the release's goal height
-        # is 1.3 cm above a resting cube's centre, 2.4 cm above a tetromino's); the first at its slot, which
-        # may be in the air in stage 1.
+        # is 1.3 cm above a resting cube's centre, 2.4 cm above a tetromino's), a first tetromino on the table
+        # (one that pivoted in the grip is set down level rather than dropped); a single active object is held
+        # at its slot, which may be in the air.
         below = st["obj_pos"][rows, env.order[rows, (k - 1).clamp(min=0)]]
-        seat = torch.cat((slot[:, :2], torch.where(k > 0, below[:, 2] + 2 * env._h, slot[:, 2])[:, None]), 1)
+        set_down = (env.active_objects > 1) & (env.shape == "tetrominoes")  # for cubes a 1.3 cm drop did better
+        on_table = torch.where(set_down, TABLE_TOP + env._h, slot[:, 2])
+        seat = torch.cat((slot[:, :2], torch.where(k > 0, below[:, 2] + 2 * env._h, on_table)[:, None]), 1)
         # Leaving the tower, the pads stay above its top until they are clear of its footprint (long pieces)
         near_tower = (k > 0) & ((grip[:, :2] - env.goal[:, :2]).norm(dim=1) < self.TOWER_RADIUS) & (
             (grasp_at[:, :2] - env.goal[:, :2]).norm(dim=1) >= self.TOWER_RADIUS)
