@@ -51,8 +51,6 @@ class ScriptedStacker:
     FUNNEL = 3.0  # m of height per m of horizontal error on the way down to a grasp or a slot
     CARRY_Z = TABLE_TOP + 0.12  # carried object's centre clears the cubes on the table
     TOWER_RADIUS = 0.1  # m from the goal within which the pads may touch the tower (a piece's half-length + a finger)
-    OPEN = 0.075  # m between the fingers before retreating from a placed object: wide open (0.08), since a piece
-    # that turned in the grip is wider across the pads than it is square (a 10 degree I is 6.3 cm across)
     PAD_CLEARANCE = 0.025  # m of grip height over a top that clears it (the pads reach 1.25 cm below the grip)
     # Where the pads close on each tetromino, from its centroid in its own frame (units of its unit cube), the
     # fingers closing along the piece's y: on the long bar, clear of the foot (L) or the stem (T) that a pad
@@ -139,7 +137,7 @@ class ScriptedStacker:
         nxt = torch.where((ph == self.LIFT) & clear, self.CARRY, nxt)
         nxt = torch.where((ph == self.CARRY) & near(0.006, 0.01), self.LOWER, nxt)
         nxt = torch.where((ph == self.LOWER) & ((near(0.005, 0.005) & slow) | (self.timer > 8)), self.RELEASE, nxt)
-        nxt = torch.where((ph == self.RELEASE) & (fingers > self.OPEN), self.RETREAT, nxt)
+        nxt = torch.where((ph == self.RELEASE) & (fingers > 2 * env._h + 0.012), self.RETREAT, nxt)
         retreated = (ph == self.RETREAT) & (grip[:, 2] > obj[:, 2] + env._h + 0.025)
         last = self.k + 1 >= env.active_objects
         nxt = torch.where(retreated & last, self.DONE, nxt)
