@@ -110,6 +110,11 @@ def _check_choice(name, value, allowed):
 # ---------------------------------------------------------------------------------------------------
 # 2. The model
 # ---------------------------------------------------------------------------------------------------
+def tetromino_of(i: int) -> str:
+    """The tetromino that object i is (the scene's pieces repeat L, T, I)."""
+    return TETROMINO_ORDER[i % len(TETROMINO_ORDER)]
+
+
 def object_half_height(shape: str) -> float:
     return CUBE_SIZE / 2 if shape == "cubes" else TETROMINO_UNIT / 2
 
@@ -136,7 +141,7 @@ def build_model(num_objects: int = 3, shape: str = "cubes") -> mujoco.MjModel:
             body.add_geom(name=f"object{i}", default=object_class, type=mujoco.mjtGeom.mjGEOM_BOX,
                           size=[h, h, h], rgba=OBJECT_COLORS[i])
         else:
-            piece = TETROMINO_ORDER[i % 3]
+            piece = tetromino_of(i)
             for j, (u, v) in enumerate(TETROMINOES[piece]):
                 cu, cv = np.mean(TETROMINOES[piece], axis=0)  # body origin at the centroid
                 body.add_geom(name=f"object{i}_{j}", default=object_class, type=mujoco.mjtGeom.mjGEOM_BOX,

@@ -29,13 +29,20 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the environment beside this folder
-from stack_env import ACTION_SCALE, CONTROL_DT, SUCCESS_TOL, StackEnv  # noqa: E402
-from stacker import _rot_z  # noqa: E402
+from stack_env import ACTION_SCALE, CONTROL_DT, SUCCESS_TOL, StackEnv, build_model  # noqa: E402
+from stacker import ScriptedStacker, damped_least_squares, hand_down, rotation_error  # noqa: E402
 
 CLOSE_STEPS, OPEN_STEPS = 1, 1  # the finger targets move 1.25 cm per step: one step closes on a cube
 TARGET_RATE = ACTION_SCALE  # rad/s: an arm joint's target moves at most 7.5 * dt per step (speed scale 1)
-DRIVE_LAG = 80.0 / 400.0  # s: damping / stiffness of the arm's position drives (franka_scene.xml)
-GRASP_ABOVE = 0.006  # m: the grip point's height above an object's centre when it closes (the stacker's)
+_arm = build_model().actuator("joint1")
+DRIVE_LAG = float(-_arm.biasprm[2] / _arm.gainprm[0])  # s: damping / stiffness of the arm's position drives
+GRASP_ABOVE = ScriptedStacker.GRASP_ABOVE  # m: the grip point above an object's centre when it closes
+
+
+def finger_steps(i: int, objects: int) -> int:
+    """Steps of finger motion after way point i (see way_points): closing at each object, opening at each slot
+    but the last (the episode ends there, the object still held)."""
+    return CLOSE_STEPS if i % 2 == 0 else (OPEN_STEPS if i < 2 * objects - 1 else 0)
 
 
 @dataclass
@@ -83,12 +90,11 @@ def inverse_kinematics(env: StackEnv, grip: torch.Tensor, iters: int = 300) -> t
     pose's yaw (damped least squares from the home pose, within the joint limits); and the position error."""
     q = env.q_home.expand(len(grip), 9).clone()
     R = env.kinematics(q, jacobian=True)["hand_rot"]
-    R_goal = _rot_z(torch.atan2(R[:, 1, 0], R[:, 0, 0])) @ torch.diag(torch.tensor([1.0, -1.0, -1.0]))
+    R_goal = hand_down(torch.atan2(R[:, 1, 0], R[:, 0, 0]))
     for _ in range(iters):
         kin = env.kinematics(q, jacobian=True)
-        err = torch.cat((grip - kin["grip"], 0.5 * torch.linalg.cross(kin["hand_rot"], R_goal, dim=1).sum(2)), 1)
-        J = kin["jac"]
-        dq = (J.transpose(1, 2) @ torch.linalg.solve(J @ J.transpose(1, 2) + 1e-4 * torch.eye(6), err[..., None])).squeeze(-1)
+        err = torch.cat((grip - kin["grip"], rotation_error(kin["hand_rot"], R_goal)), 1)
+        dq = damped_least_squares(kin["jac"], err, damping=0.01)
         q[:, :7] = torch.minimum(torch.maximum(q[:, :7] + dq, env.q_low[:7]), env.q_high[:7])
     return q[:, :7], (grip - env.kinematics(q)["grip"]).norm(dim=1)
 
@@ -119,8 +125,7 @@ def joint_floors(env: StackEnv, objects: int) -> tuple[np.ndarray, float]:
     for i, point in enumerate(way_points(env, objects)):
         q, err = inverse_kinematics(env, point)
         worst = max(worst, float(err.max()))
-        fingers = CLOSE_STEPS if i % 2 == 0 else (OPEN_STEPS if i < 2 * objects - 1 else 0)
-        floor += joint_move_steps((q - q_prev).numpy(), table) + fingers
+        floor += joint_move_steps((q - q_prev).numpy(), table) + finger_steps(i, objects)
         q_prev = q
     return floor, worst
 
@@ -133,8 +138,7 @@ def _push(env: StackEnv, d: torch.Tensor, sign: float) -> tuple[torch.Tensor, to
     position and velocity after it, each projected on d."""
     st = env._read_state()
     jac = env.kinematics(st["q"], jacobian=True)["jac"]
-    twist = torch.cat((d, torch.zeros_like(d)), 1)[..., None]
-    dq = (jac.transpose(1, 2) @ torch.linalg.solve(jac @ jac.transpose(1, 2) + 0.05 ** 2 * torch.eye(6), twist)).squeeze(-1)
+    dq = damped_least_squares(jac, torch.cat((d, torch.zeros_like(d)), 1))
     env.step(torch.cat((sign * dq / dq.abs().amax(1, keepdim=True), torch.zeros(len(d), 2)), 1))
     st = env._read_state()
     kin = env.kinematics(st["q"], jacobian=True)
@@ -145,13 +149,14 @@ def move_table(envs: int, seed: int, max_push: int = 20, max_brake: int = 30) ->
     """For n = 1..max_push steps of push from rest: the median push distance, and the median steps and
     distance of the full-rate braking that follows it (over `envs` reset poses and directions)."""
     push_d, push_v, brake_n, brake_d = [], [], [], []
+    env = StackEnv(envs, 3, seed, episode_length=10 ** 6)
+    env.reset()
+    start = env.state_dict()
+    angle = 2 * np.pi * torch.rand(envs, generator=torch.Generator().manual_seed(seed))
+    d = torch.stack((torch.cos(angle), torch.sin(angle), torch.zeros(envs)), 1)
+    x0 = (env.kinematics(env._read_state()["q"])["grip"] * d).sum(1)
     for n in range(1, max_push + 1):
-        env = StackEnv(envs, 3, seed, episode_length=10 ** 6)
-        env.reset()
-        g = torch.Generator().manual_seed(seed)
-        angle = 2 * np.pi * torch.rand(envs, generator=g)
-        d = torch.stack((torch.cos(angle), torch.sin(angle), torch.zeros(envs)), 1)
-        x0 = (env.kinematics(env._read_state()["q"])["grip"] * d).sum(1)
+        env.load_state_dict(start)  # every push from the same reset poses
         for _ in range(n):
             x, v = _push(env, d, 1.0)
         x_push, v_push = x - x0, v
@@ -179,7 +184,7 @@ def move_steps(distance: np.ndarray, table: dict[str, np.ndarray]) -> np.ndarray
     reach = table["push_distance"] + table["brake_distance"]  # [n]
     steps = table["push_steps"] + table["brake_steps"]
     d = np.asarray(distance, dtype=float)[:, None]
-    cruise = np.clip(d - reach, 0.0, None) / table["push_speed"] * 60.0  # steps at the speed reached; 60 Hz
+    cruise = np.clip(d - reach, 0.0, None) / table["push_speed"] / CONTROL_DT  # steps at the speed reached
     return np.where(d[:, 0] <= 0, 0.0, (steps + cruise).min(1))
 
 
@@ -188,8 +193,7 @@ def push_floors(env: StackEnv, objects: int, table: dict[str, np.ndarray]) -> np
     at = env.kinematics(env._read_state()["q"])["grip"]
     floor = np.zeros(env.num_envs)
     for i, point in enumerate(way_points(env, objects)):
-        fingers = CLOSE_STEPS if i % 2 == 0 else (OPEN_STEPS if i < 2 * objects - 1 else 0)
-        floor += move_steps((point - at).norm(dim=1).numpy(), table) + fingers
+        floor += move_steps((point - at).norm(dim=1).numpy(), table) + finger_steps(i, objects)
         at = point
     return floor
 

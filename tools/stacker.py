@@ -23,8 +23,8 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the environment beside this folder
-from stack_env import (ACTION_SCALE, CONTROL_DT, TABLE_TOP, TETROMINO_ORDER, TETROMINO_UNIT, StackEnv,  # noqa: E402
-                       quat_rotate)
+from stack_env import (ACTION_SCALE, CONTROL_DT, TABLE_TOP, TETROMINO_UNIT, StackEnv, quat_rotate,  # noqa: E402
+                       tetromino_of)
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -33,6 +33,22 @@ from stack_env import (ACTION_SCALE, CONTROL_DT, TABLE_TOP, TETROMINO_ORDER, TET
 def _rot_z(a: torch.Tensor) -> torch.Tensor:
     c, s, o, i = torch.cos(a), torch.sin(a), torch.zeros_like(a), torch.ones_like(a)
     return torch.stack((c, -s, o, s, c, o, o, o, i), -1).reshape(a.shape + (3, 3))
+
+
+def hand_down(yaw: torch.Tensor) -> torch.Tensor:
+    """The hand's rotation pointing down at `yaw` [N] -> [N, 3, 3]."""
+    return _rot_z(yaw) @ torch.diag(torch.tensor([1.0, -1.0, -1.0], device=yaw.device))
+
+
+def rotation_error(R: torch.Tensor, R_goal: torch.Tensor) -> torch.Tensor:
+    """Small-angle rotation vector [N, 3] that turns R towards R_goal (both [N, 3, 3])."""
+    return 0.5 * torch.linalg.cross(R, R_goal, dim=1).sum(2)
+
+
+def damped_least_squares(jac: torch.Tensor, twist: torch.Tensor, damping: float = 0.05) -> torch.Tensor:
+    """Joint velocities [N, 7] for a grip twist [N, 6] through the Jacobian [N, 6, 7]: J^T (J J^T + d^2 I)^-1 x."""
+    JJt = jac @ jac.transpose(1, 2) + damping ** 2 * torch.eye(6, device=jac.device)
+    return (jac.transpose(1, 2) @ torch.linalg.solve(JJt, twist[..., None])).squeeze(-1)
 
 
 class ScriptedStacker:
@@ -48,6 +64,7 @@ class ScriptedStacker:
     GAIN = 3.0  # the drives then close a grip error with a time constant of damping / (stiffness * gain)
     MAX_ERROR = 0.08  # m of grip error acted on at once: caps the speed at ~ 5 * GAIN * MAX_ERROR m/s
     HOVER = 0.05  # m above an object before descending
+    GRASP_ABOVE = 0.006  # m of the grip point above the grasp point (the object's centre for cubes) as it closes
     FUNNEL = 3.0  # m of height per m of horizontal error on the way down to a grasp or a slot
     CARRY_Z = TABLE_TOP + 0.12  # carried object's centre clears the cubes on the table
     TOWER_RADIUS = 0.1  # m from the goal within which the pads may touch the tower (a piece's half-length + a finger)
@@ -65,7 +82,7 @@ class ScriptedStacker:
         self.yaw = torch.zeros(env.num_envs, device=dev)
         self.hold_at = torch.zeros(env.num_envs, 3, device=dev)
         self.grip_to_object = torch.zeros(env.num_envs, 3, device=dev)
-        grasp = [self.TETROMINO_GRASP[TETROMINO_ORDER[i % 3]] if env.shape == "tetrominoes" else (0.0, 0.0)
+        grasp = [self.TETROMINO_GRASP[tetromino_of(i)] if env.shape == "tetrominoes" else (0.0, 0.0)
                  for i in range(env.num_objects)]
         self.grasp_offset = TETROMINO_UNIT * torch.tensor([(u, v, 0.0) for u, v in grasp], device=dev)  # [K, 3]
 
@@ -109,11 +126,11 @@ class ScriptedStacker:
         near_tower = (k > 0) & ((grip[:, :2] - env.goal[:, :2]).norm(dim=1) < self.TOWER_RADIUS) & (
             (grasp_at[:, :2] - env.goal[:, :2]).norm(dim=1) >= self.TOWER_RADIUS)
         over_tower = torch.where(near_tower, slot[:, 2] - env._h + self.PAD_CLEARANCE, -math.inf)
-        approach = funnel(grasp_at[:, :2], grasp_at[:, 2] + 0.006, grasp_at[:, 2] + self.HOVER)
+        approach = funnel(grasp_at[:, :2], grasp_at[:, 2] + self.GRASP_ABOVE, grasp_at[:, 2] + self.HOVER)
         approach[:, 2] = torch.maximum(approach[:, 2], over_tower)
         way = {
             self.APPROACH: approach,
-            self.CLOSE: grasp_at + 0.006 * up,
+            self.CLOSE: grasp_at + self.GRASP_ABOVE * up,
             self.LIFT: torch.cat((self.hold_at[:, :2], carry_z[:, None]), 1),
             self.CARRY: funnel(seat[:, :2] + self.grip_to_object[:, :2], seat[:, 2] + self.grip_to_object[:, 2] + 0.004, carry_z),
             self.LOWER: seat + self.grip_to_object + 0.004 * up,
@@ -159,8 +176,7 @@ class ScriptedStacker:
         yaw_goal = obj_yaw + period * torch.round((hand_yaw - obj_yaw) / period)
         aim = self.phase == self.APPROACH
         self.yaw = torch.where(aim, yaw_goal, torch.where(changed, hand_yaw, self.yaw))
-        R_des = _rot_z(self.yaw) @ torch.diag(torch.tensor([1.0, -1.0, -1.0], device=env.device))
-        rot_err = 0.5 * torch.linalg.cross(R, R_des, dim=1).sum(2)
+        rot_err = rotation_error(R, hand_down(self.yaw))
 
         closed = (self.phase >= self.CLOSE) & (self.phase <= self.LOWER)
         finger_goal = torch.where(closed, 0.0, 0.04)[:, None].expand(N, 2)
@@ -172,9 +188,7 @@ class ScriptedStacker:
         """Damped least squares from the grip error (capped) and the rotation error to joint targets, and the
         actions that move the policy's joint targets there."""
         err = grip_error * (cls.MAX_ERROR / grip_error.norm(dim=1, keepdim=True).clamp(min=cls.MAX_ERROR))
-        dx = cls.GAIN * torch.cat((err, rot_error), 1)[..., None]
-        JJt = jac @ jac.transpose(1, 2) + 0.05 ** 2 * torch.eye(6, device=env.device)
-        dq = (jac.transpose(1, 2) @ torch.linalg.solve(JJt, dx)).squeeze(-1)
+        dq = damped_least_squares(jac, cls.GAIN * torch.cat((err, rot_error), 1))
         q_goal = torch.cat((q[:, :7] + dq, finger_goal), 1)
         return ((q_goal - env.targets) / (env._speed * CONTROL_DT * ACTION_SCALE)).clamp(-1.0, 1.0)
 
