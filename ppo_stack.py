@@ -188,7 +188,10 @@ class Args:
     ent_coef: float = PPOConfig.ent_coef
     """entropy coefficient"""
     init_logstd: float = 0.0
-    """initial log standard deviation of the Gaussian policy (the release: 0, i.e. std 1)"""
+    """initial log standard deviation of the Gaussian policy (the release: 0, i.e. std 1); with --init-from, a
+    value other than the policy's own run's replaces its learned log-std in every action dimension"""
+    separate_critic: bool = False
+    """the critic on a trunk of its own (rl_games separate=True); the release shares one trunk"""
     bounds_loss_coef: float = PPOConfig.bounds_loss_coef
     """penalty on action means outside [-1.1, 1.1] (rl_games bounds_loss_coef)"""
     max_grad_norm: float = PPOConfig.max_grad_norm
@@ -206,7 +209,7 @@ class Args:
 RELEASE_VALUES = dict(gamma=0.99, grasp_scale=None, touching_table_scale=None, grip_scale=None,  # None: the paper's
                       lr_schedule="fixed", stage_window=None)
 # Behaviour of runs made before these fields existed (their checkpoints lack them).
-LEGACY_VALUES = dict(heights="resting", current_object="first_pending", clip_observations=None)
+LEGACY_VALUES = dict(heights="resting", current_object="first_pending", clip_observations=None, separate_critic=False)
 # The reward lambdas that have flags of their own (the rest go through --reward-scales): term -> Args field.
 LAMBDA_FLAGS = {"grasp": "grasp_scale", "touching_table": "touching_table_scale", "grip": "grip_scale",
                 "action_penalty": "action_penalty_scale", "box_to_goal": "box_to_goal_scale",
@@ -224,7 +227,8 @@ RESUME_MAY_CHANGE = ("total_timesteps", "save_interval", "torch_threads", "env_t
 # The flags that name a checkpoint; at most one is given.
 CHECKPOINT_FLAGS = ("resume", "eval", "init_from")
 # What --init-from must keep: what the network's shape (and its normalisers') depends on.
-INIT_MUST_KEEP = ("num_objects", "shapes", "random_orientation", "hidden", "normalize_obs", "normalize_value")
+INIT_MUST_KEEP = ("num_objects", "shapes", "random_orientation", "hidden", "normalize_obs", "normalize_value",
+                  "separate_critic")
 EVAL_MAY_CHANGE = ("episodes", "eval_stages", "video", "seed", "torch_threads", "env_threads", "backend", "device")
 
 # One source of truth for defaults: a preset is the Args above with a few fields replaced.
@@ -378,6 +382,12 @@ def default_hidden(args: Args) -> tuple[int, ...]:
     if args.hidden is not None:
         return tuple(args.hidden)
     return (256,) * (4 if args.shapes == "tetrominoes" else 3)  # paper: one more layer for tetrominoes
+
+
+def make_agent(args: Args, env) -> "Agent":
+    return Agent(env.obs_dim, env.single_action_space, hidden=default_hidden(args), normalize_obs=args.normalize_obs,
+                 normalize_value=args.normalize_value, init_logstd=args.init_logstd,
+                 separate_critic=args.separate_critic)
 
 
 def first_stage(args: Args) -> int:
@@ -548,13 +558,20 @@ class Agent(nn.Module):
     get_value and get_action_and_value return it denormalised. Normalisers are submodules (in state_dict)."""
 
     def __init__(self, obs_dim: int, action_space: gym.spaces.Space, hidden=(256, 256, 256),
-                 normalize_obs: bool = True, normalize_value: bool = True, init_logstd: float = 0.0):
+                 normalize_obs: bool = True, normalize_value: bool = True, init_logstd: float = 0.0,
+                 separate_critic: bool = False):
         super().__init__()
-        layers, width = [], obs_dim
-        for h in hidden:
-            layers += [nn.Linear(width, h), nn.ELU()]
-            width = h
-        self.trunk = nn.Sequential(*layers)
+
+        def mlp() -> nn.Sequential:
+            layers, width = [], obs_dim
+            for h in hidden:
+                layers += [nn.Linear(width, h), nn.ELU()]
+                width = h
+            return nn.Sequential(*layers)
+
+        width = hidden[-1] if hidden else obs_dim
+        self.trunk = mlp()
+        self.critic_trunk = mlp() if separate_critic else None  # rl_games' separate=True
         self.critic = nn.Linear(width, 1)
         self.continuous = isinstance(action_space, gym.spaces.Box)
         if self.continuous:
@@ -571,8 +588,11 @@ class Agent(nn.Module):
         self.obs_rms = RunningMeanStd((obs_dim,)) if normalize_obs else None
         self.value_rms = RunningMeanStd((), clip=None) if normalize_value else None
 
-    def _trunk(self, obs: torch.Tensor) -> torch.Tensor:
-        return self.trunk(self.obs_rms.normalize(obs) if self.obs_rms is not None else obs)
+    def _features(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(actor features, critic features): the same tensor for the shared trunk."""
+        x = self.obs_rms.normalize(obs) if self.obs_rms is not None else obs
+        z = self.trunk(x)
+        return z, (self.critic_trunk(x) if self.critic_trunk is not None else z)
 
     def _dist(self, z: torch.Tensor):
         if self.continuous:
@@ -592,11 +612,13 @@ class Agent(nn.Module):
         return self.value_rms.normalize(v) if self.value_rms is not None else v
 
     def get_value(self, obs: torch.Tensor) -> torch.Tensor:
-        return self.denormalize_value(self.critic(self._trunk(obs)).squeeze(-1))
+        x = self.obs_rms.normalize(obs) if self.obs_rms is not None else obs
+        z = self.critic_trunk(x) if self.critic_trunk is not None else self.trunk(x)
+        return self.denormalize_value(self.critic(z).squeeze(-1))
 
     def get_action_and_value(self, obs: torch.Tensor, action: Optional[torch.Tensor] = None,
                              deterministic: bool = False):
-        z = self._trunk(obs)
+        z, zc = self._features(obs)
         d, mu = self._dist(z)
         if action is None:
             if deterministic:
@@ -604,14 +626,14 @@ class Agent(nn.Module):
             else:
                 action = d.sample()
         logprob, entropy = self._logprob_entropy(d, action)
-        return action, logprob, entropy, self.denormalize_value(self.critic(z).squeeze(-1))
+        return action, logprob, entropy, self.denormalize_value(self.critic(zc).squeeze(-1))
 
     def forward(self, obs: torch.Tensor, action: torch.Tensor):
         """For the update: (logprob, entropy, normalised value, action mean or None)."""
-        z = self._trunk(obs)
+        z, zc = self._features(obs)
         d, mu = self._dist(z)
         logprob, entropy = self._logprob_entropy(d, action)
-        return logprob, entropy, self.critic(z).squeeze(-1), mu
+        return logprob, entropy, self.critic(zc).squeeze(-1), mu
 
 
 # ----------------------------------------------------------------------------------------------
@@ -983,9 +1005,7 @@ def make_run(args: Args, env_fn: EnvFn, rank: int, world: int, local_rank: int) 
     env = env_fn(args, num_envs=args.num_envs // world, seed=env_seed, device=resolve_device(args, local_rank),
                  nthread=cpu_share(args.env_threads))
     device = torch.device(env.device)
-    agent = Agent(env.obs_dim, env.single_action_space, hidden=default_hidden(args),
-                  normalize_obs=args.normalize_obs, normalize_value=args.normalize_value,
-                  init_logstd=args.init_logstd).to(device)
+    agent = make_agent(args, env).to(device)
     # fused: one kernel for the whole parameter update (about 10 % of the update's time on 2 CPU cores)
     optimizer = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-8, fused=True)
     torch.manual_seed(args.seed + rank)  # per-rank action sampling from here on
@@ -1008,7 +1028,11 @@ def make_run(args: Args, env_fn: EnvFn, rank: int, world: int, local_rank: int) 
         run.global_step, run.update, run.elapsed = ckpt["global_step"], ckpt["update"], ckpt["elapsed"]
         run.best_score = tuple(ckpt["best_score"])
     if args.init_from:  # weights and normalisers only (parse_args set the stage and kept the network's shape)
-        agent.load_state_dict(torch.load(args.init_from, map_location="cpu", weights_only=False)["agent"])
+        source = torch.load(args.init_from, map_location="cpu", weights_only=False)
+        agent.load_state_dict(source["agent"])
+        if agent.continuous and args.init_logstd != source["args"].get("init_logstd", 0.0):
+            with torch.no_grad():  # a start noise asked for on the command line replaces the policy's learned one
+                agent.actor_logstd.fill_(args.init_logstd)
     set_stage(env, args, curriculum.stage)
     obs = restore_rank_state(ckpt, rank, world, env, device) if ckpt is not None else None
     run.obs = obs if obs is not None else env.reset(seed=env_seed + run.global_step)[0]

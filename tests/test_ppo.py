@@ -196,6 +196,27 @@ def test_agent_heads_and_normalisers_in_state_dict():
     assert torch.equal(same, a.float())
 
 
+def test_separate_critic_keeps_the_value_loss_out_of_the_policy_trunk():
+    """--separate-critic (rl_games separate=True): the value loss moves only the critic's own trunk, the shared
+    trunk gets it; the shared agent's parameters (and their initial values) are those of the release's."""
+    obs, actions = torch.randn(8, 10), torch.randn(8, 9)
+    for separate in (False, True):
+        torch.manual_seed(0)
+        agent = Agent(10, gym.spaces.Box(-1, 1, (9,)), hidden=(16, 16), separate_critic=separate)
+        _, _, v, _ = agent(obs, actions)
+        v.sum().backward()
+        trunk_grad = sum(float(p.grad.abs().sum()) for p in agent.trunk.parameters() if p.grad is not None)
+        assert (trunk_grad == 0.0) == separate
+        if separate:
+            assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in agent.critic_trunk.parameters())
+            assert torch.allclose(agent.get_value(obs), agent.denormalize_value(v.detach()))
+        else:
+            torch.manual_seed(0)
+            shared = Agent(10, gym.spaces.Box(-1, 1, (9,)), hidden=(16, 16))
+            assert agent.critic_trunk is None
+            assert all(torch.equal(a, b) for a, b in zip(agent.state_dict().values(), shared.state_dict().values()))
+
+
 def test_running_mean_std_matches_numpy():
     rms = ppo_stack.RunningMeanStd((3,))
     data = torch.randn(1000, 3) * torch.tensor([1.0, 5.0, 0.1]) + torch.tensor([2.0, -1.0, 0.0])
@@ -590,6 +611,11 @@ def test_init_from_starts_a_new_run_from_a_policys_weights_at_its_stage(tmp_path
     saved = torch.load(policy, weights_only=False)["agent"]
     assert all(torch.equal(v, run.agent.state_dict()[k]) for k, v in saved.items())  # weights and normalisers
     assert run.optimizer.state_dict()["state"] == {} and run.optimizer.param_groups[0]["lr"] == 1e-4
+    assert not torch.equal(saved["actor_logstd"], torch.full_like(saved["actor_logstd"], -1.5))
+    noisy = ppo_stack.make_run(ppo_stack.parse_args(argv + ["--init-logstd", "-1.5", "--run-name", "noisy"]), env_fn,
+                               0, 1, 0)  # a new start noise replaces the learned one; every other weight is the policy's
+    assert torch.equal(noisy.agent.actor_logstd.detach(), torch.full_like(saved["actor_logstd"], -1.5))
+    assert all(torch.equal(v, noisy.agent.state_dict()[k]) for k, v in saved.items() if k != "actor_logstd")
     assert (run.global_step, run.update, run.curriculum.stage, len(run.curriculum.successes)) == (0, 0, 2, 0)
     fine = train(args, env_fn=env_fn)
     assert [(r["global_step"], r["stage"]) for r in fine["history"]] == [(64, 2)]

@@ -67,8 +67,7 @@ def load_policy(args: Args, env_fn: EnvFn = P.make_env) -> tuple[Agent, object, 
     ckpt = P.load_checkpoint(args.eval, "--eval")
     env = env_fn(args, num_envs=args.episodes, seed=args.seed, device=P.resolve_device(args, 0),
                  nthread=P.cpu_share(args.env_threads))
-    agent = Agent(env.obs_dim, env.single_action_space, hidden=P.default_hidden(args),
-                  normalize_obs=args.normalize_obs, normalize_value=args.normalize_value).to(torch.device(env.device))
+    agent = P.make_agent(args, env).to(torch.device(env.device))
     agent.load_state_dict(ckpt["agent"])
     return agent.eval(), env, int(ckpt["curriculum"]["stage"])
 

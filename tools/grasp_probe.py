@@ -66,8 +66,7 @@ def main(p: Probe) -> None:
     args = P.parse_args(["--eval", p.checkpoint, "--torch-threads", "1"])
     ckpt = P.load_checkpoint(p.checkpoint, "--eval")
     env = P.make_env(args, num_envs=p.envs, seed=p.seed, device="cpu", nthread=P.cpu_share(0))
-    agent = P.Agent(env.obs_dim, env.single_action_space, hidden=P.default_hidden(args),
-                    normalize_obs=args.normalize_obs, normalize_value=args.normalize_value).eval()
+    agent = P.make_agent(args, env).eval()
     agent.load_state_dict(ckpt["agent"])
     P.set_stage(env, args, 1)
     obs, _ = env.reset(seed=p.seed)
