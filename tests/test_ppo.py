@@ -808,6 +808,7 @@ COMMITTED_POLICY = REPO / "checkpoints" / "cpu_permute_seed1.pt"
     ("cpu_ap10advance_seed1.pt", ("release", "release", 5.0, 50.0), True),  # and action penalty 0.1: stage 2
     ("cpu_ap10polish_seed1.pt", ("release", "release", 5.0, 50.0), True),  # --init-from it, kept on stage 1: the best
     ("cpu_ap10advance_seed2.pt", ("release", "release", 5.0, 50.0), True),  # the action penalty's run, seed 2: stage 2
+    ("cpu_ap10polish512_seed1.pt", ("release", "release", 5.0, 50.0), True),  # kept on stage 1 at 512 envs: the best
 ])
 def test_committed_policy_loads_evaluates_and_still_reaches(name, settings, succeeds, capsys):
     policy = COMMITTED_POLICY.parent / name
@@ -822,8 +823,10 @@ def test_committed_policy_loads_evaluates_and_still_reaches(name, settings, succ
     assert ppo_stack.Args().clip_observations == 5.0 and ppo_stack.PRESETS["paper"].clip_observations == 5.0
     successes, episodes, length, ee_dist = eval_policy.evaluate(args)[1]
     assert episodes == 8 and 1 <= length <= 150
-    if succeeds:  # the best (README: 0.47-0.87 of 500 episodes); untrained policies never succeed
+    if succeeds:  # the best (README: 0.47-0.91 of 500 episodes); untrained policies never succeed
         assert args.lr_schedule == "adaptive" and successes >= 1, successes
+        if "polish512" in name:  # 0.908 of 1,000 episodes (README): at least 6 of these 8
+            assert successes >= 6, successes
     else:  # trained: the hand ends at the cube (README: ~0.1 m at the episodes' ends); untrained policies ~0.6 m away
         assert ee_dist < 0.2, ee_dist
     assert capsys.readouterr().out.strip().splitlines()[-1].startswith("success_rate: ")
