@@ -384,7 +384,7 @@ def default_hidden(args: Args) -> tuple[int, ...]:
     return (256,) * (4 if args.shapes == "tetrominoes" else 3)  # paper: one more layer for tetrominoes
 
 
-def make_agent(args: Args, env) -> "Agent":
+def make_agent(args: Args, env) -> Agent:
     return Agent(env.obs_dim, env.single_action_space, hidden=default_hidden(args), normalize_obs=args.normalize_obs,
                  normalize_value=args.normalize_value, init_logstd=args.init_logstd,
                  separate_critic=args.separate_critic)
@@ -612,9 +612,7 @@ class Agent(nn.Module):
         return self.value_rms.normalize(v) if self.value_rms is not None else v
 
     def get_value(self, obs: torch.Tensor) -> torch.Tensor:
-        x = self.obs_rms.normalize(obs) if self.obs_rms is not None else obs
-        z = self.critic_trunk(x) if self.critic_trunk is not None else self.trunk(x)
-        return self.denormalize_value(self.critic(z).squeeze(-1))
+        return self.denormalize_value(self.critic(self._features(obs)[1]).squeeze(-1))
 
     def get_action_and_value(self, obs: torch.Tensor, action: Optional[torch.Tensor] = None,
                              deterministic: bool = False):
@@ -1030,7 +1028,7 @@ def make_run(args: Args, env_fn: EnvFn, rank: int, world: int, local_rank: int) 
     if args.init_from:  # weights and normalisers only (parse_args set the stage and kept the network's shape)
         source = torch.load(args.init_from, map_location="cpu", weights_only=False)
         agent.load_state_dict(source["agent"])
-        if agent.continuous and args.init_logstd != source["args"].get("init_logstd", 0.0):
+        if agent.continuous and args.init_logstd != source["args"].get("init_logstd", Args.init_logstd):
             with torch.no_grad():  # a start noise asked for on the command line replaces the policy's learned one
                 agent.actor_logstd.fill_(args.init_logstd)
     set_stage(env, args, curriculum.stage)
