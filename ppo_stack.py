@@ -208,28 +208,13 @@ class Args:
 # measured at CPU scale (README, Training: the CPU-default table). The paper preset puts the release's values back.
 RELEASE_VALUES = dict(gamma=0.99, grasp_scale=None, touching_table_scale=None, grip_scale=None,  # None: the paper's
                       lr_schedule="fixed", stage_window=None)
-# Behaviour of runs made before these fields existed (their checkpoints lack them).
-LEGACY_VALUES = dict(heights="resting", current_object="first_pending", clip_observations=None, separate_critic=False)
 # The reward lambdas that have flags of their own (the rest go through --reward-scales): term -> Args field.
 LAMBDA_FLAGS = {"grasp": "grasp_scale", "touching_table": "touching_table_scale", "grip": "grip_scale",
                 "action_penalty": "action_penalty_scale", "box_to_goal": "box_to_goal_scale",
                 "goal_achieved": "goal_achieved_scale"}
 
-# What may differ from the checkpoint's settings when a run is resumed or evaluated (the rest is the run's).
-# A flagged lambda, or the discount, may change on resume: the return from then on is the new one (README, Learning
-# on a CPU); the value normaliser and the critic adapt to it as they do to any change of the return. So may the
-# learning rate and its schedule (a change restarts the optimiser's rate at --learning-rate; make_run), and the entropy
-# coefficient (a weight of the loss, like the KL target one of the step size), and how the update cuts each rollout
-# (minibatches, epochs): no state depends on them. A new success window keeps the last --stage-window recorded episodes.
-RESUME_MAY_CHANGE = ("total_timesteps", "save_interval", "torch_threads", "env_threads", "gamma", "learning_rate",
-                     "lr_schedule", "kl_threshold", "ent_coef", "num_minibatches", "minibatch_size", "update_epochs",
-                     "stage_window", *LAMBDA_FLAGS.values())
 # The flags that name a checkpoint; at most one is given.
 CHECKPOINT_FLAGS = ("resume", "eval", "init_from")
-# What --init-from must keep: what the network's shape (and its normalisers') depends on.
-INIT_MUST_KEEP = ("num_objects", "shapes", "random_orientation", "hidden", "normalize_obs", "normalize_value",
-                  "separate_critic")
-EVAL_MAY_CHANGE = ("episodes", "eval_stages", "video", "seed", "torch_threads", "env_threads", "backend", "device")
 
 # One source of truth for defaults: a preset is the Args above with a few fields replaced.
 PRESETS: dict[str, Args] = {
@@ -341,7 +326,7 @@ def validate(args: Args) -> None:
 
 
 def checkpoint_flag(args) -> Optional[str]:
-    """The one of --resume/--eval/--init-from that args (Args or _Launch) gives, or None; two are refused."""
+    """The one of --resume/--eval/--init-from that args (Args, or the command line's launch flags) gives, or None; two are refused."""
     given = [n for n in CHECKPOINT_FLAGS if getattr(args, n) is not None]
     if len(given) > 1:
         raise ValueError(f"{' and '.join('--' + n.replace('_', '-') for n in given)} exclude each other: pass one "
@@ -354,18 +339,6 @@ def minibatch_for(args: Args, horizon: int) -> int:
     if args.minibatch_size is not None:
         return args.minibatch_size
     return max(1, math.ceil(horizon * args.num_envs / args.num_minibatches))
-
-
-def check_machine(args: Args) -> None:
-    """What this machine must have for the run (checked by main before any work): a GPU, the Warp extra."""
-    if resolve_device(args, 0).startswith("cuda") and not torch.cuda.is_available():
-        raise ValueError(f"--device {args.device} with --backend {args.backend}: no CUDA GPU is visible to torch "
-                         f"(--preset paper needs one); on a CPU use the default preset")
-    if args.backend == "warp":
-        import importlib.util
-
-        if importlib.util.find_spec("mujoco_warp") is None:
-            raise ValueError("--backend warp: mujoco_warp is not installed; pip install -e \".[warp]\"")
 
 
 def horizon_for(args: Args, stage: int) -> int:
@@ -413,82 +386,6 @@ def load_checkpoint(path: str, flag: str) -> dict:
     if not isinstance(ckpt, dict) or not {"args", "agent", "curriculum"} <= set(ckpt):
         raise ValueError(f"{flag} {path}: not a checkpoint of ppo_stack.py (no args/agent/curriculum)")
     return ckpt
-
-
-@dataclass
-class _Launch:
-    """The three flags that choose the defaults of all the others."""
-    preset: Optional[str] = None
-    resume: Optional[str] = None
-    eval: Optional[str] = None
-    init_from: Optional[str] = None
-
-
-def launch_flags(argv: list[str]) -> _Launch:
-    """--preset (checked; default cpu), --resume, --eval and --init-from from argv, the other flags left alone."""
-    import tyro
-
-    known = tyro.cli(_Launch, args=argv, return_unknown_args=True, add_help=False)[0]
-    if known.preset is not None and known.preset not in PRESETS:
-        raise ValueError(f"--preset {known.preset!r}: must be one of {', '.join(PRESETS)}")
-    return known
-
-
-def parse_args(argv: Optional[list[str]] = None) -> Args:
-    """tyro over Args. The defaults come from --preset, or from the checkpoint's Args with --resume/--eval
-    (so a resumed run keeps its settings unless a flag overrides one)."""
-    argv = list(sys.argv[1:] if argv is None else argv)
-    known = launch_flags(argv)
-    given = checkpoint_flag(known)
-    checkpoint = getattr(known, given) if given else None
-    flag = "--" + given.replace("_", "-") if given else None
-    if checkpoint is not None and known.preset is not None:
-        raise ValueError(f"--preset cannot be combined with {flag}: the checkpoint's settings are the defaults")
-    if checkpoint is not None:
-        ckpt = load_checkpoint(checkpoint, flag)
-        if known.resume and ckpt.get("policy_only"):
-            raise ValueError(f"--resume {checkpoint}: a policy-only export (no optimiser or environment state) "
-                             f"can be evaluated with --eval, or trained on with --init-from, not resumed")
-        saved = ckpt["args"]
-        saved = {k: v for k, v in saved.items() if k in {f.name for f in dataclasses.fields(Args)}}
-        # a checkpoint from before a field existed trained with the value that field now names
-        saved = {**{k: v for k, v in {**RELEASE_VALUES, **LEGACY_VALUES}.items() if k not in saved}, **saved}
-        scales = dict(saved.get("reward_scales") or {})  # older runs set these lambdas through reward_scales
-        for term, field in LAMBDA_FLAGS.items():
-            if term in scales:
-                saved[field] = scales.pop(term)
-        saved["reward_scales"] = scales
-        saved.update(dict.fromkeys(CHECKPOINT_FLAGS), video=None, eval_stages=None)
-        if saved.get("hidden") is not None:
-            saved["hidden"] = tuple(saved["hidden"])
-        if known.init_from:  # a new run: its own name, length and counters; it starts where the checkpoint stood
-            fresh = PRESETS[saved.get("preset", "cpu")]
-            saved.update(run_name=None, total_timesteps=fresh.total_timesteps, max_stage=None,
-                         start_stage=int(ckpt["curriculum"]["stage"]) if saved.get("curriculum") in STAGED_CURRICULA
-                         else None)
-            if "stage_window" not in ckpt["args"]:  # the stage rule is the new run's, not part of the policy's world
-                saved["stage_window"] = fresh.stage_window
-        defaults = Args(**saved)
-    else:
-        defaults = PRESETS[known.preset or "cpu"]
-    import tyro
-
-    args = tyro.cli(Args, default=defaults, args=argv, description=__doc__.split("\n\n")[0])
-    if checkpoint is not None:
-        changeable = {"--resume": RESUME_MAY_CHANGE, "--eval": EVAL_MAY_CHANGE}.get(flag)
-        for f in dataclasses.fields(Args):
-            new, old = getattr(args, f.name), getattr(defaults, f.name)
-            if f.name in CHECKPOINT_FLAGS or new == old:
-                continue
-            name = f.name.replace("_", "-")
-            if changeable is None and f.name in INIT_MUST_KEEP:
-                raise ValueError(f"--{name} {new}: --init-from {checkpoint} has a network for --{name} {old}, and "
-                                 f"--init-from keeps {', '.join('--' + c.replace('_', '-') for c in INIT_MUST_KEEP)}")
-            if changeable is not None and f.name not in changeable:
-                raise ValueError(f"--{name} {new}: {flag} {checkpoint} was run with --{name} {old}, and with {flag} "
-                                 f"only {', '.join('--' + c.replace('_', '-') for c in changeable)} may be given")
-    validate(args)
-    return args
 
 
 # ----------------------------------------------------------------------------------------------
@@ -984,16 +881,6 @@ def save_policy(run: Run, path: Path, success_window: float) -> None:
                               run.elapsed, success_window), path)
 
 
-def export_policy(checkpoint: str, out: str) -> Path:
-    """A policy-only copy of any checkpoint of this trainer (e.g. runs/<run>/last.pt -> checkpoints/<name>.pt)."""
-    ckpt = load_checkpoint(checkpoint, "export")
-    cur = ckpt["curriculum"]
-    window = sum(cur["successes"]) / len(cur["successes"]) if cur.get("successes") else float("nan")
-    save_atomic(policy_export(ckpt["args"], ckpt["agent"], int(cur["stage"]), ckpt["global_step"],
-                              ckpt.get("elapsed", float("nan")), ckpt.get("success_window", window)), Path(out))
-    return Path(out)
-
-
 def make_run(args: Args, env_fn: EnvFn, rank: int, world: int, local_rank: int) -> Run:
     """Seeded env, agent, optimiser and curriculum; restored from args.resume if given."""
     random.seed(args.seed + rank)
@@ -1025,7 +912,7 @@ def make_run(args: Args, env_fn: EnvFn, rank: int, world: int, local_rank: int) 
         curriculum.load_state_dict(ckpt["curriculum"])
         run.global_step, run.update, run.elapsed = ckpt["global_step"], ckpt["update"], ckpt["elapsed"]
         run.best_score = tuple(ckpt["best_score"])
-    if args.init_from:  # weights and normalisers only (parse_args set the stage and kept the network's shape)
+    if args.init_from:  # weights and normalisers only (tools/ppo_cli.py set the stage and kept the network's shape)
         source = torch.load(args.init_from, map_location="cpu", weights_only=False)
         agent.load_state_dict(source["agent"])
         if agent.continuous and args.init_logstd != source["args"].get("init_logstd", Args.init_logstd):
@@ -1262,41 +1149,28 @@ def log_update(writer, record: dict, step: int) -> None:
 
 
 def load_tool(name: str, flag: str):
-    """tools/<name>.py beside this file: --eval runs tools/eval_policy.py, --plot tools/plot.py."""
+    """tools/<name>.py, the checkout's or the copy a wheel installs: the command line (tools/ppo_cli.py), and what it
+    runs for --eval (tools/eval_policy.py) and --plot (tools/plot.py)."""
     import importlib.util
 
-    path = Path(__file__).resolve().parent / "tools" / f"{name}.py"
+    from stack_env import installed_file
+
+    if name in sys.modules:
+        return sys.modules[name]
+    path = installed_file(f"tools/{name}.py")
     if not path.is_file():
-        raise ValueError(f"{flag}: needs {path} (the checkout's tools folder)")
+        raise ValueError(f"{flag}: needs {path} (the tools folder)")
     spec = importlib.util.spec_from_file_location(name, path)
-    module = importlib.util.module_from_spec(spec)
+    module = sys.modules[name] = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module
 
 
 def main(argv: Optional[list[str]] = None) -> None:
-    try:
-        args = parse_args(argv)
-        if args.plot is None:
-            check_machine(args)  # before any work
-        if args.plot is None and args.eval is None:
-            check_run_dir(args)
-        tool = load_tool("plot", "--plot") if args.plot else load_tool("eval_policy", "--eval") if args.eval else None
-    except ValueError as e:
-        raise SystemExit(f"ppo_stack.py: error: {e}")
-    if args.plot is not None:
-        print(f"[ppo] wrote {tool.plot_run(args.plot)}")
-    elif args.eval is not None:
-        try:
-            tool.evaluate(args)
-        except KeyboardInterrupt:
-            raise SystemExit("ppo_stack.py: evaluation interrupted; nothing was written")
-    else:
-        train(args)
-    if dist_on():
-        dist.destroy_process_group()
+    """`python ppo_stack.py ...`: the command line, tools/ppo_cli.py (train, --resume, --eval, --plot)."""
+    load_tool("ppo_cli", "ppo_stack.py").main(argv)
 
 
 if __name__ == "__main__":
-    sys.modules.setdefault("ppo_stack", sys.modules[__name__])  # the tools that --eval loads import this module
+    sys.modules.setdefault("ppo_stack", sys.modules[__name__])  # the command line and its tools import this module
     main()

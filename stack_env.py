@@ -31,20 +31,21 @@ import mujoco
 import numpy as np
 import torch
 
-def _find_scene() -> Path:
-    """Beside the module (a checkout, an editable install), else where a wheel put it as data files."""
+def installed_file(name: str) -> Path:
+    """A file of the project beside this module (a checkout, an editable install), else where a wheel put it as
+    data files (<prefix>/share/achieving-goals-cl/: the scene, and the tools the trainer's command line runs)."""
     import site
     import sysconfig
 
-    here = Path(__file__).with_name("franka_scene.xml")
+    here = Path(__file__).parent / name
     prefixes = [sysconfig.get_path("data"), sys.prefix, getattr(site, "USER_BASE", None) or ""]
-    for p in [here] + [Path(q) / "share" / "achieving-goals-cl" / "franka_scene.xml" for q in prefixes if q]:
+    for p in [here] + [Path(q) / "share" / "achieving-goals-cl" / name for q in prefixes if q]:
         if p.exists():
             return p
     return here
 
 
-SCENE_XML = _find_scene()
+SCENE_XML = installed_file("franka_scene.xml")
 
 # ---------------------------------------------------------------------------------------------------
 # 1. Numbers from the paper and the release (docs/reference.md)

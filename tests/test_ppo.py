@@ -27,6 +27,7 @@ sys.path[:0] = [str(REPO), str(REPO / "tools")]  # here too: the torchrun test's
 
 import eval_policy  # noqa: E402  (tools/)
 import plot  # noqa: E402  (tools/)
+import ppo_cli  # noqa: E402  (tools/)
 import ppo_stack  # noqa: E402
 import stack_env  # noqa: E402
 from ppo_stack import Agent, Args, PPOConfig, StageCurriculum, compute_gae, ppo_update, train  # noqa: E402
@@ -367,7 +368,7 @@ def test_eval_counts_one_episode_per_env_and_ends_with_summary_line(tmp_path, ca
     env_fn = fake_env_fn({1: 1.0, 2: 0.0, 3: 0.0})  # stage 1 succeeds after 3 steps, stage 2 never
     out = train(tiny_args(tmp_path, num_envs=8, minibatch_size=32, total_timesteps=2 * 8 * 8), env_fn=env_fn)
     assert out["curriculum"].stage == 2
-    args = ppo_stack.parse_args(["--eval", str(out["run_dir"] / "final.pt"), "--episodes", "10"])
+    args = ppo_cli.parse_args(["--eval", str(out["run_dir"] / "final.pt"), "--episodes", "10"])
     capsys.readouterr()
     results = eval_policy.evaluate(args, env_fn=env_fn)
     assert {k: v[:3] for k, v in results.items()} == {1: (10, 10, 3.0), 2: (0, 10, 8.0), 3: (0, 10, 8.0)}
@@ -387,9 +388,9 @@ def test_plot_marks_the_settings_a_resume_changed(tmp_path):
 
     out = train(tiny_args(tmp_path, total_timesteps=2 * 8 * 4, save_interval=1), env_fn=fake_env_fn())
     last = str(out["run_dir"] / "last.pt")
-    more = ppo_stack.parse_args(["--resume", last, "--total-timesteps", str(3 * 8 * 4)])
+    more = ppo_cli.parse_args(["--resume", last, "--total-timesteps", str(3 * 8 * 4)])
     train(more, env_fn=fake_env_fn())  # nothing changed but the budget: no mark
-    changed = ppo_stack.parse_args(["--resume", last, "--total-timesteps", str(4 * 8 * 4), "--box-to-goal-scale",
+    changed = ppo_cli.parse_args(["--resume", last, "--total-timesteps", str(4 * 8 * 4), "--box-to-goal-scale",
                                     "25", "--lr-schedule", "fixed"])
     train(changed, env_fn=fake_env_fn())
     assert setting_changes(str(out["run_dir"])) == [(3 * 8 * 4 + 8 * 4, "--box-to-goal-scale 25.0 --lr-schedule fixed")]
@@ -415,7 +416,7 @@ def test_resume_matches_uninterrupted_run(tmp_path):
     full = train(tiny_args(tmp_path, run_name="full", **common), env_fn=env_fn)
     half = train(tiny_args(tmp_path, run_name="half", **dict(common, total_timesteps=3 * 8 * 8)), env_fn=env_fn)
     ckpt = half["run_dir"] / "final.pt"
-    args = ppo_stack.parse_args(["--resume", str(ckpt), "--total-timesteps", str(6 * 8 * 8)])
+    args = ppo_cli.parse_args(["--resume", str(ckpt), "--total-timesteps", str(6 * 8 * 8)])
     assert args.num_envs == 8 and args.hidden == (32, 32)  # settings come from the checkpoint
     resumed = train(args, env_fn=env_fn)
     assert not torch.equal(flat_state(half["agent"]), flat_state(full["agent"]))
@@ -432,10 +433,10 @@ def test_resume_keeps_an_adapted_learning_rate_and_may_set_a_new_one(tmp_path):
     assert half["history"][-1]["learning_rate"] != Args().learning_rate  # the schedule moved the rate
     copy = tmp_path / "copy"
     shutil.copytree(half["run_dir"], copy)
-    resumed = train(ppo_stack.parse_args(["--resume", str(half["run_dir"] / "final.pt"), "--total-timesteps", "128"]),
+    resumed = train(ppo_cli.parse_args(["--resume", str(half["run_dir"] / "final.pt"), "--total-timesteps", "128"]),
                     env_fn=env_fn)
     assert torch.equal(flat_state(resumed["agent"]), flat_state(full["agent"]))  # the adapted rate was kept
-    fixed = train(ppo_stack.parse_args(["--resume", str(copy / "final.pt"), "--total-timesteps", "128",
+    fixed = train(ppo_cli.parse_args(["--resume", str(copy / "final.pt"), "--total-timesteps", "128",
                                         "--lr-schedule", "fixed", "--learning-rate", "1e-4"]), env_fn=env_fn)
     assert [r["learning_rate"] for r in fixed["history"]] == [1e-4, 1e-4]  # a new rate from the first update
 
@@ -444,7 +445,7 @@ def test_resume_matches_uninterrupted_run_with_stack_env(tmp_path):
     common = dict(hidden=(64, 64), minibatch_size=16)
     full = train(tiny_args(tmp_path, run_name="full", total_timesteps=4 * 8 * 4, **common))
     half = train(tiny_args(tmp_path, run_name="half", total_timesteps=2 * 8 * 4, **common))
-    args = ppo_stack.parse_args(["--resume", str(half["run_dir"] / "final.pt"), "--total-timesteps", "128"])
+    args = ppo_cli.parse_args(["--resume", str(half["run_dir"] / "final.pt"), "--total-timesteps", "128"])
     resumed = train(args)
     assert torch.equal(flat_state(resumed["agent"]), flat_state(full["agent"]))
 
@@ -499,7 +500,7 @@ def test_stop_request_saves_last_checkpoint(tmp_path, monkeypatch):
 ])
 def test_bad_arguments_raise_value_error(argv, message):
     with pytest.raises(ValueError) as e:
-        ppo_stack.parse_args(argv)
+        ppo_cli.parse_args(argv)
     assert message in str(e.value)
 
 
@@ -508,7 +509,7 @@ def test_unknown_choices_are_refused(capsys):
     with pytest.raises(ValueError, match=f"--curriculum 'bogus': must be one of {allowed}"):
         ppo_stack.validate(Args(curriculum="bogus"))
     with pytest.raises(SystemExit) as e:  # on the command line tyro refuses it, listing the choices
-        ppo_stack.parse_args(["--curriculum", "bogus"])
+        ppo_cli.parse_args(["--curriculum", "bogus"])
     err = capsys.readouterr().err
     assert e.value.code != 0 and "bogus" in err and "permute" in err
     r = subprocess.run([sys.executable, "ppo_stack.py", "--horizon", "200"], cwd=REPO, capture_output=True,
@@ -517,11 +518,11 @@ def test_unknown_choices_are_refused(capsys):
 
 
 def test_presets_from_one_dataclass():
-    paper = ppo_stack.parse_args(["--preset", "paper"])
+    paper = ppo_cli.parse_args(["--preset", "paper"])
     assert (paper.num_envs, paper.minibatch_size, paper.backend) == (16384, 32768, "warp")
     assert paper.learning_rate == Args().learning_rate  # everything else from Args
-    assert ppo_stack.parse_args(["--preset", "paper", "--num-envs", "8192"]).num_envs == 8192
-    assert ppo_stack.parse_args([]) == Args()
+    assert ppo_cli.parse_args(["--preset", "paper", "--num-envs", "8192"]).num_envs == 8192
+    assert ppo_cli.parse_args([]) == Args()
 
 
 # ----------------------------------------------------------------------------------------------
@@ -587,11 +588,11 @@ def test_policy_export_is_small_evaluates_and_cannot_be_resumed(tmp_path, capsys
     assert policy.exists() and policy.stat().st_size < (out["run_dir"] / "best.pt").stat().st_size
     saved = torch.load(policy, weights_only=False)
     assert saved["policy_only"] and "optimizer" not in saved and "ranks" not in saved
-    args = ppo_stack.parse_args(["--eval", str(policy), "--episodes", "6", "--eval-stages", "1"])
+    args = ppo_cli.parse_args(["--eval", str(policy), "--episodes", "6", "--eval-stages", "1"])
     assert eval_policy.evaluate(args, env_fn=env_fn)[1][:3] == (6, 6, 3.0)
     with pytest.raises(ValueError, match="policy-only"):
-        ppo_stack.parse_args(["--resume", str(policy)])
-    exported = ppo_stack.export_policy(str(out["run_dir"] / "final.pt"), str(tmp_path / "final_policy.pt"))
+        ppo_cli.parse_args(["--resume", str(policy)])
+    exported = ppo_cli.export_policy(str(out["run_dir"] / "final.pt"), str(tmp_path / "final_policy.pt"))
     saved = torch.load(exported, weights_only=False)
     assert saved["policy_only"] and saved["curriculum"]["stage"] == 2 and saved["global_step"] == 2 * 8 * 8
     assert all(torch.equal(v, out["agent"].state_dict()[k]) for k, v in saved["agent"].items())
@@ -600,10 +601,10 @@ def test_policy_export_is_small_evaluates_and_cannot_be_resumed(tmp_path, capsys
 def test_init_from_starts_a_new_run_from_a_policys_weights_at_its_stage(tmp_path):
     env_fn = fake_env_fn({1: 1.0, 2: 0.0, 3: 0.0})
     out = train(tiny_args(tmp_path, num_envs=8, minibatch_size=32, total_timesteps=2 * 8 * 8), env_fn=env_fn)
-    policy = ppo_stack.export_policy(str(out["run_dir"] / "final.pt"), str(tmp_path / "stage2.pt"))
+    policy = ppo_cli.export_policy(str(out["run_dir"] / "final.pt"), str(tmp_path / "stage2.pt"))
     argv = ["--init-from", str(policy), "--run-name", "fine", "--total-timesteps", str(8 * 8), "--ent-coef", "0.01",
             "--learning-rate", "1e-4", "--num-envs", "8"]
-    args = ppo_stack.parse_args(argv)
+    args = ppo_cli.parse_args(argv)
     # the export's settings are the defaults; the run is new (own name, length), at the export's stage
     assert (args.start_stage, args.run_name, args.total_timesteps, args.ent_coef) == (2, "fine", 64, 0.01)
     assert (args.hidden, args.seed, args.horizon, args.runs_dir) == ((32, 32), 3, 8, str(tmp_path / "runs"))
@@ -612,7 +613,7 @@ def test_init_from_starts_a_new_run_from_a_policys_weights_at_its_stage(tmp_path
     assert all(torch.equal(v, run.agent.state_dict()[k]) for k, v in saved.items())  # weights and normalisers
     assert run.optimizer.state_dict()["state"] == {} and run.optimizer.param_groups[0]["lr"] == 1e-4
     assert not torch.equal(saved["actor_logstd"], torch.full_like(saved["actor_logstd"], -1.5))
-    noisy = ppo_stack.make_run(ppo_stack.parse_args(argv + ["--init-logstd", "-1.5", "--run-name", "noisy"]), env_fn,
+    noisy = ppo_stack.make_run(ppo_cli.parse_args(argv + ["--init-logstd", "-1.5", "--run-name", "noisy"]), env_fn,
                                0, 1, 0)  # a new start noise replaces the learned one; every other weight is the policy's
     assert torch.equal(noisy.agent.actor_logstd.detach(), torch.full_like(saved["actor_logstd"], -1.5))
     assert all(torch.equal(v, noisy.agent.state_dict()[k]) for k, v in saved.items() if k != "actor_logstd")
@@ -620,7 +621,7 @@ def test_init_from_starts_a_new_run_from_a_policys_weights_at_its_stage(tmp_path
     fine = train(args, env_fn=env_fn)
     assert [(r["global_step"], r["stage"]) for r in fine["history"]] == [(64, 2)]
     assert not torch.equal(flat_state(fine["agent"]), flat_state(out["agent"]))  # it trained on
-    more = ppo_stack.parse_args(["--resume", str(fine["run_dir"] / "last.pt"), "--total-timesteps", str(2 * 8 * 8)])
+    more = ppo_cli.parse_args(["--resume", str(fine["run_dir"] / "last.pt"), "--total-timesteps", str(2 * 8 * 8)])
     assert more.init_from is None and more.start_stage == 2
     train(more, env_fn=env_fn)
     from plot import setting_changes
@@ -630,16 +631,16 @@ def test_init_from_starts_a_new_run_from_a_policys_weights_at_its_stage(tmp_path
                            (["--resume", str(out["run_dir"] / "last.pt")], "--resume and --init-from exclude"),
                            (["--preset", "paper"], "--preset cannot be combined with --init-from")):
         with pytest.raises(ValueError, match=message):
-            ppo_stack.parse_args(argv + extra)
+            ppo_cli.parse_args(argv + extra)
     with pytest.raises(ValueError, match="--eval and --init-from exclude each other"):
         ppo_stack.validate(dataclasses.replace(args, eval=str(policy)))
     older = torch.load(policy, weights_only=False)
     del older["args"]["stage_window"]  # an export from before the field: the new run gets the preset's window
     torch.save(older, tmp_path / "older.pt")
-    assert ppo_stack.parse_args(["--init-from", str(tmp_path / "older.pt")]).stage_window == 2048
-    assert ppo_stack.parse_args(["--eval", str(tmp_path / "older.pt")]).stage_window is None  # as it trained
+    assert ppo_cli.parse_args(["--init-from", str(tmp_path / "older.pt")]).stage_window == 2048
+    assert ppo_cli.parse_args(["--eval", str(tmp_path / "older.pt")]).stage_window is None  # as it trained
     with pytest.raises(ValueError, match="--init-from .*does not exist"):
-        ppo_stack.parse_args(["--init-from", str(tmp_path / "none.pt")])
+        ppo_cli.parse_args(["--init-from", str(tmp_path / "none.pt")])
 
 
 def test_stage_window_sets_how_many_episodes_decide_an_advance_and_may_change_on_resume(tmp_path):
@@ -654,7 +655,7 @@ def test_stage_window_sets_how_many_episodes_decide_an_advance_and_may_change_on
     half = train(tiny_args(tmp_path, run_name="half", num_envs=8, minibatch_size=32, stage_window=10 ** 6,
                            total_timesteps=8 * 8), env_fn=env_fn)
     assert half["curriculum"].stage == 1  # the window never fills
-    args = ppo_stack.parse_args(["--resume", str(half["run_dir"] / "last.pt"), "--stage-window", "8",
+    args = ppo_cli.parse_args(["--resume", str(half["run_dir"] / "last.pt"), "--stage-window", "8",
                                  "--total-timesteps", str(2 * 8 * 8)])
     run = ppo_stack.make_run(args, env_fn, 0, 1, 0)
     assert run.curriculum.successes.maxlen == 8 and run.curriculum.full  # the last 8 recorded episodes
@@ -684,7 +685,7 @@ def test_resuming_a_finished_run_changes_nothing(tmp_path, capsys):
     out = train(tiny_args(tmp_path, total_timesteps=2 * 8 * 8), env_fn=fake_env_fn())
     last = out["run_dir"] / "last.pt"
     before = last.stat().st_mtime_ns
-    args = ppo_stack.parse_args(["--resume", str(last)])
+    args = ppo_cli.parse_args(["--resume", str(last)])
     again = train(args, env_fn=fake_env_fn())
     assert again["history"] == [] and last.stat().st_mtime_ns == before
     assert "nothing to do" in capsys.readouterr().out
@@ -735,12 +736,12 @@ def test_eval_flags_are_checked_before_work(fields, message):
 def test_foreign_and_truncated_checkpoints_get_one_line(tmp_path):
     torch.save({"weights": torch.zeros(3)}, tmp_path / "foreign.pt")
     with pytest.raises(ValueError, match="not a checkpoint of ppo_stack.py"):
-        ppo_stack.parse_args(["--eval", str(tmp_path / "foreign.pt")])
+        ppo_cli.parse_args(["--eval", str(tmp_path / "foreign.pt")])
     out = train(tiny_args(tmp_path, total_timesteps=8 * 8), env_fn=fake_env_fn())
     data = (out["run_dir"] / "last.pt").read_bytes()
     (tmp_path / "cut.pt").write_bytes(data[: len(data) // 2])
     with pytest.raises(ValueError, match="--resume .*cut.pt: not a readable checkpoint"):
-        ppo_stack.parse_args(["--resume", str(tmp_path / "cut.pt")])
+        ppo_cli.parse_args(["--resume", str(tmp_path / "cut.pt")])
 
 
 def test_minibatch_follows_the_rollout_unless_set():
@@ -767,23 +768,23 @@ def test_resume_and_eval_accept_only_the_flags_that_may_change(tmp_path):
                           (["--eval", last, "--num-objects", "2"], "--num-objects 2: --eval"),
                           (["--eval", last, "--hidden", "64", "64"], "was run with --hidden (32, 32)")):
         with pytest.raises(ValueError, match=message.replace("(", r"\(").replace(")", r"\)")):
-            ppo_stack.parse_args(argv)
-    longer = ppo_stack.parse_args(["--resume", last, "--total-timesteps", "1000"])
+            ppo_cli.parse_args(argv)
+    longer = ppo_cli.parse_args(["--resume", last, "--total-timesteps", "1000"])
     assert longer.total_timesteps == 1000 and longer.learning_rate == Args().learning_rate
-    reweighted = ppo_stack.parse_args(["--resume", last, "--box-to-goal-scale", "25"])  # a lambda may change
+    reweighted = ppo_cli.parse_args(["--resume", last, "--box-to-goal-scale", "25"])  # a lambda may change
     assert reweighted.box_to_goal_scale == 25.0 and ppo_stack.reward_overrides(reweighted)["box_to_goal"] == 25.0
-    assert dataclasses.replace(reweighted, box_to_goal_scale=None) == ppo_stack.parse_args(["--resume", last])
-    success_worth = ppo_stack.parse_args(["--resume", last, "--goal-achieved-scale", "1000"])
+    assert dataclasses.replace(reweighted, box_to_goal_scale=None) == ppo_cli.parse_args(["--resume", last])
+    success_worth = ppo_cli.parse_args(["--resume", last, "--goal-achieved-scale", "1000"])
     assert ppo_stack.reward_overrides(success_worth)["goal_achieved"] == 1000.0
-    assert "goal_achieved" not in ppo_stack.reward_overrides(ppo_stack.parse_args(["--resume", last]))  # the paper's 150
-    assert ppo_stack.parse_args(["--resume", last, "--gamma", "0.99"]).gamma == 0.99  # the discount may change too
-    bonus = ppo_stack.parse_args(["--resume", last, "--ent-coef", "0.005"])  # and the entropy coefficient
+    assert "goal_achieved" not in ppo_stack.reward_overrides(ppo_cli.parse_args(["--resume", last]))  # the paper's 150
+    assert ppo_cli.parse_args(["--resume", last, "--gamma", "0.99"]).gamma == 0.99  # the discount may change too
+    bonus = ppo_cli.parse_args(["--resume", last, "--ent-coef", "0.005"])  # and the entropy coefficient
     assert bonus.ent_coef == 0.005 and ppo_stack.ppo_config(bonus, bonus.horizon, 1).ent_coef == 0.005
-    cut = ppo_stack.parse_args(["--resume", last, "--minibatch-size", "32", "--update-epochs", "3"])  # and the cuts
+    cut = ppo_cli.parse_args(["--resume", last, "--minibatch-size", "32", "--update-epochs", "3"])  # and the cuts
     assert (ppo_stack.ppo_config(cut, cut.horizon, 1).minibatch_size, cut.update_epochs) == (32, 3)
     with pytest.raises(ValueError, match="--gamma 1.5: must be finite and in"):
-        ppo_stack.parse_args(["--resume", last, "--gamma", "1.5"])
-    assert ppo_stack.parse_args(["--eval", last, "--episodes", "3", "--seed", "9"]).hidden == (32, 32)
+        ppo_cli.parse_args(["--resume", last, "--gamma", "1.5"])
+    assert ppo_cli.parse_args(["--eval", last, "--episodes", "3", "--seed", "9"]).hidden == (32, 32)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -813,7 +814,7 @@ COMMITTED_POLICY = REPO / "checkpoints" / "cpu_permute_seed1.pt"
 def test_committed_policy_loads_evaluates_and_still_reaches(name, settings, succeeds, capsys):
     policy = COMMITTED_POLICY.parent / name
     assert policy.stat().st_size < 2_000_000  # a policy-only export
-    args = ppo_stack.parse_args(["--eval", str(policy), "--episodes", "8", "--eval-stages", "1",
+    args = ppo_cli.parse_args(["--eval", str(policy), "--episodes", "8", "--eval-stages", "1",
                                  "--seed", "3", "--torch-threads", "1", "--env-threads", "1"])
     assert (args.heights, args.current_object, args.grip_scale, args.box_to_goal_scale) == settings  # each keeps the settings it trained with
     assert args.clip_observations is None  # all trained before the raw-observation clip was followed
@@ -898,7 +899,7 @@ def test_success_by_height_splits_the_eval_episodes(capsys):
     policy = str(COMMITTED_POLICY.parent / "cpu_b50warm_seed1.pt")
     out = tool.main(tool.Split(policy, episodes=8, seed=3))
     split, carry, kinds = out["bands"], out["carry"], out["kinds"]
-    args = ppo_stack.parse_args(["--eval", policy, "--episodes", "8", "--eval-stages", "1", "--seed", "3"])
+    args = ppo_cli.parse_args(["--eval", policy, "--episodes", "8", "--eval-stages", "1", "--seed", "3"])
     assert sum(r["episodes"] for r in split) == sum(r["episodes"] for r in carry) == 8
     successes = eval_policy.evaluate(args)[1][0]
     assert sum(r["successes"] for r in split) == sum(r["successes"] for r in carry) == successes

@@ -21,6 +21,7 @@ import torch.nn as nn
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the trainer beside this folder
 import ppo_stack as P  # noqa: E402
+import ppo_cli  # noqa: E402  (beside this file)
 
 
 @dataclasses.dataclass
@@ -96,9 +97,9 @@ def main(argv: list[str] | None = None) -> dict:
 
     argv = list(sys.argv[1:] if argv is None else argv)
     try:
-        base = P.PRESETS[P.launch_flags(argv).preset or "cpu"]
+        base = P.PRESETS[ppo_cli.launch_flags(argv).preset or "cpu"]
         args = tyro.cli(Bench, default=Bench(**dataclasses.asdict(base)), args=argv, description=__doc__.split("\n\n")[0])
-        P.check_machine(args)
+        ppo_cli.check_machine(args)
         return bench(args)
     except ValueError as e:
         raise SystemExit(f"bench.py: error: {e}")

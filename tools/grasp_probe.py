@@ -23,6 +23,7 @@ import tyro
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the trainer beside this folder
 import ppo_stack as P  # noqa: E402
+import ppo_cli  # noqa: E402  (beside this file)
 from stack_env import GRIP_TOL  # noqa: E402
 from stacker import ScriptedStacker, _yaw  # noqa: E402
 
@@ -63,7 +64,7 @@ def pinch_features(env, st: dict, kin: dict, obj: torch.Tensor, quat: torch.Tens
 
 @torch.no_grad()
 def main(p: Probe) -> None:
-    args = P.parse_args(["--eval", p.checkpoint, "--torch-threads", "1"])
+    args = ppo_cli.parse_args(["--eval", p.checkpoint, "--torch-threads", "1"])
     ckpt = P.load_checkpoint(p.checkpoint, "--eval")
     env = P.make_env(args, num_envs=p.envs, seed=p.seed, device="cpu", nthread=P.cpu_share(0))
     agent = P.make_agent(args, env).eval()

@@ -29,6 +29,7 @@ import tyro
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the trainer beside this folder
 import ppo_stack as P  # noqa: E402
 import eval_policy as E  # noqa: E402  (beside this file)
+import ppo_cli  # noqa: E402  (beside this file)
 from stack_env import TABLE_TOP  # noqa: E402
 
 
@@ -102,7 +103,7 @@ def main(split: Split) -> dict:
     for flag, bands in (("--bands", split.bands), ("--carry-bands", split.carry_bands)):
         if list(bands) != sorted(set(bands)):  # --episodes and the rest are checked by parse_args
             raise ValueError(f"{flag} {bands}: not allowed; use rising bands, each upper edge above the one before")
-    args = P.parse_args(["--eval", split.checkpoint, "--episodes", str(split.episodes), "--eval-stages", "1",
+    args = ppo_cli.parse_args(["--eval", split.checkpoint, "--episodes", str(split.episodes), "--eval-stages", "1",
                          "--seed", str(split.seed)])
     torch.set_num_threads(P.cpu_share(args.torch_threads))
     agent, env, _ = E.load_policy(args)
