@@ -1,10 +1,12 @@
 """PPO for multi-object stacking with a curriculum of active objects (Anca et al., "Achieving Goals
 using Reward Shaping and Curriculum Learning").
 
-One file, read top to bottom, in the style of CleanRL's ppo_continuous_action.py. The PPO is the
-authors' release configuration (rl_games a2c_continuous, docs/reference.md "PPO"); the
-curricula and baselines are the rows of the paper's Table 3 (Types of curriculum, Input remapping)
-and the horizon curriculum of Table 4 (Horizon length).
+One file, read top to bottom, in the style of CleanRL's ppo_continuous_action.py: the settings (Args), the agent,
+GAE and the update, the stage curriculum, the rollout and the training loop; below them, what the loop uses and a
+reader of the PPO can skip (checks, processes, checkpoints, progress). The command line is tools/ppo_cli.py. The PPO
+is the authors' release configuration (rl_games a2c_continuous, docs/reference.md "PPO"); the curricula and
+baselines are the rows of the paper's Table 3 (Types of curriculum, Input remapping) and the horizon curriculum of
+Table 4 (Horizon length).
 
     python ppo_stack.py --curriculum permute --horizon 150          # Curriculum 1c, the paper's best
     python ppo_stack.py --preset paper --curriculum permute         # 16384 envs on a GPU (Warp backend)
@@ -41,6 +43,7 @@ import torch.distributed as dist
 import torch.nn as nn
 from torch.distributions import Categorical, Normal
 from torch.nn.parallel import DistributedDataParallel as DDP
+
 
 
 @dataclass
@@ -208,13 +211,17 @@ class Args:
 # measured at CPU scale (README, Training: the CPU-default table). The paper preset puts the release's values back.
 RELEASE_VALUES = dict(gamma=0.99, grasp_scale=None, touching_table_scale=None, grip_scale=None,  # None: the paper's
                       lr_schedule="fixed", stage_window=None)
+
+
 # The reward lambdas that have flags of their own (the rest go through --reward-scales): term -> Args field.
 LAMBDA_FLAGS = {"grasp": "grasp_scale", "touching_table": "touching_table_scale", "grip": "grip_scale",
                 "action_penalty": "action_penalty_scale", "box_to_goal": "box_to_goal_scale",
                 "goal_achieved": "goal_achieved_scale"}
 
+
 # The flags that name a checkpoint; at most one is given.
 CHECKPOINT_FLAGS = ("resume", "eval", "init_from")
+
 
 # One source of truth for defaults: a preset is the Args above with a few fields replaced.
 PRESETS: dict[str, Args] = {
@@ -224,6 +231,7 @@ PRESETS: dict[str, Args] = {
                                  backend="warp", total_timesteps=30_000_000_000, **RELEASE_VALUES),
 }
 
+
 # Paper Table 3 rows -> StackEnv keyword arguments (docs/interface.md).
 CURRICULA: dict[str, dict] = {
     "absolute": dict(reward_mode="absolute", stop_on="all", pad_inactive=False, order="fixed"),
@@ -232,186 +240,10 @@ CURRICULA: dict[str, dict] = {
     "staggered": dict(reward_mode="gated", stop_on="all", pad_inactive=False, order="fixed"),
     "permute": dict(reward_mode="gated", stop_on="active", pad_inactive=False, order="permute"),  # 1c
 }
+
+
 # The baselines absolute and staggered have no stage curriculum: every object is active from the start.
 STAGED_CURRICULA = ("padded", "fixed", "permute")
-
-
-def _choices(name: str, value, allowed) -> None:
-    if value not in allowed:
-        raise ValueError(f"--{name} {value!r}: must be one of {', '.join(map(str, allowed))}")
-
-
-def validate(args: Args) -> None:
-    """Raise ValueError naming the bad value and what is allowed. On the command line tyro's Literal types
-    refuse bad choices first; the environment's own choices (shapes, distance, ...) are checked by StackEnv."""
-    _choices("curriculum", args.curriculum, tuple(CURRICULA))  # the trainer's own choices, for Args built in code
-    _choices("lr-schedule", args.lr_schedule, ("fixed", "adaptive"))
-    _choices("preset", args.preset, tuple(PRESETS))
-    if not 1 <= args.num_objects <= 6:  # before the stage checks below, which depend on it
-        raise ValueError(f"--num-objects {args.num_objects}: must be 1 to 6")
-    if args.start_stage is not None:
-        if args.curriculum not in STAGED_CURRICULA:
-            raise ValueError(f"--start-stage {args.start_stage} with --curriculum {args.curriculum}: only the staged "
-                             f"curricula ({', '.join(STAGED_CURRICULA)}) have stages; {args.curriculum} trains with "
-                             f"all objects active")
-        if not 1 <= args.start_stage <= args.num_objects:
-            raise ValueError(f"--start-stage {args.start_stage}: must be 1 to --num-objects ({args.num_objects})")
-    if args.max_stage is not None:
-        if args.curriculum not in STAGED_CURRICULA:
-            raise ValueError(f"--max-stage {args.max_stage} with --curriculum {args.curriculum}: only the staged "
-                             f"curricula ({', '.join(STAGED_CURRICULA)}) have stages")
-        if not first_stage(args) <= args.max_stage <= args.num_objects:
-            raise ValueError(f"--max-stage {args.max_stage}: must be from the start stage ({first_stage(args)}) "
-                             f"to --num-objects ({args.num_objects})")
-    for name in ("num_envs", "horizon", "episode_length", "num_minibatches", "update_epochs", "total_timesteps",
-                 "episodes", "save_interval"):
-        if getattr(args, name) < 1:
-            raise ValueError(f"--{name.replace('_', '-')} {getattr(args, name)}: must be >= 1")
-    for name in ("horizon_curriculum", "torch_threads", "env_threads"):
-        if getattr(args, name) < 0:
-            raise ValueError(f"--{name.replace('_', '-')} {getattr(args, name)}: must be >= 0")
-    unit, positive, nonneg = (lambda v: 0 < v <= 1, "in (0, 1]"), (lambda v: v > 0, "> 0"), (lambda v: v >= 0, ">= 0")
-    ranges = {"gamma": unit, "gae_lambda": (lambda v: 0 <= v <= 1, "in [0, 1]"), "learning_rate": positive,
-              "clip_coef": positive, "max_grad_norm": positive, "reward_scale": positive, "kl_threshold": positive,
-              "vf_coef": nonneg, "ent_coef": nonneg, "bounds_loss_coef": nonneg}
-    for name, (ok, allowed) in ranges.items():
-        value = getattr(args, name)
-        if not (math.isfinite(value) and ok(value)):
-            raise ValueError(f"--{name.replace('_', '-')} {value}: must be finite and {allowed}")
-    for name in LAMBDA_FLAGS.values():
-        value = getattr(args, name)
-        if value is not None and not (math.isfinite(value) and value >= 0):
-            raise ValueError(f"--{name.replace('_', '-')} {value}: must be finite and >= 0, or None (the paper's)")
-    if args.clip_observations is not None and not (math.isfinite(args.clip_observations) and args.clip_observations > 0):
-        raise ValueError(f"--clip-observations {args.clip_observations}: must be finite and > 0, or None (no clip)")
-    if args.seed < 0:
-        raise ValueError(f"--seed {args.seed}: must be >= 0")
-    if args.stage_window is not None and args.stage_window < 1:
-        raise ValueError(f"--stage-window {args.stage_window}: must be >= 1, or None (num_envs episodes)")
-    if not 0.0 < args.stage_threshold <= 1.0:
-        raise ValueError(f"--stage-threshold {args.stage_threshold}: must be in (0, 1]")
-    if args.hidden is not None and (len(args.hidden) == 0 or min(args.hidden) < 1):
-        raise ValueError(f"--hidden {args.hidden}: must be one or more positive layer widths")
-    for name, field in LAMBDA_FLAGS.items():
-        if name in args.reward_scales:
-            raise ValueError(f"--reward-scales {name} {args.reward_scales[name]}: set this lambda with "
-                             f"--{field.replace('_', '-')}")
-    if args.fixed_episode_length and args.horizon_curriculum == 0:
-        raise ValueError("--fixed-episode-length needs --horizon-curriculum > 0")
-    for stage in range(first_stage(args), last_stage(args) + 1):
-        h, e = horizon_for(args, stage), episode_length_for(args, stage)
-        if h > e:  # paper, Types of curriculum: "H must be smaller than the episode length"
-            what = f"--horizon-curriculum {args.horizon_curriculum} gives H = {h} at stage {stage}" \
-                if args.horizon_curriculum else f"--horizon {h}"
-            raise ValueError(f"{what}, which exceeds the episode length {e}: the rollout length H must not exceed "
-                             f"the episode length; pass --episode-length >= {h} or a smaller horizon")
-        if args.minibatch_size is not None and not 1 <= args.minibatch_size <= h * args.num_envs:
-            raise ValueError(f"--minibatch-size {args.minibatch_size}: must be from 1 to the rollout of H * num_envs = "
-                             f"{h} * {args.num_envs} = {h * args.num_envs} samples (stage {stage})")
-    checkpoint_flag(args)
-    if args.eval_stages is not None:
-        allowed = range(1, args.num_objects + 1) if args.curriculum in STAGED_CURRICULA else [args.num_objects]
-        bad = [s for s in args.eval_stages if s not in allowed]
-        if args.eval is None or bad or not args.eval_stages:
-            raise ValueError(f"--eval-stages {' '.join(map(str, args.eval_stages))}: needs --eval PATH and numbers of "
-                             f"active objects from {', '.join(map(str, allowed))} (curriculum {args.curriculum})")
-    if args.video is not None and args.eval is None:
-        raise ValueError(f"--video {args.video} needs --eval PATH")
-    if args.video is not None:
-        video = Path(args.video)
-        if video.suffix.lower() not in (".mp4", ".gif") or not video.parent.resolve().is_dir():
-            raise ValueError(f"--video {args.video}: must end in .mp4 or .gif, in a folder that exists")
-    if args.plot is not None and not (os.path.isdir(args.plot) and list(Path(args.plot).glob("events.out.tfevents*"))):
-        raise ValueError(f"--plot {args.plot}: not a run directory (no TensorBoard events in it)")
-
-
-def checkpoint_flag(args) -> Optional[str]:
-    """The one of --resume/--eval/--init-from that args (Args, or the command line's launch flags) gives, or None; two are refused."""
-    given = [n for n in CHECKPOINT_FLAGS if getattr(args, n) is not None]
-    if len(given) > 1:
-        raise ValueError(f"{' and '.join('--' + n.replace('_', '-') for n in given)} exclude each other: pass one "
-                         f"checkpoint")
-    return given[0] if given else None
-
-
-def minibatch_for(args: Args, horizon: int) -> int:
-    """Samples per gradient step over all ranks."""
-    if args.minibatch_size is not None:
-        return args.minibatch_size
-    return max(1, math.ceil(horizon * args.num_envs / args.num_minibatches))
-
-
-def horizon_for(args: Args, stage: int) -> int:
-    return args.horizon_curriculum * stage if args.horizon_curriculum else args.horizon
-
-
-def episode_length_for(args: Args, stage: int) -> int:
-    if args.horizon_curriculum and not args.fixed_episode_length:
-        return args.horizon_curriculum * stage  # Table 4: episode length scales with H
-    return args.episode_length
-
-
-def default_hidden(args: Args) -> tuple[int, ...]:
-    if args.hidden is not None:
-        return tuple(args.hidden)
-    return (256,) * (4 if args.shapes == "tetrominoes" else 3)  # paper: one more layer for tetrominoes
-
-
-def make_agent(args: Args, env) -> Agent:
-    return Agent(env.obs_dim, env.single_action_space, hidden=default_hidden(args), normalize_obs=args.normalize_obs,
-                 normalize_value=args.normalize_value, init_logstd=args.init_logstd,
-                 separate_critic=args.separate_critic)
-
-
-def first_stage(args: Args) -> int:
-    if args.curriculum not in STAGED_CURRICULA:
-        return args.num_objects
-    return 1 if args.start_stage is None else args.start_stage
-
-
-def last_stage(args: Args) -> int:
-    return args.num_objects if args.max_stage is None else args.max_stage
-
-
-def load_checkpoint(path: str, flag: str) -> dict:
-    """A checkpoint of this trainer, or a one-line ValueError saying what the path is instead."""
-    if os.path.isdir(path):
-        raise ValueError(f"{flag} {path}: is a directory; pass a checkpoint file such as {Path(path) / 'best.pt'}")
-    if not os.path.isfile(path):
-        raise ValueError(f"{flag} {path}: checkpoint does not exist")
-    try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=False)
-    except Exception as e:  # truncated, corrupt, or not a torch file at all
-        raise ValueError(f"{flag} {path}: not a readable checkpoint ({type(e).__name__}: {str(e)[:80]})") from None
-    if not isinstance(ckpt, dict) or not {"args", "agent", "curriculum"} <= set(ckpt):
-        raise ValueError(f"{flag} {path}: not a checkpoint of ppo_stack.py (no args/agent/curriculum)")
-    return ckpt
-
-
-# ----------------------------------------------------------------------------------------------
-# torch.distributed helpers (all are no-ops in a single process)
-# ----------------------------------------------------------------------------------------------
-def dist_on() -> bool:
-    return dist.is_available() and dist.is_initialized()
-
-
-def world_size() -> int:
-    return dist.get_world_size() if dist_on() else 1
-
-
-def all_reduce_(t: torch.Tensor, op=None) -> torch.Tensor:
-    if dist_on():
-        dist.all_reduce(t, op=op or dist.ReduceOp.SUM)
-    return t
-
-
-def all_gather_rows(x: torch.Tensor) -> torch.Tensor:
-    """Concatenate every rank's [k_r, F] rows in rank order (k_r may differ between ranks)."""
-    if not dist_on():
-        return x
-    parts = [None] * world_size()
-    dist.all_gather_object(parts, x.cpu())
-    return torch.cat(parts).to(x.device)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -672,7 +504,7 @@ class StageCurriculum:
 
 
 # ----------------------------------------------------------------------------------------------
-# Environment, devices, checkpoints
+# The environment and the rollout
 # ----------------------------------------------------------------------------------------------
 def make_env(args: Args, num_envs: int, seed: int, device: str, nthread: int):
     """StackEnv with the keyword arguments of the chosen curriculum (CURRICULA)."""
@@ -700,109 +532,6 @@ def reward_overrides(args: Args) -> dict[str, float]:
 EnvFn = Callable[..., object]
 
 
-def setup_distributed(args: Args) -> tuple[int, int, int]:
-    """(rank, world size, local rank) under torchrun; (0, 1, 0) otherwise."""
-    world = int(os.environ.get("WORLD_SIZE", "1"))
-    rank, local_rank = int(os.environ.get("RANK", "0")), int(os.environ.get("LOCAL_RANK", "0"))
-    if world > 1 and not dist_on():
-        use_cuda = resolve_device(args, local_rank).startswith("cuda")
-        if use_cuda:
-            torch.cuda.set_device(local_rank)
-        dist.init_process_group(backend="nccl" if use_cuda else "gloo")
-    return rank, world, local_rank
-
-
-def resolve_device(args: Args, local_rank: int) -> str:
-    if args.device != "auto":
-        return args.device
-    return f"cuda:{local_rank}" if args.backend == "warp" else "cpu"
-
-
-def cpu_share(requested: int) -> int:
-    per_node = int(os.environ.get("LOCAL_WORLD_SIZE", "1"))
-    return requested or max(1, (os.cpu_count() or 1) // per_node)
-
-
-def rng_state(device: torch.device) -> dict:
-    state = {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate()}
-    if device.type == "cuda":
-        state["cuda"] = torch.cuda.get_rng_state(device)
-    return state
-
-
-def set_rng_state(state: dict, device: torch.device) -> None:
-    torch.set_rng_state(state["torch"])
-    np.random.set_state(state["numpy"])
-    random.setstate(state["python"])
-    if "cuda" in state and device.type == "cuda":
-        torch.cuda.set_rng_state(state["cuda"], device)
-
-
-def save_atomic(obj: dict, path: Path) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)  # a reader never sees a half-written checkpoint
-
-
-def _to_cpu(x):
-    if isinstance(x, torch.Tensor):
-        return x.detach().cpu()
-    if isinstance(x, dict):
-        return {k: _to_cpu(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return type(x)(_to_cpu(v) for v in x)
-    return x
-
-
-class GracefulStop:
-    """First Ctrl-C (or SIGTERM): finish the current update, save last.pt and exit. Second: abort."""
-
-    def __init__(self):
-        self.requested, self._old = False, {}
-        if threading.current_thread() is threading.main_thread():
-            for sig in (signal.SIGINT, signal.SIGTERM):
-                self._old[sig] = signal.signal(sig, self._handler)
-
-    def _handler(self, signum, frame):
-        if self.requested:
-            raise KeyboardInterrupt
-        self.requested = True
-        print("\n[ppo] stop requested: finishing this update, saving last.pt (Ctrl-C again aborts)", flush=True)
-
-    def restore(self):
-        for sig, old in self._old.items():
-            signal.signal(sig, old)
-
-
-class Timer:
-    """Accumulated wall time per phase; synchronises CUDA so GPU work is charged to the right phase."""
-
-    def __init__(self, device: torch.device):
-        self.device, self.totals = device, collections.defaultdict(float)
-
-    @contextlib.contextmanager
-    def __call__(self, name: str):
-        self._sync()
-        t0 = time.perf_counter()
-        yield
-        self._sync()
-        self.totals[name] += time.perf_counter() - t0
-
-    def _sync(self):
-        if self.device.type == "cuda":
-            torch.cuda.synchronize(self.device)
-
-
-def fmt_time(seconds: float) -> str:
-    if not math.isfinite(seconds):
-        return "?"
-    s = int(seconds)
-    return f"{s // 3600}:{s % 3600 // 60:02d}:{s % 60:02d}"
-
-
-# ----------------------------------------------------------------------------------------------
-# Rollout
-# ----------------------------------------------------------------------------------------------
 def collect_rollout(agent: Agent, env, obs: torch.Tensor, horizon: int, args: Args, timer: Timer) -> dict:
     """H steps of every env. Returns the PPO buffers [H, N, ...], the next observation and the finished
     episodes: one row per episode in the order they finished, columns `episode_keys` ("_t", the step, then
@@ -834,7 +563,7 @@ def collect_rollout(agent: Agent, env, obs: torch.Tensor, horizon: int, args: Ar
 
 
 # ----------------------------------------------------------------------------------------------
-# Training
+# Training: the state of a run, and the loop
 # ----------------------------------------------------------------------------------------------
 @dataclass
 class Run:
@@ -867,18 +596,6 @@ class Run:
                          "optimizer": self.optimizer.state_dict(), "curriculum": self.curriculum.state_dict(),
                          "global_step": self.global_step, "update": self.update, "elapsed": self.elapsed,
                          "best_score": list(self.best_score), "world_size": self.world, "ranks": ranks}, path)
-
-
-def policy_export(args: dict, agent_state: dict, stage: int, global_step: int, elapsed: float,
-                  success_window: float) -> dict:
-    """What --eval needs and nothing more (no optimiser, no env state): weights, normalisers, args, stage."""
-    return {"args": args, "agent": agent_state, "policy_only": True, "curriculum": {"stage": stage, "successes": []},
-            "global_step": global_step, "elapsed": elapsed, "success_window": success_window}
-
-
-def save_policy(run: Run, path: Path, success_window: float) -> None:
-    save_atomic(policy_export(asdict(run.args), run.agent.state_dict(), run.curriculum.stage, run.global_step,
-                              run.elapsed, success_window), path)
 
 
 def make_run(args: Args, env_fn: EnvFn, rank: int, world: int, local_rank: int) -> Run:
@@ -924,71 +641,6 @@ def make_run(args: Args, env_fn: EnvFn, rank: int, world: int, local_rank: int) 
     return run
 
 
-def restore_rank_state(ckpt: dict, rank: int, world: int, env, device: torch.device) -> Optional[torch.Tensor]:
-    """This rank's RNG and env state from the checkpoint; None (fresh episodes) if that is impossible."""
-    ranks = ckpt.get("ranks") or []
-    if ckpt.get("world_size") != world or rank >= len(ranks):
-        print(f"[ppo] warning: checkpoint written by {ckpt.get('world_size')} processes, resuming with {world}: "
-              f"environments restart with fresh episodes and new RNG streams", flush=True)
-        return None
-    state = ranks[rank]
-    set_rng_state(state["rng"], device)
-    if state["env"] is None or not hasattr(env, "load_state_dict"):
-        print("[ppo] warning: the environment has no state_dict()/load_state_dict(): environments restart with "
-              "fresh episodes, so the resumed run will not match an uninterrupted one exactly", flush=True)
-        return None
-    env.load_state_dict(state["env"])
-    return state["next_obs"].to(device)
-
-
-_auto_names = itertools.count()
-
-
-def auto_run_name(args: Args) -> str:
-    """<exp_name>__<curriculum>__<seed>__<date-time>_<pid>_<n>: unique across processes and within one."""
-    stamp = f"{time.strftime('%Y%m%d-%H%M%S')}_{os.getpid()}_{next(_auto_names)}"
-    return f"{args.exp_name}__{args.curriculum}__{args.seed}__{stamp}"
-
-
-def run_dir_for(args: Args) -> Path:
-    """The checkpoint's directory when resuming; else runs/<run name>."""
-    if args.resume:
-        return Path(args.resume).parent
-    return Path(args.runs_dir) / (args.run_name or auto_run_name(args))
-
-
-def check_run_dir(args: Args) -> None:
-    """A run directory belongs to one run: refuse to start a new run in one that holds a run already."""
-    if args.resume:
-        return
-    runs = Path(args.runs_dir)
-    existing = next((p for p in [runs, *runs.parents] if p.exists()), Path("."))
-    if not existing.is_dir() or not os.access(existing, os.W_OK | os.X_OK):
-        raise ValueError(f"--runs-dir {args.runs_dir}: {existing} is not a writable directory")
-    if args.run_name is None:  # an automatic name is a new directory
-        return
-    run_dir = run_dir_for(args)
-    if run_dir.exists() and not run_dir.is_dir():
-        raise ValueError(f"--runs-dir/--run-name: {run_dir} exists and is not a directory")
-    held = sorted(p.name for p in run_dir.glob("*") if p.suffix == ".pt" or p.name.startswith("events.out"))
-    if held:
-        raise ValueError(f"{run_dir} already holds a run ({', '.join(held[:3])}); choose another --run-name, or "
-                         f"continue it with --resume {run_dir / 'last.pt'}")
-
-
-def open_run_dir(args: Args, world: int, global_step: int):
-    """runs/<run name>/ (the checkpoint's directory when resuming) and its TensorBoard writer."""
-    from torch.utils.tensorboard import SummaryWriter
-
-    run_dir = run_dir_for(args)
-    run_dir.mkdir(parents=True, exist_ok=True)
-    # purge what a run logged after its checkpoint (the checkpoint's own step stays)
-    writer = SummaryWriter(str(run_dir), purge_step=global_step + 1 if args.resume else None)
-    writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" +
-                    "\n".join(f"|{k}|{v}|" for k, v in asdict(args).items()) + f"\n|world_size|{world}|")
-    return run_dir, writer
-
-
 def learn(run: Run, roll: dict, horizon: int) -> dict[str, float]:
     """GAE over the rollout, then the PPO update on this rank's H * num_envs/world samples."""
     args, agent, b = run.args, run.agent, roll["buf"]
@@ -1028,29 +680,6 @@ def advance_curriculum(run: Run) -> int:
     if run.curriculum.maybe_advance():
         set_stage(run.env, run.args, run.curriculum.stage)
     return run.curriculum.stage
-
-
-def start_banner(args: Args, run: Run, run_dir: Optional[Path], world: int) -> str:
-    h = horizon_for(args, run.curriculum.stage)
-    rollout = h * args.num_envs
-    mb = minibatch_for(args, h)
-    per_update = f"{rollout:,}" + (" (at this stage)" if args.horizon_curriculum else "")
-    updates = max(0, math.ceil((args.total_timesteps - run.global_step) / rollout))
-    return (f"[ppo] {run_dir} | device {run.obs.device}, torch threads "
-            f"{torch.get_num_threads()}, {world} process(es) | {args.num_envs} envs x H {h} = {per_update} "
-            f"samples per update, {max(1, round(rollout / mb))} minibatches of ~{mb:,}, {args.update_epochs} epochs | "
-            f"{'resuming at ' + format(run.global_step, ',') + ' steps, ' if run.global_step else ''}"
-            f"{'weights from ' + args.init_from + f', stage {run.curriculum.stage}, ' if args.init_from else ''}"
-            f"{updates:,} updates to {run.global_step + updates * rollout:,} steps (--total-timesteps "
-            f"{args.total_timesteps:,})")
-
-
-def progress_line(r: dict, total: int, num_objects: int, elapsed: float) -> str:
-    eta = max(0, total - r["global_step"]) / max(r["sps"], 1e-9)
-    return (f"[ppo] step {r['global_step']:,}/{total:,} | SPS {r['sps']:,.0f} | stage {r['stage']}/{num_objects} | "
-            f"success {r['success_window']:.2f} ({r['window_episodes']} ep) | ep_len {r.get('l', float('nan')):.1f}"
-            f" | H {r['horizon']} | elapsed {fmt_time(elapsed)} | ETA {fmt_time(eta)}"
-            + (f" | -> stage {r['next_stage']}" if r["next_stage"] != r["stage"] else ""))
 
 
 def train(args: Args, env_fn: EnvFn = make_env) -> dict:
@@ -1129,6 +758,393 @@ def train(args: Args, env_fn: EnvFn = make_env) -> dict:
     return {"agent": run.agent, "curriculum": run.curriculum, "history": history, "run_dir": run_dir}
 
 
+# ----------------------------------------------------------------------------------------------
+# Below: what the loop uses and a reader of the PPO can skip. Checks and derived settings
+# ----------------------------------------------------------------------------------------------
+def _choices(name: str, value, allowed) -> None:
+    if value not in allowed:
+        raise ValueError(f"--{name} {value!r}: must be one of {', '.join(map(str, allowed))}")
+
+
+def validate(args: Args) -> None:
+    """Raise ValueError naming the bad value and what is allowed. On the command line tyro's Literal types
+    refuse bad choices first; the environment's own choices (shapes, distance, ...) are checked by StackEnv."""
+    _choices("curriculum", args.curriculum, tuple(CURRICULA))  # the trainer's own choices, for Args built in code
+    _choices("lr-schedule", args.lr_schedule, ("fixed", "adaptive"))
+    _choices("preset", args.preset, tuple(PRESETS))
+    if not 1 <= args.num_objects <= 6:  # before the stage checks below, which depend on it
+        raise ValueError(f"--num-objects {args.num_objects}: must be 1 to 6")
+    if args.start_stage is not None:
+        if args.curriculum not in STAGED_CURRICULA:
+            raise ValueError(f"--start-stage {args.start_stage} with --curriculum {args.curriculum}: only the staged "
+                             f"curricula ({', '.join(STAGED_CURRICULA)}) have stages; {args.curriculum} trains with "
+                             f"all objects active")
+        if not 1 <= args.start_stage <= args.num_objects:
+            raise ValueError(f"--start-stage {args.start_stage}: must be 1 to --num-objects ({args.num_objects})")
+    if args.max_stage is not None:
+        if args.curriculum not in STAGED_CURRICULA:
+            raise ValueError(f"--max-stage {args.max_stage} with --curriculum {args.curriculum}: only the staged "
+                             f"curricula ({', '.join(STAGED_CURRICULA)}) have stages")
+        if not first_stage(args) <= args.max_stage <= args.num_objects:
+            raise ValueError(f"--max-stage {args.max_stage}: must be from the start stage ({first_stage(args)}) "
+                             f"to --num-objects ({args.num_objects})")
+    for name in ("num_envs", "horizon", "episode_length", "num_minibatches", "update_epochs", "total_timesteps",
+                 "episodes", "save_interval"):
+        if getattr(args, name) < 1:
+            raise ValueError(f"--{name.replace('_', '-')} {getattr(args, name)}: must be >= 1")
+    for name in ("horizon_curriculum", "torch_threads", "env_threads"):
+        if getattr(args, name) < 0:
+            raise ValueError(f"--{name.replace('_', '-')} {getattr(args, name)}: must be >= 0")
+    unit, positive, nonneg = (lambda v: 0 < v <= 1, "in (0, 1]"), (lambda v: v > 0, "> 0"), (lambda v: v >= 0, ">= 0")
+    ranges = {"gamma": unit, "gae_lambda": (lambda v: 0 <= v <= 1, "in [0, 1]"), "learning_rate": positive,
+              "clip_coef": positive, "max_grad_norm": positive, "reward_scale": positive, "kl_threshold": positive,
+              "vf_coef": nonneg, "ent_coef": nonneg, "bounds_loss_coef": nonneg}
+    for name, (ok, allowed) in ranges.items():
+        value = getattr(args, name)
+        if not (math.isfinite(value) and ok(value)):
+            raise ValueError(f"--{name.replace('_', '-')} {value}: must be finite and {allowed}")
+    for name in LAMBDA_FLAGS.values():
+        value = getattr(args, name)
+        if value is not None and not (math.isfinite(value) and value >= 0):
+            raise ValueError(f"--{name.replace('_', '-')} {value}: must be finite and >= 0, or None (the paper's)")
+    if args.clip_observations is not None and not (math.isfinite(args.clip_observations) and args.clip_observations > 0):
+        raise ValueError(f"--clip-observations {args.clip_observations}: must be finite and > 0, or None (no clip)")
+    if args.seed < 0:
+        raise ValueError(f"--seed {args.seed}: must be >= 0")
+    if args.stage_window is not None and args.stage_window < 1:
+        raise ValueError(f"--stage-window {args.stage_window}: must be >= 1, or None (num_envs episodes)")
+    if not 0.0 < args.stage_threshold <= 1.0:
+        raise ValueError(f"--stage-threshold {args.stage_threshold}: must be in (0, 1]")
+    if args.hidden is not None and (len(args.hidden) == 0 or min(args.hidden) < 1):
+        raise ValueError(f"--hidden {args.hidden}: must be one or more positive layer widths")
+    for name, field in LAMBDA_FLAGS.items():
+        if name in args.reward_scales:
+            raise ValueError(f"--reward-scales {name} {args.reward_scales[name]}: set this lambda with "
+                             f"--{field.replace('_', '-')}")
+    if args.fixed_episode_length and args.horizon_curriculum == 0:
+        raise ValueError("--fixed-episode-length needs --horizon-curriculum > 0")
+    for stage in range(first_stage(args), last_stage(args) + 1):
+        h, e = horizon_for(args, stage), episode_length_for(args, stage)
+        if h > e:  # paper, Types of curriculum: "H must be smaller than the episode length"
+            what = f"--horizon-curriculum {args.horizon_curriculum} gives H = {h} at stage {stage}" \
+                if args.horizon_curriculum else f"--horizon {h}"
+            raise ValueError(f"{what}, which exceeds the episode length {e}: the rollout length H must not exceed "
+                             f"the episode length; pass --episode-length >= {h} or a smaller horizon")
+        if args.minibatch_size is not None and not 1 <= args.minibatch_size <= h * args.num_envs:
+            raise ValueError(f"--minibatch-size {args.minibatch_size}: must be from 1 to the rollout of H * num_envs = "
+                             f"{h} * {args.num_envs} = {h * args.num_envs} samples (stage {stage})")
+    checkpoint_flag(args)
+    if args.eval_stages is not None:
+        allowed = range(1, args.num_objects + 1) if args.curriculum in STAGED_CURRICULA else [args.num_objects]
+        bad = [s for s in args.eval_stages if s not in allowed]
+        if args.eval is None or bad or not args.eval_stages:
+            raise ValueError(f"--eval-stages {' '.join(map(str, args.eval_stages))}: needs --eval PATH and numbers of "
+                             f"active objects from {', '.join(map(str, allowed))} (curriculum {args.curriculum})")
+    if args.video is not None and args.eval is None:
+        raise ValueError(f"--video {args.video} needs --eval PATH")
+    if args.video is not None:
+        video = Path(args.video)
+        if video.suffix.lower() not in (".mp4", ".gif") or not video.parent.resolve().is_dir():
+            raise ValueError(f"--video {args.video}: must end in .mp4 or .gif, in a folder that exists")
+    if args.plot is not None and not (os.path.isdir(args.plot) and list(Path(args.plot).glob("events.out.tfevents*"))):
+        raise ValueError(f"--plot {args.plot}: not a run directory (no TensorBoard events in it)")
+
+
+def checkpoint_flag(args) -> Optional[str]:
+    """The one of --resume/--eval/--init-from that args (Args, or the command line's launch flags) gives, or None; two are refused."""
+    given = [n for n in CHECKPOINT_FLAGS if getattr(args, n) is not None]
+    if len(given) > 1:
+        raise ValueError(f"{' and '.join('--' + n.replace('_', '-') for n in given)} exclude each other: pass one "
+                         f"checkpoint")
+    return given[0] if given else None
+
+
+def minibatch_for(args: Args, horizon: int) -> int:
+    """Samples per gradient step over all ranks."""
+    if args.minibatch_size is not None:
+        return args.minibatch_size
+    return max(1, math.ceil(horizon * args.num_envs / args.num_minibatches))
+
+
+def horizon_for(args: Args, stage: int) -> int:
+    return args.horizon_curriculum * stage if args.horizon_curriculum else args.horizon
+
+
+def episode_length_for(args: Args, stage: int) -> int:
+    if args.horizon_curriculum and not args.fixed_episode_length:
+        return args.horizon_curriculum * stage  # Table 4: episode length scales with H
+    return args.episode_length
+
+
+def default_hidden(args: Args) -> tuple[int, ...]:
+    if args.hidden is not None:
+        return tuple(args.hidden)
+    return (256,) * (4 if args.shapes == "tetrominoes" else 3)  # paper: one more layer for tetrominoes
+
+
+def make_agent(args: Args, env) -> Agent:
+    return Agent(env.obs_dim, env.single_action_space, hidden=default_hidden(args), normalize_obs=args.normalize_obs,
+                 normalize_value=args.normalize_value, init_logstd=args.init_logstd,
+                 separate_critic=args.separate_critic)
+
+
+def first_stage(args: Args) -> int:
+    if args.curriculum not in STAGED_CURRICULA:
+        return args.num_objects
+    return 1 if args.start_stage is None else args.start_stage
+
+
+def last_stage(args: Args) -> int:
+    return args.num_objects if args.max_stage is None else args.max_stage
+
+
+# ----------------------------------------------------------------------------------------------
+# Processes and devices (the torch.distributed helpers are no-ops in a single process)
+# ----------------------------------------------------------------------------------------------
+def dist_on() -> bool:
+    return dist.is_available() and dist.is_initialized()
+
+
+def world_size() -> int:
+    return dist.get_world_size() if dist_on() else 1
+
+
+def all_reduce_(t: torch.Tensor, op=None) -> torch.Tensor:
+    if dist_on():
+        dist.all_reduce(t, op=op or dist.ReduceOp.SUM)
+    return t
+
+
+def all_gather_rows(x: torch.Tensor) -> torch.Tensor:
+    """Concatenate every rank's [k_r, F] rows in rank order (k_r may differ between ranks)."""
+    if not dist_on():
+        return x
+    parts = [None] * world_size()
+    dist.all_gather_object(parts, x.cpu())
+    return torch.cat(parts).to(x.device)
+
+
+def setup_distributed(args: Args) -> tuple[int, int, int]:
+    """(rank, world size, local rank) under torchrun; (0, 1, 0) otherwise."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    rank, local_rank = int(os.environ.get("RANK", "0")), int(os.environ.get("LOCAL_RANK", "0"))
+    if world > 1 and not dist_on():
+        use_cuda = resolve_device(args, local_rank).startswith("cuda")
+        if use_cuda:
+            torch.cuda.set_device(local_rank)
+        dist.init_process_group(backend="nccl" if use_cuda else "gloo")
+    return rank, world, local_rank
+
+
+def resolve_device(args: Args, local_rank: int) -> str:
+    if args.device != "auto":
+        return args.device
+    return f"cuda:{local_rank}" if args.backend == "warp" else "cpu"
+
+
+def cpu_share(requested: int) -> int:
+    per_node = int(os.environ.get("LOCAL_WORLD_SIZE", "1"))
+    return requested or max(1, (os.cpu_count() or 1) // per_node)
+
+
+# ----------------------------------------------------------------------------------------------
+# Checkpoints and run directories
+# ----------------------------------------------------------------------------------------------
+def load_checkpoint(path: str, flag: str) -> dict:
+    """A checkpoint of this trainer, or a one-line ValueError saying what the path is instead."""
+    if os.path.isdir(path):
+        raise ValueError(f"{flag} {path}: is a directory; pass a checkpoint file such as {Path(path) / 'best.pt'}")
+    if not os.path.isfile(path):
+        raise ValueError(f"{flag} {path}: checkpoint does not exist")
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as e:  # truncated, corrupt, or not a torch file at all
+        raise ValueError(f"{flag} {path}: not a readable checkpoint ({type(e).__name__}: {str(e)[:80]})") from None
+    if not isinstance(ckpt, dict) or not {"args", "agent", "curriculum"} <= set(ckpt):
+        raise ValueError(f"{flag} {path}: not a checkpoint of ppo_stack.py (no args/agent/curriculum)")
+    return ckpt
+
+
+def rng_state(device: torch.device) -> dict:
+    state = {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate()}
+    if device.type == "cuda":
+        state["cuda"] = torch.cuda.get_rng_state(device)
+    return state
+
+
+def set_rng_state(state: dict, device: torch.device) -> None:
+    torch.set_rng_state(state["torch"])
+    np.random.set_state(state["numpy"])
+    random.setstate(state["python"])
+    if "cuda" in state and device.type == "cuda":
+        torch.cuda.set_rng_state(state["cuda"], device)
+
+
+def save_atomic(obj: dict, path: Path) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(obj, tmp)
+    os.replace(tmp, path)  # a reader never sees a half-written checkpoint
+
+
+def _to_cpu(x):
+    if isinstance(x, torch.Tensor):
+        return x.detach().cpu()
+    if isinstance(x, dict):
+        return {k: _to_cpu(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return type(x)(_to_cpu(v) for v in x)
+    return x
+
+
+def policy_export(args: dict, agent_state: dict, stage: int, global_step: int, elapsed: float,
+                  success_window: float) -> dict:
+    """What --eval needs and nothing more (no optimiser, no env state): weights, normalisers, args, stage."""
+    return {"args": args, "agent": agent_state, "policy_only": True, "curriculum": {"stage": stage, "successes": []},
+            "global_step": global_step, "elapsed": elapsed, "success_window": success_window}
+
+
+def save_policy(run: Run, path: Path, success_window: float) -> None:
+    save_atomic(policy_export(asdict(run.args), run.agent.state_dict(), run.curriculum.stage, run.global_step,
+                              run.elapsed, success_window), path)
+
+
+def restore_rank_state(ckpt: dict, rank: int, world: int, env, device: torch.device) -> Optional[torch.Tensor]:
+    """This rank's RNG and env state from the checkpoint; None (fresh episodes) if that is impossible."""
+    ranks = ckpt.get("ranks") or []
+    if ckpt.get("world_size") != world or rank >= len(ranks):
+        print(f"[ppo] warning: checkpoint written by {ckpt.get('world_size')} processes, resuming with {world}: "
+              f"environments restart with fresh episodes and new RNG streams", flush=True)
+        return None
+    state = ranks[rank]
+    set_rng_state(state["rng"], device)
+    if state["env"] is None or not hasattr(env, "load_state_dict"):
+        print("[ppo] warning: the environment has no state_dict()/load_state_dict(): environments restart with "
+              "fresh episodes, so the resumed run will not match an uninterrupted one exactly", flush=True)
+        return None
+    env.load_state_dict(state["env"])
+    return state["next_obs"].to(device)
+
+
+_auto_names = itertools.count()
+
+
+def auto_run_name(args: Args) -> str:
+    """<exp_name>__<curriculum>__<seed>__<date-time>_<pid>_<n>: unique across processes and within one."""
+    stamp = f"{time.strftime('%Y%m%d-%H%M%S')}_{os.getpid()}_{next(_auto_names)}"
+    return f"{args.exp_name}__{args.curriculum}__{args.seed}__{stamp}"
+
+
+def run_dir_for(args: Args) -> Path:
+    """The checkpoint's directory when resuming; else runs/<run name>."""
+    if args.resume:
+        return Path(args.resume).parent
+    return Path(args.runs_dir) / (args.run_name or auto_run_name(args))
+
+
+def check_run_dir(args: Args) -> None:
+    """A run directory belongs to one run: refuse to start a new run in one that holds a run already."""
+    if args.resume:
+        return
+    runs = Path(args.runs_dir)
+    existing = next((p for p in [runs, *runs.parents] if p.exists()), Path("."))
+    if not existing.is_dir() or not os.access(existing, os.W_OK | os.X_OK):
+        raise ValueError(f"--runs-dir {args.runs_dir}: {existing} is not a writable directory")
+    if args.run_name is None:  # an automatic name is a new directory
+        return
+    run_dir = run_dir_for(args)
+    if run_dir.exists() and not run_dir.is_dir():
+        raise ValueError(f"--runs-dir/--run-name: {run_dir} exists and is not a directory")
+    held = sorted(p.name for p in run_dir.glob("*") if p.suffix == ".pt" or p.name.startswith("events.out"))
+    if held:
+        raise ValueError(f"{run_dir} already holds a run ({', '.join(held[:3])}); choose another --run-name, or "
+                         f"continue it with --resume {run_dir / 'last.pt'}")
+
+
+def open_run_dir(args: Args, world: int, global_step: int):
+    """runs/<run name>/ (the checkpoint's directory when resuming) and its TensorBoard writer."""
+    from torch.utils.tensorboard import SummaryWriter
+
+    run_dir = run_dir_for(args)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    # purge what a run logged after its checkpoint (the checkpoint's own step stays)
+    writer = SummaryWriter(str(run_dir), purge_step=global_step + 1 if args.resume else None)
+    writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" +
+                    "\n".join(f"|{k}|{v}|" for k, v in asdict(args).items()) + f"\n|world_size|{world}|")
+    return run_dir, writer
+
+
+# ----------------------------------------------------------------------------------------------
+# Progress: Ctrl-C, timers, the progress line, TensorBoard
+# ----------------------------------------------------------------------------------------------
+class GracefulStop:
+    """First Ctrl-C (or SIGTERM): finish the current update, save last.pt and exit. Second: abort."""
+
+    def __init__(self):
+        self.requested, self._old = False, {}
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                self._old[sig] = signal.signal(sig, self._handler)
+
+    def _handler(self, signum, frame):
+        if self.requested:
+            raise KeyboardInterrupt
+        self.requested = True
+        print("\n[ppo] stop requested: finishing this update, saving last.pt (Ctrl-C again aborts)", flush=True)
+
+    def restore(self):
+        for sig, old in self._old.items():
+            signal.signal(sig, old)
+
+
+class Timer:
+    """Accumulated wall time per phase; synchronises CUDA so GPU work is charged to the right phase."""
+
+    def __init__(self, device: torch.device):
+        self.device, self.totals = device, collections.defaultdict(float)
+
+    @contextlib.contextmanager
+    def __call__(self, name: str):
+        self._sync()
+        t0 = time.perf_counter()
+        yield
+        self._sync()
+        self.totals[name] += time.perf_counter() - t0
+
+    def _sync(self):
+        if self.device.type == "cuda":
+            torch.cuda.synchronize(self.device)
+
+
+def fmt_time(seconds: float) -> str:
+    if not math.isfinite(seconds):
+        return "?"
+    s = int(seconds)
+    return f"{s // 3600}:{s % 3600 // 60:02d}:{s % 60:02d}"
+
+
+def start_banner(args: Args, run: Run, run_dir: Optional[Path], world: int) -> str:
+    h = horizon_for(args, run.curriculum.stage)
+    rollout = h * args.num_envs
+    mb = minibatch_for(args, h)
+    per_update = f"{rollout:,}" + (" (at this stage)" if args.horizon_curriculum else "")
+    updates = max(0, math.ceil((args.total_timesteps - run.global_step) / rollout))
+    return (f"[ppo] {run_dir} | device {run.obs.device}, torch threads "
+            f"{torch.get_num_threads()}, {world} process(es) | {args.num_envs} envs x H {h} = {per_update} "
+            f"samples per update, {max(1, round(rollout / mb))} minibatches of ~{mb:,}, {args.update_epochs} epochs | "
+            f"{'resuming at ' + format(run.global_step, ',') + ' steps, ' if run.global_step else ''}"
+            f"{'weights from ' + args.init_from + f', stage {run.curriculum.stage}, ' if args.init_from else ''}"
+            f"{updates:,} updates to {run.global_step + updates * rollout:,} steps (--total-timesteps "
+            f"{args.total_timesteps:,})")
+
+
+def progress_line(r: dict, total: int, num_objects: int, elapsed: float) -> str:
+    eta = max(0, total - r["global_step"]) / max(r["sps"], 1e-9)
+    return (f"[ppo] step {r['global_step']:,}/{total:,} | SPS {r['sps']:,.0f} | stage {r['stage']}/{num_objects} | "
+            f"success {r['success_window']:.2f} ({r['window_episodes']} ep) | ep_len {r.get('l', float('nan')):.1f}"
+            f" | H {r['horizon']} | elapsed {fmt_time(elapsed)} | ETA {fmt_time(eta)}"
+            + (f" | -> stage {r['next_stage']}" if r["next_stage"] != r["stage"] else ""))
+
+
 # TensorBoard tag of each per-update record entry; reward/<term> and success_stage_<S> are added as they come.
 TB_TAGS = {"stage": "curriculum/stage", "success_window": "curriculum/success_window", "horizon": "charts/horizon",
            "episode_length_limit": "charts/episode_length_limit", "sps": "charts/SPS", "elapsed_s": "charts/elapsed_s", "env_sps": "charts/env_SPS",
@@ -1148,6 +1164,9 @@ def log_update(writer, record: dict, step: int) -> None:
             writer.add_scalar(tag, v, step)
 
 
+# ----------------------------------------------------------------------------------------------
+# The command line (tools/ppo_cli.py)
+# ----------------------------------------------------------------------------------------------
 def load_tool(name: str, flag: str):
     """tools/<name>.py, the checkout's or the copy a wheel installs: the command line (tools/ppo_cli.py), and what it
     runs for --eval (tools/eval_policy.py) and --plot (tools/plot.py)."""
