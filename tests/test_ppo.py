@@ -908,3 +908,20 @@ def test_success_by_height_splits_the_eval_episodes(capsys):
         tool.main(tool.Split(policy, bands=(0.1, 0.05)))
     with pytest.raises(ValueError, match="--carry-bands"):
         tool.main(tool.Split(policy, carry_bands=(0.2, 0.2)))
+
+
+def test_stage2_probe_release_opens_the_fingers_and_the_rise_lifts_the_hand(capsys):
+    """tools/stage2_probe.py on the best committed policy at stage 2: a forced release opens the fingers wider than
+    the policy's own actions do, and a rising release takes the hand higher, in the steps after the first placement."""
+    import stage2_probe as tool  # tools/ is on the path (conftest.py)
+    policy = str(COMMITTED_POLICY.parent / "cpu_ap10polish512_seed1.pt")
+    own = tool.main(tool.Probe(policy, episodes=24, seed=7, release_steps=(0, 8)))
+    risen = tool.main(tool.Probe(policy, episodes=24, seed=7, release_steps=(10,), rise=0.1))[10]
+    assert own[0]["placed_first"].sum() >= 12, "test set-up: the policy should place its first cube in most episodes"
+    assert torch.equal(own[0]["placed_first"], own[8]["placed_first"])  # the release starts after the placement
+    gap = {k: float(own[k]["trace"][5][:, 2].mean()) for k in (0, 8)}
+    assert gap[8] > gap[0] + 0.005, gap
+    height = float(risen["trace"][10][:, 3].mean()), float(own[0]["trace"][10][:, 3].mean())
+    assert height[0] > height[1] + 0.01, height
+    with pytest.raises(ValueError, match="--rise"):
+        tool.main(tool.Probe(policy, rise=-0.1))
