@@ -1174,13 +1174,14 @@ def load_tool(name: str, flag: str):
 
     from stack_env import installed_file
 
-    if name in sys.modules:
-        return sys.modules[name]
+    key = f"ppo_stack_tools.{name}"  # its own name in sys.modules (tyro reads a dataclass's module there)
+    if key in sys.modules:
+        return sys.modules[key]
     path = installed_file(f"tools/{name}.py")
     if not path.is_file():
         raise ValueError(f"{flag}: needs {path} (the tools folder)")
-    spec = importlib.util.spec_from_file_location(name, path)
-    module = sys.modules[name] = importlib.util.module_from_spec(spec)
+    spec = importlib.util.spec_from_file_location(key, path)
+    module = sys.modules[key] = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module
 

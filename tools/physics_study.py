@@ -12,7 +12,7 @@ repeat (--repeats) before believing a difference below that.
 
 from __future__ import annotations
 
-import argparse
+import dataclasses
 import json
 import math
 import sys
@@ -22,6 +22,7 @@ from pathlib import Path
 import mujoco
 import numpy as np
 import torch
+import tyro
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import stack_env as S  # noqa: E402
@@ -163,15 +164,22 @@ def profile(v: dict, repeats: int = 2) -> dict:
     return {k: round(x, 1) for k, x in out.items()}
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("variants", nargs="*", help=f"default: all of {', '.join(VARIANTS)}")
-    parser.add_argument("--profile", action="store_true", help="single-thread cost per pipeline stage only")
-    parser.add_argument("--repeats", type=int, default=1, help="physics-rate measurements per variant (median)")
-    a = parser.parse_args()
+@dataclasses.dataclass
+class Study:
+    variants: tyro.conf.Positional[tuple[str, ...]] = ()
+    """variants to measure, by name (default: every one of VARIANTS)"""
+    profile: bool = False
+    """single-thread cost per pipeline stage only"""
+    repeats: int = 1
+    """physics-rate measurements per variant (median)"""
+
+
+def main(a: Study) -> None:
     bad = [n for n in a.variants if n not in VARIANTS]
     if bad:
-        raise SystemExit(f"physics_study.py: error: unknown variant(s) {bad}; choose from {list(VARIANTS)}")
+        raise ValueError(f"unknown variant(s) {bad}; choose from {list(VARIANTS)}")
+    if a.repeats < 1:
+        raise ValueError(f"--repeats {a.repeats}: must be >= 1")
     torch.set_num_threads(1)
     for name in a.variants or VARIANTS:
         v = VARIANTS[name]
@@ -187,4 +195,7 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    try:
+        main(tyro.cli(Study, description=__doc__.split("\n\n")[0]))
+    except ValueError as e:
+        raise SystemExit(f"physics_study.py: error: {e}")

@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import Optional
 
 import torch
+import tyro
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the trainer beside this folder
 import ppo_stack as P  # noqa: E402
@@ -38,7 +39,7 @@ EVAL_MAY_CHANGE = ("episodes", "eval_stages", "video", "seed", "torch_threads", 
 
 @dataclass
 class _Launch:
-    """The three flags that choose the defaults of all the others."""
+    """The flags that choose the defaults of all the others."""
     preset: Optional[str] = None
     resume: Optional[str] = None
     eval: Optional[str] = None
@@ -47,8 +48,6 @@ class _Launch:
 
 def launch_flags(argv: list[str]) -> _Launch:
     """--preset (checked; default cpu), --resume, --eval and --init-from from argv, the other flags left alone."""
-    import tyro
-
     known = tyro.cli(_Launch, args=argv, return_unknown_args=True, add_help=False)[0]
     if known.preset is not None and known.preset not in PRESETS:
         raise ValueError(f"--preset {known.preset!r}: must be one of {', '.join(PRESETS)}")
@@ -56,8 +55,8 @@ def launch_flags(argv: list[str]) -> _Launch:
 
 
 def parse_args(argv: Optional[list[str]] = None) -> Args:
-    """tyro over Args. The defaults come from --preset, or from the checkpoint's Args with --resume/--eval
-    (so a resumed run keeps its settings unless a flag overrides one)."""
+    """tyro over Args. The defaults come from --preset, or from the checkpoint's Args with --resume, --eval or
+    --init-from (so a resumed run keeps its settings unless a flag overrides one, as far as the flag may)."""
     argv = list(sys.argv[1:] if argv is None else argv)
     known = launch_flags(argv)
     given = checkpoint_flag(known)
@@ -92,8 +91,6 @@ def parse_args(argv: Optional[list[str]] = None) -> Args:
         defaults = Args(**saved)
     else:
         defaults = PRESETS[known.preset or "cpu"]
-    import tyro
-
     args = tyro.cli(Args, default=defaults, args=argv, description=P.__doc__.split("\n\n")[0])
     if checkpoint is not None:
         changeable = {"--resume": RESUME_MAY_CHANGE, "--eval": EVAL_MAY_CHANGE}.get(flag)
