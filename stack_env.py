@@ -791,7 +791,7 @@ class StackEnv:
 
 
 if __name__ == "__main__":  # `python stack_env.py demo|bench`: the scripted stacker's CLI (tools/stacker.py)
-    sys.path.insert(0, str(Path(__file__).resolve().parent / "tools"))
+    sys.path.insert(0, str(installed_file("tools/stacker.py").parent))  # the checkout's tools, or a wheel's copy
     import stacker
 
     stacker.main()
