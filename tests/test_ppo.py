@@ -383,6 +383,16 @@ def test_plot_writes_png(tmp_path):
     assert path.exists() and path.stat().st_size > 10_000
 
 
+def test_plot_of_a_run_of_one_update_draws_points_without_warnings(tmp_path):
+    import warnings
+
+    out = train(tiny_args(tmp_path, total_timesteps=8 * 4), env_fn=fake_env_fn())
+    assert len(out["history"]) == 1
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # matplotlib warns of singular limits when it must guess an axis' width
+        assert plot.plot_run(str(out["run_dir"])).stat().st_size > 10_000
+
+
 def test_plot_marks_the_settings_a_resume_changed(tmp_path):
     from plot import setting_changes
 

@@ -119,9 +119,17 @@ def plot_run(run_dir: str, out: Optional[str] = None) -> Path:
                 if stages[i] != stages[i - 1]:
                     ax.axvline(steps[i], color="grey", ls="--", lw=0.8)
         ax.grid(alpha=0.3)
-    top = ax.secondary_xaxis("top", functions=(lambda m: np.interp(m, minutes, clock_steps) / 1e6,
-                                               lambda x: to_minutes(x * 1e6)))
-    top.set_xlabel("million steps", fontsize=8)
+    if steps.max() > steps.min():
+        top = ax.secondary_xaxis("top", functions=(lambda m: np.interp(m, minutes, clock_steps) / 1e6,
+                                                   lambda x: to_minutes(x * 1e6)))
+        top.set_xlabel("million steps", fontsize=8)
+    else:  # a run of one update: each plot is a point, given a width here rather than by matplotlib's guess
+        for k, ax in enumerate(axes.flat):
+            x = float(to_minutes(steps[0])) if k == 5 else float(steps[0])
+            ax.set_xlim(x - max(1.0, 0.05 * x), x + max(1.0, 0.05 * x))
+            for line in ax.get_lines():
+                if len(line.get_xdata()) == 1:
+                    line.set_marker("o")
     fig.suptitle(Path(run_dir).name, fontsize=10)
     fig.tight_layout()
     path = Path(out) if out else Path(run_dir) / "curves.png"
