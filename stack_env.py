@@ -33,7 +33,7 @@ import torch
 
 def installed_file(name: str) -> Path:
     """A file of the project beside this module (a checkout, an editable install), else where a wheel put it as
-    data files (<prefix>/share/achieving-goals-cl/: the scene, and the tools the trainer's command line runs)."""
+    data files (<prefix>/share/achieving-goals-cl/: the scene, and the tools that the command lines run)."""
     import site
     import sysconfig
 
