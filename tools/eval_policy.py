@@ -75,12 +75,15 @@ def load_policy(args: Args, env_fn: EnvFn = P.make_env) -> tuple[Agent, object, 
 @torch.no_grad()
 def run_episodes(agent: Agent, env, args: Args, stage: int, frames: list,
                  render: Optional[Callable[[int], np.ndarray]] = None,
-                 watch: Optional[Callable[[object, torch.Tensor], None]] = None) -> dict[str, torch.Tensor]:
+                 watch: Optional[Callable[[object, torch.Tensor], None]] = None,
+                 steer: Optional[Callable[[object, torch.Tensor, torch.Tensor], torch.Tensor]] = None
+                 ) -> dict[str, torch.Tensor]:
     """One episode per env at `stage` active objects, reset with seed args.seed + stage. Per env: success, length, the end-effector's distance to
     the current object and that object's height over its resting height at the episode's end, and the goal.
     With `render`, frames of the first (up to 4) envs, tiled 2 x 2, are appended until their episodes end
     (an env that finished first shows its last frame). `watch(env, done)` is called before every step (tools that
-    follow the episodes, e.g. tools/success_by_height.py)."""
+    follow the episodes, e.g. tools/success_by_height.py); `steer(env, action, done)` may replace the policy's
+    actions before they are stepped (tools/stage2_probe.py's scripted release)."""
     P.set_stage(env, args, stage)
     obs, _ = env.reset(seed=args.seed + stage)
     goal = env.goal.clone()
@@ -96,6 +99,8 @@ def run_episodes(agent: Agent, env, args: Args, stage: int, frames: list,
         if watch is not None:
             watch(env, done)
         action = agent.get_action_and_value(obs, deterministic=True)[0]
+        if steer is not None:
+            action = steer(env, action, done)
         obs, _, terminated, truncated, infos = env.step(action)
         new = (terminated | truncated) & ~done
         success = torch.where(new, infos["episode"]["success"].float(), success)

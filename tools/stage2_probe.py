@@ -43,45 +43,51 @@ class Probe:
     """with > 0: during the release the pads' centre is taken this far (m) straight up, the fingers opening"""
 
 
-@torch.no_grad()
-def rollout(agent, env, args, release_steps: int, rise: float = 0.0) -> dict:
-    """{"success": [N], "placed_first": [N] bool, "trace": {steps after: [k, len(COLUMNS)]}}."""
-    P.set_stage(env, args, 2)
-    obs, _ = env.reset(seed=args.seed + 2)
-    n, rows = env.num_envs, torch.arange(env.num_envs)
-    done = torch.zeros(n, dtype=torch.bool)
-    success = torch.zeros(n)
-    first_at = torch.full((n,), -1)
-    lift_goal = torch.zeros(n, 3)  # where a rising release takes the pads' centre
-    trace: dict[int, list[torch.Tensor]] = {k: [] for k in AFTER}
-    for t in range(env.episode_length):
-        action = agent.get_action_and_value(obs, deterministic=True)[0]
-        st = env._read_state()
-        kin = env.kinematics(st["q"], jacobian=True)
-        placed_now = env.ever_placed[:, 0] & (first_at < 0) & ~done
-        first_at = torch.where(placed_now, t, first_at)
-        lift_goal[placed_now] = kin["grip"][placed_now] + torch.tensor([0.0, 0.0, rise])
-        after = torch.where(first_at >= 0, t - first_at, -1)
-        releasing = (after >= 0) & (after < release_steps) & ~done
-        if rise > 0:
-            zeros = torch.zeros_like(kin["grip"])
-            scripted = ScriptedStacker.joint_action(env, st["q"], kin["jac"], lift_goal - kin["grip"], zeros,
-                                                    env.q_high[7:].expand(n, 2))
-            action[releasing] = scripted[releasing]
-        else:
-            action[releasing, :7], action[releasing, 7:] = 0.0, 1.0
+class Release:
+    """Follows the episodes (run_episodes' watch) and releases after the first placement (its steer): when each
+    env's first object was placed, the trace of the steps after it, and the scripted release's actions."""
+
+    def __init__(self, n: int, release_steps: int, rise: float):
+        self.release_steps, self.rise = release_steps, rise
+        self.first_at = torch.full((n,), -1)
+        self.lift_goal = torch.zeros(n, 3)  # where a rising release takes the pads' centre
+        self.trace: dict[int, list[torch.Tensor]] = {k: [] for k in AFTER}
+        self.t = 0
+
+    def watch(self, env, done: torch.Tensor) -> None:
+        st = self.st = env._read_state()
+        placed_now = env.ever_placed[:, 0] & (self.first_at < 0) & ~done
+        self.first_at = torch.where(placed_now, self.t, self.first_at)
+        if self.rise > 0:
+            self.kin = env.kinematics(st["q"], jacobian=True)
+            self.lift_goal[placed_now] = self.kin["grip"][placed_now] + torch.tensor([0.0, 0.0, self.rise])
+        self.after = torch.where(self.first_at >= 0, self.t - self.first_at, -1)
+        rows = torch.arange(env.num_envs)
         first, second = (st["obj_pos"][rows, env.order[:, k]] for k in (0, 1))
         row = torch.stack(((st["ee"] - second).norm(dim=1), (first - env.goal).norm(dim=1),
                            st["q"][:, 7] + st["q"][:, 8], st["ee"][:, 2] - TABLE_TOP), 1)
         for k in AFTER:
-            trace[k].append(row[(after == k) & ~done])
-        obs, _, terminated, truncated, infos = env.step(action)
-        new = (terminated | truncated) & ~done
-        success = torch.where(new, infos["episode"]["success"], success)
-        done |= new
-        if bool(done.all()):
-            break
-    return {"success": success, "placed_first": first_at >= 0, "trace": {k: torch.cat(v) for k, v in trace.items()}}
+            self.trace[k].append(row[(self.after == k) & ~done])
+        self.t += 1
+
+    def steer(self, env, action: torch.Tensor, done: torch.Tensor) -> torch.Tensor:
+        releasing = (self.after >= 0) & (self.after < self.release_steps) & ~done
+        if self.rise > 0:
+            kin, zeros = self.kin, torch.zeros_like(self.kin["grip"])
+            scripted = ScriptedStacker.joint_action(env, self.st["q"], kin["jac"], self.lift_goal - kin["grip"], zeros,
+                                                    env.q_high[7:].expand(env.num_envs, 2))
+            action[releasing] = scripted[releasing]
+        else:
+            action[releasing, :7], action[releasing, 7:] = 0.0, 1.0
+        return action
+
+
+def rollout(agent, env, args, release_steps: int, rise: float = 0.0) -> dict:
+    """{"success": [N], "placed_first": [N] bool, "trace": {steps after: [k, len(COLUMNS)]}}."""
+    release = Release(env.num_envs, release_steps, rise)
+    r = E.run_episodes(agent, env, args, 2, frames=[], watch=release.watch, steer=release.steer)
+    return {"success": r["success"], "placed_first": release.first_at >= 0,
+            "trace": {k: torch.cat(v) for k, v in release.trace.items()}}
 
 
 def main(p: Probe) -> dict[int, dict]:
