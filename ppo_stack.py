@@ -1,12 +1,11 @@
 """PPO for multi-object stacking with a curriculum of active objects (Anca et al., "Achieving Goals
 using Reward Shaping and Curriculum Learning").
 
-One file, read top to bottom, in the style of CleanRL's ppo_continuous_action.py: the settings (Args), the agent,
-GAE and the update, the stage curriculum, the rollout and the training loop; below them, what the loop uses and a
-reader of the PPO can skip (checks, processes, checkpoints, progress). The command line is tools/ppo_cli.py. The PPO
-is the authors' release configuration (rl_games a2c_continuous, docs/reference.md "PPO"); the curricula and
-baselines are the rows of the paper's Table 3 (Types of curriculum, Input remapping) and the horizon curriculum of
-Table 4 (Horizon length).
+Read top to bottom, in the style of CleanRL's ppo_continuous_action.py: the settings (Args), the agent, GAE and the
+update, the stage curriculum, the rollout and the training loop. Beside it in tools/: run_io.py (processes,
+checkpoints, run directories, progress) and ppo_cli.py (the command line and the settings' checks). The PPO is the
+release's (rl_games a2c_continuous, docs/reference.md "PPO"); the curricula are the rows of the paper's Table 3
+and the horizon curriculum its Table 4.
 
     python ppo_stack.py --curriculum permute --horizon 150          # Curriculum 1c, the paper's best
     python ppo_stack.py --preset paper --curriculum permute         # 16384 envs on a GPU (Warp backend)
@@ -16,21 +15,17 @@ Table 4 (Horizon length).
     python tools/bench.py                                            # where the time goes
     python ppo_stack.py --plot runs/<run>                            # runs/<run>/curves.png (tools/plot.py)
 
-Importing this module has no side effects: maze_toy.py reuses Agent, compute_gae and ppo_update.
+Importing this module starts nothing (it loads tools/run_io.py): maze_toy.py reuses Agent, compute_gae and ppo_update.
 """
 
 from __future__ import annotations
 
 import collections
-import contextlib
 import dataclasses
-import itertools
+import importlib.util
 import math
-import os
 import random
-import signal
 import sys
-import threading
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -44,6 +39,26 @@ import torch.nn as nn
 from torch.distributions import Categorical, Normal
 from torch.nn.parallel import DistributedDataParallel as DDP
 
+
+def load_tool(name: str, flag: str):
+    """tools/<name>.py, the checkout's or the copy a wheel installs: run_io.py (below), the command line
+    (ppo_cli.py, which also checks the settings) and what it runs for --eval (eval_policy.py) and --plot (plot.py)."""
+    from stack_env import installed_file
+
+    key = f"ppo_stack_tools.{name}"  # its own name in sys.modules (tyro reads a dataclass's module there)
+    if key in sys.modules:
+        return sys.modules[key]
+    path = installed_file(f"tools/{name}.py")
+    if not path.is_file():
+        raise ValueError(f"{flag}: needs {path} (the tools folder)")
+    spec = importlib.util.spec_from_file_location(key, path)
+    module = sys.modules[key] = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+# Processes, checkpoints, run directories, progress and TensorBoard: tools/run_io.py (a reader of the PPO can skip it).
+run_io = load_tool("run_io", "ppo_stack.py")
 
 
 @dataclass
@@ -83,9 +98,8 @@ class Args:
     resume: Optional[str] = None
     """continue from this checkpoint: model, optimiser, normalisers, curriculum, counters, RNG, envs"""
     init_from: Optional[str] = None
-    """start a new run from this checkpoint's or policy export's weights and normalisers, at its stage, with its
-    settings as the defaults (any flag may change except the network's shape); a fresh optimiser at
-    --learning-rate, an empty success window, the step counter from 0"""
+    """a new run from this checkpoint's (or policy export's) weights, normalisers, stage and settings (any flag may
+    change but the network's shape); a fresh optimiser at --learning-rate, an empty window, steps from 0"""
     # --- evaluation and plots ------------------------------------------------------------------
     eval: Optional[str] = None
     """evaluate this checkpoint (deterministic actions) instead of training"""
@@ -94,8 +108,7 @@ class Args:
     eval_stages: Optional[tuple[int, ...]] = None
     """with --eval: the numbers of active objects to evaluate (default: every one, 1 to --num-objects)"""
     video: Optional[str] = None
-    """with --eval: write an mp4 or GIF (front camera) of the first 4 envs in a 2 x 2 grid, one episode each per
-    number of active objects"""
+    """with --eval: an mp4 or GIF (front camera, 2 x 2 envs) of one episode per number of active objects"""
     plot: Optional[str] = None
     """write <this run dir>/curves.png (success, stage, distance, return, reward terms; steps and wall time)"""
     # --- environment (stack_env.StackEnv) ------------------------------------------------------
@@ -112,11 +125,9 @@ class Args:
     touching_table_scale: Optional[float] = 1.0
     """lambda of the touching-table penalty; CPU preset 1 (None: the paper's 5)"""
     grip_scale: Optional[float] = 5.0
-    """lambda of the grip term (pads closed on the current object; not a term of the paper); CPU preset 5
-    (None: 0, the paper's reward)"""
+    """lambda of the grip term (pads closed on the current object; not the paper's); CPU preset 5 (None: 0)"""
     action_penalty_scale: Optional[float] = None
-    """lambda of the action penalty on the actions and the joints' distance from the start pose (None: the paper's
-    0.01)"""
+    """lambda of the penalty on the actions and the joints' distance from the start (None: the paper's 0.01)"""
     box_to_goal_scale: Optional[float] = None
     """lambda of the current object's distance to its goal (None: the paper's 5)"""
     goal_achieved_scale: Optional[float] = None
@@ -165,15 +176,13 @@ class Args:
     learning_rate: float = 5e-4
     """Adam learning rate (paper Table A2)"""
     lr_schedule: Literal["fixed", "adaptive"] = "adaptive"
-    """rl_games' adaptive-KL schedule (x/÷ 1.5 per epoch around --kl-threshold; CPU preset, README) or fixed (the
-    release, paper Table A2)"""
+    """adaptive: rl_games' KL schedule (x/÷ 1.5 per epoch; CPU preset); fixed: the release's (paper Table A2)"""
     kl_threshold: float = 0.008
     """KL target of the adaptive schedule (paper Table A2)"""
     num_minibatches: int = 12
     """minibatches per epoch: the rollout of H * num_envs samples is cut into this many (256 x 150 / 12 = 3200)"""
     minibatch_size: Optional[int] = None
-    """samples per gradient step over all ranks, instead of --num-minibatches (the rollout is cut into
-    round(H * num_envs / minibatch_size) near-equal minibatches)"""
+    """samples per gradient step over all ranks, instead of --num-minibatches (near-equal minibatches)"""
     update_epochs: int = PPOConfig.update_epochs
     """mini-epochs over each rollout"""
     gamma: float = 0.95
@@ -219,10 +228,6 @@ LAMBDA_FLAGS = {"grasp": "grasp_scale", "touching_table": "touching_table_scale"
                 "goal_achieved": "goal_achieved_scale"}
 
 
-# The flags that name a checkpoint; at most one is given.
-CHECKPOINT_FLAGS = ("resume", "eval", "init_from")
-
-
 # One source of truth for defaults: a preset is the Args above with a few fields replaced.
 PRESETS: dict[str, Args] = {
     "cpu": Args(),
@@ -246,9 +251,7 @@ CURRICULA: dict[str, dict] = {
 STAGED_CURRICULA = ("padded", "fixed", "permute")
 
 
-# ----------------------------------------------------------------------------------------------
-# The agent: shared MLP trunk (ELU), Gaussian head with state-independent log-std, running normalisers
-# ----------------------------------------------------------------------------------------------
+# === The agent: shared MLP trunk (ELU), Gaussian head with state-independent log-std, running normalisers ===========
 class RunningMeanStd(nn.Module):
     """Running mean and variance of a stream of batches (parallel-variance update), reduced over ranks."""
 
@@ -264,7 +267,7 @@ class RunningMeanStd(nn.Module):
         k = self.mean.numel()
         x = x.reshape(-1, k).double()
         stats = torch.cat([x.new_tensor([x.shape[0]]), x.sum(0), (x * x).sum(0)])
-        all_reduce_(stats)
+        run_io.all_reduce_(stats)
         n = stats[0]
         mean = (stats[1: 1 + k] / n).view_as(self.mean)
         var = (stats[1 + k:] / n).view_as(self.mean) - mean * mean
@@ -363,9 +366,7 @@ class Agent(nn.Module):
         return logprob, entropy, self.critic(zc).squeeze(-1), mu
 
 
-# ----------------------------------------------------------------------------------------------
-# GAE and the PPO update (the project's only PPO update; maze_toy.py uses it with a Discrete head)
-# ----------------------------------------------------------------------------------------------
+# === GAE and the PPO update (the project's only PPO update; maze_toy.py uses it with a Discrete head) ===============
 def compute_gae(rewards: torch.Tensor, values: torch.Tensor, dones: torch.Tensor, next_value: torch.Tensor,
                 gamma: float, gae_lambda: float) -> tuple[torch.Tensor, torch.Tensor]:
     """GAE over [T, N]. dones[t]: the episode ended at step t, so V of the next row (a new episode after the
@@ -383,7 +384,7 @@ def compute_gae(rewards: torch.Tensor, values: torch.Tensor, dones: torch.Tensor
 
 
 def _global_mean_std(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    s = all_reduce_(torch.stack([x.new_tensor(float(x.numel())), x.sum(), (x * x).sum()]).double())
+    s = run_io.all_reduce_(torch.stack([x.new_tensor(float(x.numel())), x.sum(), (x * x).sum()]).double())
     mean = s[1] / s[0]
     std = torch.sqrt((s[2] / s[0] - mean * mean).clamp_min(0.0) * s[0] / (s[0] - 1).clamp_min(1.0))
     return mean.float(), std.float()
@@ -451,7 +452,7 @@ def ppo_update(model: nn.Module, optimizer: torch.optim.Optimizer, batch: dict[s
                              ("clipfrac", ((ratio - 1).abs() > cfg.clip_coef).float().mean())):
                     sums[k] += x.detach()
         if cfg.kl_threshold is not None:
-            adapt_learning_rate(optimizer, float(all_reduce_(epoch_kl)) / world_size(), cfg.kl_threshold)
+            adapt_learning_rate(optimizer, float(run_io.all_reduce_(epoch_kl)) / run_io.world_size(), cfg.kl_threshold)
     if agent.obs_rms is not None:
         agent.obs_rms.update(obs)
     stats = {k: float(v) / (cfg.update_epochs * num_minibatches) for k, v in sums.items()}
@@ -462,14 +463,12 @@ def ppo_update(model: nn.Module, optimizer: torch.optim.Optimizer, batch: dict[s
     return stats
 
 
-# ----------------------------------------------------------------------------------------------
-# The stage curriculum (paper, Types of curriculum)
-# ----------------------------------------------------------------------------------------------
+# === The stage curriculum (paper, Types of curriculum) ==============================================================
 class StageCurriculum:
-    """Stage S = number of active objects. The success of each finished episode of stage S enters a window
-    of the last `window` (--stage-window, default num_envs) such episodes; S advances when the window is full and its mean reaches
-    `threshold` (paper: 90 %). Episodes of an older stage still finishing after an advance are ignored.
-    Checked once per update on statistics gathered from every rank, so all ranks advance together."""
+    """Stage S = number of active objects. Each finished episode of stage S enters a window of the last `window`
+    (--stage-window) such episodes; S advances when the window is full and its mean reaches `threshold` (paper: 90 %).
+    Episodes of an older stage finishing after an advance are ignored. Checked once per update on every rank's
+    episodes, so all ranks advance together."""
 
     def __init__(self, stage: int, max_stage: int, window: int, threshold: float, enabled: bool = True):
         self.stage, self.max_stage, self.threshold, self.enabled = stage, max_stage, threshold, enabled
@@ -503,9 +502,7 @@ class StageCurriculum:
         self.successes.extend(state["successes"])
 
 
-# ----------------------------------------------------------------------------------------------
-# The environment and the rollout
-# ----------------------------------------------------------------------------------------------
+# === The environment and the rollout ================================================================================
 def make_env(args: Args, num_envs: int, seed: int, device: str, nthread: int):
     """StackEnv with the keyword arguments of the chosen curriculum (CURRICULA)."""
     from stack_env import StackEnv
@@ -532,7 +529,7 @@ def reward_overrides(args: Args) -> dict[str, float]:
 EnvFn = Callable[..., object]
 
 
-def collect_rollout(agent: Agent, env, obs: torch.Tensor, horizon: int, args: Args, timer: Timer) -> dict:
+def collect_rollout(agent: Agent, env, obs: torch.Tensor, horizon: int, args: Args, timer: run_io.Timer) -> dict:
     """H steps of every env. Returns the PPO buffers [H, N, ...], the next observation and the finished
     episodes: one row per episode in the order they finished, columns `episode_keys` ("_t", the step, then
     the keys of infos["episode"], docs/interface.md)."""
@@ -562,9 +559,7 @@ def collect_rollout(agent: Agent, env, obs: torch.Tensor, horizon: int, args: Ar
     return {"buf": buf, "next_obs": obs, "episodes": episodes, "episode_keys": keys, "sim_resets": sim_resets}
 
 
-# ----------------------------------------------------------------------------------------------
-# Training: the state of a run, and the loop
-# ----------------------------------------------------------------------------------------------
+# === Training: the state of a run, and the loop =====================================================================
 @dataclass
 class Run:
     """The training state: everything a checkpoint holds (per rank: RNG, env state, next observation)."""
@@ -584,18 +579,12 @@ class Run:
 
     def save(self, path: Optional[Path]) -> None:
         """Collective under torch.distributed (every rank sends its part); rank 0 writes atomically."""
-        mine = _to_cpu({"rng": rng_state(self.obs.device), "next_obs": self.obs,
-                        "env": self.env.state_dict() if hasattr(self.env, "state_dict") else None})
-        ranks = [None] * self.world if self.rank == 0 else None
-        if dist_on():
-            dist.gather_object(mine, ranks, dst=0)
-        else:
-            ranks = [mine]
-        if self.rank == 0 and path is not None:
-            save_atomic({"args": asdict(self.args), "agent": self.agent.state_dict(),
-                         "optimizer": self.optimizer.state_dict(), "curriculum": self.curriculum.state_dict(),
-                         "global_step": self.global_step, "update": self.update, "elapsed": self.elapsed,
-                         "best_score": list(self.best_score), "world_size": self.world, "ranks": ranks}, path)
+        shared = {"args": asdict(self.args), "agent": self.agent.state_dict(), "optimizer": self.optimizer.state_dict(),
+                  "curriculum": self.curriculum.state_dict(), "global_step": self.global_step, "update": self.update,
+                  "elapsed": self.elapsed, "best_score": list(self.best_score)}
+        mine = {"rng": run_io.rng_state(self.obs.device), "next_obs": self.obs,
+                "env": self.env.state_dict() if hasattr(self.env, "state_dict") else None}
+        run_io.save_checkpoint(path, shared, mine, self.rank, self.world)
 
 
 def make_run(args: Args, env_fn: EnvFn, rank: int, world: int, local_rank: int) -> Run:
@@ -604,8 +593,8 @@ def make_run(args: Args, env_fn: EnvFn, rank: int, world: int, local_rank: int) 
     np.random.seed(args.seed + rank)
     torch.manual_seed(args.seed)  # the same initial network on every rank
     env_seed = args.seed + 10_000 * rank
-    env = env_fn(args, num_envs=args.num_envs // world, seed=env_seed, device=resolve_device(args, local_rank),
-                 nthread=cpu_share(args.env_threads))
+    env = env_fn(args, num_envs=args.num_envs // world, seed=env_seed, device=run_io.resolve_device(args, local_rank),
+                 nthread=run_io.cpu_share(args.env_threads))
     device = torch.device(env.device)
     agent = make_agent(args, env).to(device)
     # fused: one kernel for the whole parameter update (about 10 % of the update's time on 2 CPU cores)
@@ -615,7 +604,7 @@ def make_run(args: Args, env_fn: EnvFn, rank: int, world: int, local_rank: int) 
                                  threshold=args.stage_threshold, enabled=args.curriculum in STAGED_CURRICULA)
     # DDP averages the gradients over ranks and broadcasts rank 0's parameters now. The normalisers are buffers
     # that every rank updates with the same all-reduced statistics, so they need no broadcast.
-    model = DDP(agent, broadcast_buffers=False) if dist_on() else agent
+    model = DDP(agent, broadcast_buffers=False) if run_io.dist_on() else agent
     run = Run(args, env, agent, model, optimizer, curriculum, obs=torch.zeros(0, device=device), rank=rank,
               world=world)
     ckpt = torch.load(args.resume, map_location="cpu", weights_only=False) if args.resume else None
@@ -636,7 +625,7 @@ def make_run(args: Args, env_fn: EnvFn, rank: int, world: int, local_rank: int) 
             with torch.no_grad():  # a start noise asked for on the command line replaces the policy's learned one
                 agent.actor_logstd.fill_(args.init_logstd)
     set_stage(env, args, curriculum.stage)
-    obs = restore_rank_state(ckpt, rank, world, env, device) if ckpt is not None else None
+    obs = run_io.restore_rank_state(ckpt, rank, world, env, device) if ckpt is not None else None
     run.obs = obs if obs is not None else env.reset(seed=env_seed + run.global_step)[0]
     return run
 
@@ -662,7 +651,7 @@ def ppo_config(args: Args, horizon: int, world: int) -> PPOConfig:
 def episode_stats(run: Run, roll: dict) -> dict:
     """Every rank's finished episodes of this rollout, in the order they finished (rank order on ties), fed to
     the curriculum's window; their means, success per stage, the window's statistics and the sim resets."""
-    rows = all_gather_rows(roll["episodes"])
+    rows = run_io.all_gather_rows(roll["episodes"])
     ep = dict(zip(roll["episode_keys"], rows[torch.sort(rows[:, 0], stable=True).indices].T))
     cur, out = run.curriculum, {"episodes": float(rows.shape[0])}
     if "stage" in ep and "success" in ep:
@@ -670,7 +659,7 @@ def episode_stats(run: Run, roll: dict) -> dict:
         stage = ep["stage"].round().long()
         out.update({f"success_stage_{s}": float(ep["success"][stage == s].mean()) for s in stage.unique().tolist()})
     out.update({k: float(v.mean()) for k, v in ep.items() if len(v) and not k.startswith("_") and k != "stage"})
-    out["sim_resets"] = int(all_reduce_(torch.tensor([roll["sim_resets"]], device=rows.device))[0])
+    out["sim_resets"] = int(run_io.all_reduce_(torch.tensor([roll["sim_resets"]], device=rows.device))[0])
     return {**out, "stage": cur.stage, "success_window": cur.success_rate, "window_episodes": len(cur.successes),
             "window_full": cur.full}
 
@@ -685,28 +674,29 @@ def advance_curriculum(run: Run) -> int:
 def train(args: Args, env_fn: EnvFn = make_env) -> dict:
     """Train. Returns {"agent", "curriculum", "history", "run_dir"}."""
     validate(args)
-    rank, world, local_rank = setup_distributed(args)
+    rank, world, local_rank = run_io.setup_distributed(args)
     if args.num_envs % world or (args.minibatch_size or 0) % world:
         raise ValueError(f"--num-envs {args.num_envs} and --minibatch-size {args.minibatch_size} must be "
                          f"divisible by the number of processes ({world})")
     if not args.resume and args.run_name is None:
-        args = dataclasses.replace(args, run_name=auto_run_name(args))  # recorded in the checkpoints
+        args = dataclasses.replace(args, run_name=run_io.auto_run_name(args))  # recorded in the checkpoints
     if rank == 0:
-        check_run_dir(args)
-    torch.set_num_threads(cpu_share(args.torch_threads))
+        run_io.check_run_dir(args)
+    torch.set_num_threads(run_io.cpu_share(args.torch_threads))
     run = make_run(args, env_fn, rank, world, local_rank)
     device = run.obs.device
     if args.resume and run.global_step >= args.total_timesteps:
         if rank == 0:
-            print(f"[ppo] {args.resume} finished at {run.global_step:,} of --total-timesteps "
-                  f"{args.total_timesteps:,} steps: nothing to do; extend it with --resume {args.resume} "
-                  f"--total-timesteps N (N > {run.global_step:,})")
+            print(f"[ppo] {args.resume} finished at {run.global_step:,} of --total-timesteps {args.total_timesteps:,}"
+                  f" steps: nothing to do; extend it with --resume {args.resume} --total-timesteps N > "
+                  f"{run.global_step:,}")
         return {"agent": run.agent, "curriculum": run.curriculum, "history": [], "run_dir": None}
-    run_dir, writer = open_run_dir(args, world, run.global_step) if rank == 0 else (None, None)
+    run_dir, writer = run_io.open_run_dir(args, world, run.global_step) if rank == 0 else (None, None)
     total = args.total_timesteps
     if rank == 0:
-        print(start_banner(args, run, run_dir, world), flush=True)
-    timer, stopper, history = Timer(device), GracefulStop(), []
+        h = horizon_for(args, run.curriculum.stage)
+        print(run_io.start_banner(args, run, run_dir, world, h, minibatch_for(args, h)), flush=True)
+    timer, stopper, history = run_io.Timer(device), run_io.GracefulStop(), []
     start, step0, elapsed0, env_time0 = time.time(), run.global_step, run.elapsed, 0.0
     try:
         while run.global_step < total:
@@ -728,14 +718,14 @@ def train(args: Args, env_fn: EnvFn = make_env) -> dict:
                 run.best_score = (r["stage"], r["success_window"])  # best by success at the highest stage
                 run.save(run_dir / "best.pt" if run_dir else None)  # before an advance: its stage is r["stage"]
                 if run_dir is not None:  # small policy-only copy of the best policy of each stage
-                    save_policy(run, run_dir / f"policy_stage{r['stage']}.pt", r["success_window"])
+                    run_io.save_policy(run, run_dir / f"policy_stage{r['stage']}.pt", r["success_window"])
             r["next_stage"] = advance_curriculum(run)
             history.append(r)
             if writer is not None:
-                log_update(writer, r, run.global_step)
-                print(progress_line(r, total, args.num_objects, run.elapsed), flush=True)
+                run_io.log_update(writer, r, run.global_step)
+                print(run_io.progress_line(r, total, args.num_objects, run.elapsed), flush=True)
             stop = torch.tensor([float(stopper.requested)], device=device)
-            if bool(all_reduce_(stop, dist.ReduceOp.MAX if dist_on() else None)[0]):
+            if bool(run_io.all_reduce_(stop, dist.ReduceOp.MAX if run_io.dist_on() else None)[0]):
                 run.save(run_dir / "last.pt" if run_dir else None)
                 if run_dir is not None:
                     print(f"[ppo] saved {run_dir / 'last.pt'}; continue with --resume {run_dir / 'last.pt'}")
@@ -746,124 +736,22 @@ def train(args: Args, env_fn: EnvFn = make_env) -> dict:
             for name in ("final.pt", "last.pt"):
                 run.save(run_dir / name if run_dir else None)
             if run_dir is not None:
-                print(f"[ppo] done: {run.global_step:,} steps in {fmt_time(run.elapsed)}, stage "
-                      f"{run.curriculum.stage}; checkpoints in {run_dir} "
-                      f"({', '.join(sorted(p.name for p in run_dir.glob('*.pt')))})", flush=True)
+                done = ", ".join(sorted(p.name for p in run_dir.glob("*.pt")))
+                print(f"[ppo] done: {run.global_step:,} steps in {run_io.fmt_time(run.elapsed)}, stage "
+                      f"{run.curriculum.stage}; checkpoints in {run_dir} ({done})", flush=True)
     finally:
         stopper.restore()
         if writer is not None:
             writer.close()
-    if dist_on():
+    if run_io.dist_on():
         dist.barrier()
     return {"agent": run.agent, "curriculum": run.curriculum, "history": history, "run_dir": run_dir}
 
 
-# ----------------------------------------------------------------------------------------------
-# Below: what the loop uses and a reader of the PPO can skip. Checks and derived settings
-# ----------------------------------------------------------------------------------------------
-def _choices(name: str, value, allowed) -> None:
-    if value not in allowed:
-        raise ValueError(f"--{name} {value!r}: must be one of {', '.join(map(str, allowed))}")
-
-
-def validate(args: Args) -> None:
-    """Raise ValueError naming the bad value and what is allowed. On the command line tyro's Literal types
-    refuse bad choices first; the environment's own choices (shapes, distance, ...) are checked by StackEnv."""
-    _choices("curriculum", args.curriculum, tuple(CURRICULA))  # the trainer's own choices, for Args built in code
-    _choices("lr-schedule", args.lr_schedule, ("fixed", "adaptive"))
-    _choices("preset", args.preset, tuple(PRESETS))
-    if not 1 <= args.num_objects <= 6:  # before the stage checks below, which depend on it
-        raise ValueError(f"--num-objects {args.num_objects}: must be 1 to 6")
-    if args.start_stage is not None:
-        if args.curriculum not in STAGED_CURRICULA:
-            raise ValueError(f"--start-stage {args.start_stage} with --curriculum {args.curriculum}: only the staged "
-                             f"curricula ({', '.join(STAGED_CURRICULA)}) have stages; {args.curriculum} trains with "
-                             f"all objects active")
-        if not 1 <= args.start_stage <= args.num_objects:
-            raise ValueError(f"--start-stage {args.start_stage}: must be 1 to --num-objects ({args.num_objects})")
-    if args.max_stage is not None:
-        if args.curriculum not in STAGED_CURRICULA:
-            raise ValueError(f"--max-stage {args.max_stage} with --curriculum {args.curriculum}: only the staged "
-                             f"curricula ({', '.join(STAGED_CURRICULA)}) have stages")
-        if not first_stage(args) <= args.max_stage <= args.num_objects:
-            raise ValueError(f"--max-stage {args.max_stage}: must be from the start stage ({first_stage(args)}) "
-                             f"to --num-objects ({args.num_objects})")
-    for name in ("num_envs", "horizon", "episode_length", "num_minibatches", "update_epochs", "total_timesteps",
-                 "episodes", "save_interval"):
-        if getattr(args, name) < 1:
-            raise ValueError(f"--{name.replace('_', '-')} {getattr(args, name)}: must be >= 1")
-    for name in ("horizon_curriculum", "torch_threads", "env_threads"):
-        if getattr(args, name) < 0:
-            raise ValueError(f"--{name.replace('_', '-')} {getattr(args, name)}: must be >= 0")
-    unit, positive, nonneg = (lambda v: 0 < v <= 1, "in (0, 1]"), (lambda v: v > 0, "> 0"), (lambda v: v >= 0, ">= 0")
-    ranges = {"gamma": unit, "gae_lambda": (lambda v: 0 <= v <= 1, "in [0, 1]"), "learning_rate": positive,
-              "clip_coef": positive, "max_grad_norm": positive, "reward_scale": positive, "kl_threshold": positive,
-              "vf_coef": nonneg, "ent_coef": nonneg, "bounds_loss_coef": nonneg}
-    for name, (ok, allowed) in ranges.items():
-        value = getattr(args, name)
-        if not (math.isfinite(value) and ok(value)):
-            raise ValueError(f"--{name.replace('_', '-')} {value}: must be finite and {allowed}")
-    for name in LAMBDA_FLAGS.values():
-        value = getattr(args, name)
-        if value is not None and not (math.isfinite(value) and value >= 0):
-            raise ValueError(f"--{name.replace('_', '-')} {value}: must be finite and >= 0, or None (the paper's)")
-    if args.clip_observations is not None and not (math.isfinite(args.clip_observations) and args.clip_observations > 0):
-        raise ValueError(f"--clip-observations {args.clip_observations}: must be finite and > 0, or None (no clip)")
-    if args.seed < 0:
-        raise ValueError(f"--seed {args.seed}: must be >= 0")
-    if args.stage_window is not None and args.stage_window < 1:
-        raise ValueError(f"--stage-window {args.stage_window}: must be >= 1, or None (num_envs episodes)")
-    if not 0.0 < args.stage_threshold <= 1.0:
-        raise ValueError(f"--stage-threshold {args.stage_threshold}: must be in (0, 1]")
-    if args.hidden is not None and (len(args.hidden) == 0 or min(args.hidden) < 1):
-        raise ValueError(f"--hidden {args.hidden}: must be one or more positive layer widths")
-    for name, field in LAMBDA_FLAGS.items():
-        if name in args.reward_scales:
-            raise ValueError(f"--reward-scales {name} {args.reward_scales[name]}: set this lambda with "
-                             f"--{field.replace('_', '-')}")
-    if args.fixed_episode_length and args.horizon_curriculum == 0:
-        raise ValueError("--fixed-episode-length needs --horizon-curriculum > 0")
-    for stage in range(first_stage(args), last_stage(args) + 1):
-        h, e = horizon_for(args, stage), episode_length_for(args, stage)
-        if h > e:  # paper, Types of curriculum: "H must be smaller than the episode length"
-            what = f"--horizon-curriculum {args.horizon_curriculum} gives H = {h} at stage {stage}" \
-                if args.horizon_curriculum else f"--horizon {h}"
-            raise ValueError(f"{what}, which exceeds the episode length {e}: the rollout length H must not exceed "
-                             f"the episode length; pass --episode-length >= {h} or a smaller horizon")
-        if args.minibatch_size is not None and not 1 <= args.minibatch_size <= h * args.num_envs:
-            raise ValueError(f"--minibatch-size {args.minibatch_size}: must be from 1 to the rollout of H * num_envs = "
-                             f"{h} * {args.num_envs} = {h * args.num_envs} samples (stage {stage})")
-    checkpoint_flag(args)
-    if args.eval_stages is not None:
-        allowed = range(1, args.num_objects + 1) if args.curriculum in STAGED_CURRICULA else [args.num_objects]
-        bad = [s for s in args.eval_stages if s not in allowed]
-        if args.eval is None or bad or not args.eval_stages:
-            raise ValueError(f"--eval-stages {' '.join(map(str, args.eval_stages))}: needs --eval PATH and numbers of "
-                             f"active objects from {', '.join(map(str, allowed))} (curriculum {args.curriculum})")
-    if args.video is not None and args.eval is None:
-        raise ValueError(f"--video {args.video} needs --eval PATH")
-    if args.video is not None:
-        video = Path(args.video)
-        if video.suffix.lower() not in (".mp4", ".gif") or not video.parent.resolve().is_dir():
-            raise ValueError(f"--video {args.video}: must end in .mp4 or .gif, in a folder that exists")
-    if args.plot is not None and not (os.path.isdir(args.plot) and list(Path(args.plot).glob("events.out.tfevents*"))):
-        raise ValueError(f"--plot {args.plot}: not a run directory (no TensorBoard events in it)")
-
-
-def checkpoint_flag(args) -> Optional[str]:
-    """The one of --resume/--eval/--init-from that args (Args, or the command line's launch flags) gives, or None; two are refused."""
-    given = [n for n in CHECKPOINT_FLAGS if getattr(args, n) is not None]
-    if len(given) > 1:
-        raise ValueError(f"{' and '.join('--' + n.replace('_', '-') for n in given)} exclude each other: pass one "
-                         f"checkpoint")
-    return given[0] if given else None
-
-
+# === Derived settings ===============================================================================================
 def minibatch_for(args: Args, horizon: int) -> int:
-    """Samples per gradient step over all ranks."""
-    if args.minibatch_size is not None:
-        return args.minibatch_size
-    return max(1, math.ceil(horizon * args.num_envs / args.num_minibatches))
+    """Samples per gradient step over all ranks: --minibatch-size, else the rollout cut into --num-minibatches."""
+    return args.minibatch_size or max(1, math.ceil(horizon * args.num_envs / args.num_minibatches))
 
 
 def horizon_for(args: Args, stage: int) -> int:
@@ -871,9 +759,8 @@ def horizon_for(args: Args, stage: int) -> int:
 
 
 def episode_length_for(args: Args, stage: int) -> int:
-    if args.horizon_curriculum and not args.fixed_episode_length:
-        return args.horizon_curriculum * stage  # Table 4: episode length scales with H
-    return args.episode_length
+    scaled = args.horizon_curriculum and not args.fixed_episode_length  # Table 4: the episode length scales with H
+    return args.horizon_curriculum * stage if scaled else args.episode_length
 
 
 def default_hidden(args: Args) -> tuple[int, ...]:
@@ -898,292 +785,9 @@ def last_stage(args: Args) -> int:
     return args.num_objects if args.max_stage is None else args.max_stage
 
 
-# ----------------------------------------------------------------------------------------------
-# Processes and devices (the torch.distributed helpers are no-ops in a single process)
-# ----------------------------------------------------------------------------------------------
-def dist_on() -> bool:
-    return dist.is_available() and dist.is_initialized()
-
-
-def world_size() -> int:
-    return dist.get_world_size() if dist_on() else 1
-
-
-def all_reduce_(t: torch.Tensor, op=None) -> torch.Tensor:
-    if dist_on():
-        dist.all_reduce(t, op=op or dist.ReduceOp.SUM)
-    return t
-
-
-def all_gather_rows(x: torch.Tensor) -> torch.Tensor:
-    """Concatenate every rank's [k_r, F] rows in rank order (k_r may differ between ranks)."""
-    if not dist_on():
-        return x
-    parts = [None] * world_size()
-    dist.all_gather_object(parts, x.cpu())
-    return torch.cat(parts).to(x.device)
-
-
-def setup_distributed(args: Args) -> tuple[int, int, int]:
-    """(rank, world size, local rank) under torchrun; (0, 1, 0) otherwise."""
-    world = int(os.environ.get("WORLD_SIZE", "1"))
-    rank, local_rank = int(os.environ.get("RANK", "0")), int(os.environ.get("LOCAL_RANK", "0"))
-    if world > 1 and not dist_on():
-        use_cuda = resolve_device(args, local_rank).startswith("cuda")
-        if use_cuda:
-            torch.cuda.set_device(local_rank)
-        dist.init_process_group(backend="nccl" if use_cuda else "gloo")
-    return rank, world, local_rank
-
-
-def resolve_device(args: Args, local_rank: int) -> str:
-    if args.device != "auto":
-        return args.device
-    return f"cuda:{local_rank}" if args.backend == "warp" else "cpu"
-
-
-def cpu_share(requested: int) -> int:
-    per_node = int(os.environ.get("LOCAL_WORLD_SIZE", "1"))
-    return requested or max(1, (os.cpu_count() or 1) // per_node)
-
-
-# ----------------------------------------------------------------------------------------------
-# Checkpoints and run directories
-# ----------------------------------------------------------------------------------------------
-def load_checkpoint(path: str, flag: str) -> dict:
-    """A checkpoint of this trainer, or a one-line ValueError saying what the path is instead."""
-    if os.path.isdir(path):
-        raise ValueError(f"{flag} {path}: is a directory; pass a checkpoint file such as {Path(path) / 'best.pt'}")
-    if not os.path.isfile(path):
-        raise ValueError(f"{flag} {path}: checkpoint does not exist")
-    try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=False)
-    except Exception as e:  # truncated, corrupt, or not a torch file at all
-        raise ValueError(f"{flag} {path}: not a readable checkpoint ({type(e).__name__}: {str(e)[:80]})") from None
-    if not isinstance(ckpt, dict) or not {"args", "agent", "curriculum"} <= set(ckpt):
-        raise ValueError(f"{flag} {path}: not a checkpoint of ppo_stack.py (no args/agent/curriculum)")
-    return ckpt
-
-
-def rng_state(device: torch.device) -> dict:
-    state = {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate()}
-    if device.type == "cuda":
-        state["cuda"] = torch.cuda.get_rng_state(device)
-    return state
-
-
-def set_rng_state(state: dict, device: torch.device) -> None:
-    torch.set_rng_state(state["torch"])
-    np.random.set_state(state["numpy"])
-    random.setstate(state["python"])
-    if "cuda" in state and device.type == "cuda":
-        torch.cuda.set_rng_state(state["cuda"], device)
-
-
-def save_atomic(obj: dict, path: Path) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)  # a reader never sees a half-written checkpoint
-
-
-def _to_cpu(x):
-    if isinstance(x, torch.Tensor):
-        return x.detach().cpu()
-    if isinstance(x, dict):
-        return {k: _to_cpu(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return type(x)(_to_cpu(v) for v in x)
-    return x
-
-
-def policy_export(args: dict, agent_state: dict, stage: int, global_step: int, elapsed: float,
-                  success_window: float) -> dict:
-    """What --eval needs and nothing more (no optimiser, no env state): weights, normalisers, args, stage."""
-    return {"args": args, "agent": agent_state, "policy_only": True, "curriculum": {"stage": stage, "successes": []},
-            "global_step": global_step, "elapsed": elapsed, "success_window": success_window}
-
-
-def save_policy(run: Run, path: Path, success_window: float) -> None:
-    save_atomic(policy_export(asdict(run.args), run.agent.state_dict(), run.curriculum.stage, run.global_step,
-                              run.elapsed, success_window), path)
-
-
-def restore_rank_state(ckpt: dict, rank: int, world: int, env, device: torch.device) -> Optional[torch.Tensor]:
-    """This rank's RNG and env state from the checkpoint; None (fresh episodes) if that is impossible."""
-    ranks = ckpt.get("ranks") or []
-    if ckpt.get("world_size") != world or rank >= len(ranks):
-        print(f"[ppo] warning: checkpoint written by {ckpt.get('world_size')} processes, resuming with {world}: "
-              f"environments restart with fresh episodes and new RNG streams", flush=True)
-        return None
-    state = ranks[rank]
-    set_rng_state(state["rng"], device)
-    if state["env"] is None or not hasattr(env, "load_state_dict"):
-        print("[ppo] warning: the environment has no state_dict()/load_state_dict(): environments restart with "
-              "fresh episodes, so the resumed run will not match an uninterrupted one exactly", flush=True)
-        return None
-    env.load_state_dict(state["env"])
-    return state["next_obs"].to(device)
-
-
-_auto_names = itertools.count()
-
-
-def auto_run_name(args: Args) -> str:
-    """<exp_name>__<curriculum>__<seed>__<date-time>_<pid>_<n>: unique across processes and within one."""
-    stamp = f"{time.strftime('%Y%m%d-%H%M%S')}_{os.getpid()}_{next(_auto_names)}"
-    return f"{args.exp_name}__{args.curriculum}__{args.seed}__{stamp}"
-
-
-def run_dir_for(args: Args) -> Path:
-    """The checkpoint's directory when resuming; else runs/<run name>."""
-    if args.resume:
-        return Path(args.resume).parent
-    return Path(args.runs_dir) / (args.run_name or auto_run_name(args))
-
-
-def check_run_dir(args: Args) -> None:
-    """A run directory belongs to one run: refuse to start a new run in one that holds a run already."""
-    if args.resume:
-        return
-    runs = Path(args.runs_dir)
-    existing = next((p for p in [runs, *runs.parents] if p.exists()), Path("."))
-    if not existing.is_dir() or not os.access(existing, os.W_OK | os.X_OK):
-        raise ValueError(f"--runs-dir {args.runs_dir}: {existing} is not a writable directory")
-    if args.run_name is None:  # an automatic name is a new directory
-        return
-    run_dir = run_dir_for(args)
-    if run_dir.exists() and not run_dir.is_dir():
-        raise ValueError(f"--runs-dir/--run-name: {run_dir} exists and is not a directory")
-    held = sorted(p.name for p in run_dir.glob("*") if p.suffix == ".pt" or p.name.startswith("events.out"))
-    if held:
-        raise ValueError(f"{run_dir} already holds a run ({', '.join(held[:3])}); choose another --run-name, or "
-                         f"continue it with --resume {run_dir / 'last.pt'}")
-
-
-def open_run_dir(args: Args, world: int, global_step: int):
-    """runs/<run name>/ (the checkpoint's directory when resuming) and its TensorBoard writer."""
-    from torch.utils.tensorboard import SummaryWriter
-
-    run_dir = run_dir_for(args)
-    run_dir.mkdir(parents=True, exist_ok=True)
-    # purge what a run logged after its checkpoint (the checkpoint's own step stays)
-    writer = SummaryWriter(str(run_dir), purge_step=global_step + 1 if args.resume else None)
-    writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" +
-                    "\n".join(f"|{k}|{v}|" for k, v in asdict(args).items()) + f"\n|world_size|{world}|")
-    return run_dir, writer
-
-
-# ----------------------------------------------------------------------------------------------
-# Progress: Ctrl-C, timers, the progress line, TensorBoard
-# ----------------------------------------------------------------------------------------------
-class GracefulStop:
-    """First Ctrl-C (or SIGTERM): finish the current update, save last.pt and exit. Second: abort."""
-
-    def __init__(self):
-        self.requested, self._old = False, {}
-        if threading.current_thread() is threading.main_thread():
-            for sig in (signal.SIGINT, signal.SIGTERM):
-                self._old[sig] = signal.signal(sig, self._handler)
-
-    def _handler(self, signum, frame):
-        if self.requested:
-            raise KeyboardInterrupt
-        self.requested = True
-        print("\n[ppo] stop requested: finishing this update, saving last.pt (Ctrl-C again aborts)", flush=True)
-
-    def restore(self):
-        for sig, old in self._old.items():
-            signal.signal(sig, old)
-
-
-class Timer:
-    """Accumulated wall time per phase; synchronises CUDA so GPU work is charged to the right phase."""
-
-    def __init__(self, device: torch.device):
-        self.device, self.totals = device, collections.defaultdict(float)
-
-    @contextlib.contextmanager
-    def __call__(self, name: str):
-        self._sync()
-        t0 = time.perf_counter()
-        yield
-        self._sync()
-        self.totals[name] += time.perf_counter() - t0
-
-    def _sync(self):
-        if self.device.type == "cuda":
-            torch.cuda.synchronize(self.device)
-
-
-def fmt_time(seconds: float) -> str:
-    if not math.isfinite(seconds):
-        return "?"
-    s = int(seconds)
-    return f"{s // 3600}:{s % 3600 // 60:02d}:{s % 60:02d}"
-
-
-def start_banner(args: Args, run: Run, run_dir: Optional[Path], world: int) -> str:
-    h = horizon_for(args, run.curriculum.stage)
-    rollout = h * args.num_envs
-    mb = minibatch_for(args, h)
-    per_update = f"{rollout:,}" + (" (at this stage)" if args.horizon_curriculum else "")
-    updates = max(0, math.ceil((args.total_timesteps - run.global_step) / rollout))
-    return (f"[ppo] {run_dir} | device {run.obs.device}, torch threads "
-            f"{torch.get_num_threads()}, {world} process(es) | {args.num_envs} envs x H {h} = {per_update} "
-            f"samples per update, {max(1, round(rollout / mb))} minibatches of ~{mb:,}, {args.update_epochs} epochs | "
-            f"{'resuming at ' + format(run.global_step, ',') + ' steps, ' if run.global_step else ''}"
-            f"{'weights from ' + args.init_from + f', stage {run.curriculum.stage}, ' if args.init_from else ''}"
-            f"{updates:,} updates to {run.global_step + updates * rollout:,} steps (--total-timesteps "
-            f"{args.total_timesteps:,})")
-
-
-def progress_line(r: dict, total: int, num_objects: int, elapsed: float) -> str:
-    eta = max(0, total - r["global_step"]) / max(r["sps"], 1e-9)
-    return (f"[ppo] step {r['global_step']:,}/{total:,} | SPS {r['sps']:,.0f} | stage {r['stage']}/{num_objects} | "
-            f"success {r['success_window']:.2f} ({r['window_episodes']} ep) | ep_len {r.get('l', float('nan')):.1f}"
-            f" | H {r['horizon']} | elapsed {fmt_time(elapsed)} | ETA {fmt_time(eta)}"
-            + (f" | -> stage {r['next_stage']}" if r["next_stage"] != r["stage"] else ""))
-
-
-# TensorBoard tag of each per-update record entry; reward/<term> and success_stage_<S> are added as they come.
-TB_TAGS = {"stage": "curriculum/stage", "success_window": "curriculum/success_window", "horizon": "charts/horizon",
-           "episode_length_limit": "charts/episode_length_limit", "sps": "charts/SPS", "elapsed_s": "charts/elapsed_s", "env_sps": "charts/env_SPS",
-           "sim_resets": "charts/sim_resets", "episodes": "charts/episodes", "learning_rate": "charts/learning_rate",
-           "r": "charts/episodic_return", "l": "charts/episodic_length", "success": "charts/success",
-           "ee_to_object": "charts/ee_to_object", "object_lift": "charts/object_lift", "policy_loss": "losses/policy_loss",
-           "value_loss": "losses/value_loss", "entropy": "losses/entropy", "approx_kl": "losses/approx_kl",
-           "clipfrac": "losses/clipfrac", "explained_variance": "losses/explained_variance",
-           "bounds_loss": "losses/bounds_loss"}
-
-
-def log_update(writer, record: dict, step: int) -> None:
-    for k, v in record.items():
-        tag = TB_TAGS.get(k) or (k if k.startswith("reward/") else f"charts/{k}" if k.startswith("success_stage_")
-                                 else None)
-        if tag is not None and isinstance(v, (int, float)) and math.isfinite(v):
-            writer.add_scalar(tag, v, step)
-
-
-# ----------------------------------------------------------------------------------------------
-# The command line (tools/ppo_cli.py)
-# ----------------------------------------------------------------------------------------------
-def load_tool(name: str, flag: str):
-    """tools/<name>.py, the checkout's or the copy a wheel installs: the command line (tools/ppo_cli.py), and what it
-    runs for --eval (tools/eval_policy.py) and --plot (tools/plot.py)."""
-    import importlib.util
-
-    from stack_env import installed_file
-
-    key = f"ppo_stack_tools.{name}"  # its own name in sys.modules (tyro reads a dataclass's module there)
-    if key in sys.modules:
-        return sys.modules[key]
-    path = installed_file(f"tools/{name}.py")
-    if not path.is_file():
-        raise ValueError(f"{flag}: needs {path} (the tools folder)")
-    spec = importlib.util.spec_from_file_location(key, path)
-    module = sys.modules[key] = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+def validate(args: Args) -> None:
+    """The command line's checks (tools/ppo_cli.py), for Args built in code too: a ValueError naming the bad value."""
+    load_tool("ppo_cli", "ppo_stack.validate").validate(args)
 
 
 def main(argv: Optional[list[str]] = None) -> None:

@@ -1,18 +1,11 @@
 """The batched stacking environment of "Achieving Goals using Reward Shaping and Curriculum Learning".
 
-A Franka Panda stacks objects (6 cm cubes, or L/T/I tetrominoes) into a tower at a goal on a table.
-Read top to bottom:
-
-  1. constants from the paper and the authors' release (docs/reference.md)
-  2. build_model(): the MuJoCo model from franka_scene.xml, variants built with mujoco.MjSpec
-  3. CpuPhysics: the physics seam (C MuJoCo on a thread pool); the Warp backend swaps only this
-  4. StackEnv: resets, observation, the shaped reward (one function), success, curriculum mechanics
-
-The scripted stacker (the proof that the world is solvable) and the command line `python stack_env.py
-demo|bench` live beside it, in tools/stacker.py.
-
-Everything per environment is a torch tensor op on the physics backend's device: no Python loop over
-environments in `step`. Observations and rewards come out as torch tensors.
+A Franka Panda stacks objects (6 cm cubes, or L/T/I tetrominoes) into a tower at a goal on a table. Read top to
+bottom: 1. the paper's and the release's numbers (docs/reference.md); 2. build_model(), the MuJoCo model from
+franka_scene.xml; 3. the physics seam (CpuPhysics here, WarpPhysics in warp_backend.py); 4. StackEnv: resets,
+observation, the shaped reward (one function), success, curriculum mechanics. Everything per environment is a
+torch op on the backend's device (no Python loop over environments in `step`). The scripted stacker and the
+command line `python stack_env.py demo|bench` live beside it, in tools/stacker.py.
 """
 
 from __future__ import annotations
@@ -21,6 +14,7 @@ import math
 import os
 import sys
 import types
+import typing
 from pathlib import Path
 from typing import Literal, Protocol
 
@@ -47,9 +41,7 @@ def installed_file(name: str) -> Path:
 
 SCENE_XML = installed_file("franka_scene.xml")
 
-# ---------------------------------------------------------------------------------------------------
-# 1. Numbers from the paper and the release (docs/reference.md)
-# ---------------------------------------------------------------------------------------------------
+# === 1. Numbers from the paper and the release (docs/reference.md) ==================================================
 CONTROL_DT = 1.0 / 60.0  # 60 Hz control (docs/reference.md "Scene, physics")
 ACTION_SCALE = 7.5  # joint targets += speed_scale * dt * action * 7.5
 SPEED_SCALES = (1.0,) * 7 + (0.1, 0.1)  # arm, fingers
@@ -108,9 +100,7 @@ def _check_choice(name, value, allowed):
         raise ValueError(f"{name}={value!r} is not allowed; choose one of {list(allowed)}")
 
 
-# ---------------------------------------------------------------------------------------------------
-# 2. The model
-# ---------------------------------------------------------------------------------------------------
+# === 2. The model ===================================================================================================
 def tetromino_of(i: int) -> str:
     """The tetromino that object i is (the scene's pieces repeat L, T, I)."""
     return TETROMINO_ORDER[i % len(TETROMINO_ORDER)]
@@ -121,11 +111,8 @@ def object_half_height(shape: str) -> float:
 
 
 def build_model(num_objects: int = 3, shape: str = "cubes") -> mujoco.MjModel:
-    """franka_scene.xml with `num_objects` objects of `shape`, built with mujoco.MjSpec.
-
-    The file's three cubes are replaced by the requested objects (same classes, colours in order),
-    so every variant comes from the one scene file.
-    """
+    """franka_scene.xml with its three cubes replaced by `num_objects` objects of `shape` (same classes, colours
+    in order), built with mujoco.MjSpec: every variant comes from the one scene file."""
     if not isinstance(num_objects, (int, np.integer)) or not 1 <= num_objects <= MAX_OBJECTS:
         raise ValueError(f"num_objects={num_objects!r} is not allowed; use an integer from 1 to {MAX_OBJECTS}")
     _check_choice("shape", shape, SHAPES)
@@ -153,16 +140,15 @@ def build_model(num_objects: int = 3, shape: str = "cubes") -> mujoco.MjModel:
     return spec.compile()
 
 
-# ---------------------------------------------------------------------------------------------------
-# 3. The physics seam: everything backend-specific sits behind Physics. CpuPhysics below and WarpPhysics
-#    (warp_backend.py) implement it; tests check both against it. State is float32 torch on `device`.
-# ---------------------------------------------------------------------------------------------------
+# === 3. The physics seam ============================================================================================
+# Everything backend-specific sits behind Physics; CpuPhysics below and WarpPhysics (warp_backend.py) implement it
+# (a test checks both). State is float32 torch on `device`.
 MAX_QVEL = 1e3  # a joint or object faster than this (rad/s or m/s) has diverged (the Panda tops out ~2.6 rad/s)
 STATE_FIELDS = ("time", "qpos", "qvel", "ctrl", "qacc_warmstart")  # all the next step depends on (warm start too)
 
 
 class Physics(Protocol):
-    """What StackEnv needs from a physics backend (docs/interface.md, "The physics seam")."""
+    """What StackEnv needs from a physics backend; each member's meaning: docs/interface.md, "The physics seam"."""
 
     model: mujoco.MjModel
     num_envs: int
@@ -171,25 +157,13 @@ class Physics(Protocol):
     qpos: torch.Tensor  # [N, nq], current after step() and reset()
     qvel: torch.Tensor  # [N, nv]
 
-    def reset(self, env_ids: torch.Tensor, qpos: torch.Tensor, qvel: torch.Tensor, ctrl: torch.Tensor) -> None:
-        """Set these envs' state (warm start cleared)."""
-
-    def step(self, ctrl: torch.Tensor) -> torch.Tensor:
-        """Hold ctrl [N, nu] for `substeps` physics steps; returns [N] bool, True where the sim diverged."""
-
-    def raw_step(self, nstep: int, ctrl: torch.Tensor | None = None) -> None:
-        """Bare physics steps, nothing else: the benchmark's reference rate."""
-
-    def synchronize(self) -> None:
-        """Wait for queued device work (before reading a clock)."""
-
-    def state_dict(self) -> dict:
-        """STATE_FIELDS as CPU tensors."""
-
+    def reset(self, env_ids: torch.Tensor, qpos: torch.Tensor, qvel: torch.Tensor, ctrl: torch.Tensor) -> None: ...
+    def step(self, ctrl: torch.Tensor) -> torch.Tensor: ...  # hold ctrl [N, nu] for the substeps; [N] True: diverged
+    def raw_step(self, nstep: int, ctrl: torch.Tensor | None = None) -> None: ...  # bare steps: the bench's reference
+    def synchronize(self) -> None: ...  # wait for queued device work (before reading a clock)
+    def state_dict(self) -> dict: ...  # STATE_FIELDS as CPU tensors
     def load_state_dict(self, state: dict) -> None: ...
-
-    def mjdata(self, env_id: int) -> mujoco.MjData:
-        """One env's MjData with positions current, for rendering."""
+    def mjdata(self, env_id: int) -> mujoco.MjData: ...  # one env's MjData, positions current, for rendering
 
 
 class CpuPhysics:
@@ -268,7 +242,6 @@ class CpuPhysics:
 
 
 def make_physics(backend: str, model, num_envs: int, substeps: int, nthread: int, device: str):
-    _check_choice("backend", backend, ("cpu", "warp"))
     if backend == "cpu":
         if device != "cpu":
             raise ValueError(f"device={device!r} is not allowed with backend='cpu'; use device='cpu' "
@@ -279,9 +252,7 @@ def make_physics(backend: str, model, num_envs: int, substeps: int, nthread: int
     return WarpPhysics(model, num_envs, substeps, device=device, max_qvel=MAX_QVEL, state_fields=STATE_FIELDS)
 
 
-# ---------------------------------------------------------------------------------------------------
-# Small quaternion helpers (MuJoCo's (w, x, y, z) convention), batched over leading dimensions.
-# ---------------------------------------------------------------------------------------------------
+# === Quaternion helpers (MuJoCo's (w, x, y, z)) and the Panda's kinematics, batched over leading dimensions =======
 def quat_rotate(q: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
     w, xyz = q[..., :1], q[..., 1:]
     t = 2.0 * torch.linalg.cross(xyz, v, dim=-1)
@@ -367,9 +338,7 @@ class PandaKinematics:
         return out
 
 
-# ---------------------------------------------------------------------------------------------------
-# 4. The environment
-# ---------------------------------------------------------------------------------------------------
+# === 4. The environment =============================================================================================
 def _reader(adr: torch.Tensor):
     """x[:, adr] for [N, n] state rows; a slice (no gather) when the addresses are consecutive."""
     flat = adr.flatten()
@@ -380,28 +349,10 @@ def _reader(adr: torch.Tensor):
 
 
 class StackEnv:
-    """`num_envs` stacking scenes with the gymnasium vector-env conventions and same-step autoreset.
-
-    Curriculum mechanics (the trainer decides when, the environment knows how; paper Table 3):
-      reward_mode  "gated": only the first S objects of the episode's order are rewarded, one at a
-                   time (the "current object"); "absolute": every term over every object at once.
-      stop_on      "active": the episode ends when the S active objects are placed; "all": only when
-                   every object is (the staggered baseline).
-      pad_inactive zero the observation of inactive objects (curriculum 1a).
-      order        "permute": a new random object order each episode (curriculum 1c); "fixed".
-      set_active_objects(S): the stage, per environment, in effect from each one's next reset.
-
-    Where the release's code and our first reading of the paper differ (docs/reference.md "Where this follows
-    the release"), the release is the default and the other rule an option:
-      heights         "release": goals and spawned objects at z = 0.193, the first slot 1.3 cm above a
-                      resting cube's centre (the single-object air goal from [0.193, 0.45]); "resting":
-                      goals centred on a resting object, objects spawned 1 mm above rest.
-      current_object  "release": the tower position of the current object is the number of sub-goals
-                      achieved so far (capped at S - 1; the observation's index at K - 1, so with every
-                      sub-goal achieved it names the object after the last active one); "first_pending":
-                      the first active position not yet placed (the observation names that object too).
-      obs_clip        the release clips the raw observation to +-5 (clipObservations); None: no clip.
-    """
+    """`num_envs` stacking scenes with the gymnasium vector-env conventions and same-step autoreset
+    (docs/interface.md: the interface, and each option). reward_mode, stop_on, pad_inactive and order are the
+    curriculum mechanics of the paper's Table 3; set_active_objects(S) sets the stage. Where the release and the
+    paper differ, the release is the default (heights, current_object, obs_clip; docs/reference.md)."""
 
     def __init__(self, num_envs: int, num_objects: int = 3, seed: int = 0, *,
                  shape: Literal["cubes", "tetrominoes"] = "cubes", random_orientation: bool = False,
@@ -414,24 +365,15 @@ class StackEnv:
                  nthread: int = 0, active_objects: int | None = None, reward_scales: dict | None = None,
                  heights: Literal["release", "resting"] = "release",
                  current_object: Literal["release", "first_pending"] = "release", obs_clip: float | None = 5.0):
-        if not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
-            raise ValueError(f"num_envs={num_envs!r} is not allowed; use an integer >= 1")
-        if not isinstance(episode_length, (int, np.integer)) or episode_length < 1:
-            raise ValueError(f"episode_length={episode_length!r} is not allowed; use an integer >= 1")
-        if not isinstance(nthread, (int, np.integer)) or nthread < 0:
-            raise ValueError(f"nthread={nthread!r} is not allowed; use an integer >= 0 (0: all cores)")
+        for name, value, least in (("num_envs", num_envs, 1), ("episode_length", episode_length, 1),
+                                   ("substeps", substeps, 1), ("nthread", nthread, 0)):  # nthread 0: all cores
+            if not isinstance(value, (int, np.integer)) or value < least:
+                raise ValueError(f"{name}={value!r} is not allowed; use an integer >= {least}")
         if obs_clip is not None and not (math.isfinite(obs_clip) and obs_clip > 0):
             raise ValueError(f"obs_clip={obs_clip!r} is not allowed; use a finite value > 0, or None (no clip)")
-        if not isinstance(substeps, (int, np.integer)) or substeps < 1:
-            raise ValueError(f"substeps={substeps!r} is not allowed; use an integer >= 1")
-        for name, value, allowed in (("reward_mode", reward_mode, ("gated", "absolute")),
-                                     ("stop_on", stop_on, ("active", "all")), ("order", order, ("permute", "fixed")),
-                                     ("distance", distance, ("l1", "l2sq")),
-                                     ("start_noise", start_noise, ("release", "paper")),
-                                     ("joint_penalty", joint_penalty, ("midrange", "initial")),
-                                     ("heights", heights, ("release", "resting")),
-                                     ("current_object", current_object, ("release", "first_pending"))):
-            _check_choice(name, value, allowed)
+        for name, kind in typing.get_type_hints(StackEnv.__init__).items():  # the choices, from the Literal types
+            if typing.get_origin(kind) is Literal and name != "shape":  # build_model checks the shape
+                _check_choice(name, locals()[name], typing.get_args(kind))
         self.model = build_model(num_objects, shape)  # validates num_objects and shape
         if grasp_scale is None:
             grasp_scale = 0.0 if shape == "cubes" else 2.0  # paper, "Increasing complexity"
@@ -549,7 +491,7 @@ class StackEnv:
         return self._positions < self.active_objects[:, None]
 
     def _current_position(self, active: torch.Tensor, for_observation: bool = False) -> torch.Tensor:
-        """Tower position of the current object (see current_object in the class docstring): at most the last
+        """Tower position of the current object (docs/interface.md, option current_object): at most the last
         active position, or with the release's rule in the observation at most K - 1."""
         last_active = active.long().sum(1) - 1
         if self.current_object == "release":

@@ -679,7 +679,7 @@ def test_a_run_directory_holds_one_run(tmp_path):
     train(args, env_fn=fake_env_fn())
     with pytest.raises(ValueError, match="already holds a run.*--resume"):
         train(args, env_fn=fake_env_fn())
-    auto = [ppo_stack.run_dir_for(dataclasses.replace(args, run_name=None)) for _ in range(2)]
+    auto = [ppo_stack.run_io.run_dir_for(dataclasses.replace(args, run_name=None)) for _ in range(2)]
     assert auto[0] != auto[1] and auto[0].parent == Path(args.runs_dir) and str(os.getpid()) in auto[0].name
     two = [train(dataclasses.replace(args, run_name=None), env_fn=fake_env_fn())["run_dir"] for _ in range(2)]
     assert two[0] != two[1] and all((d / "final.pt").exists() for d in two)  # started in the same second

@@ -39,7 +39,7 @@ def mlp_flops_per_sample(agent: P.Agent) -> int:
 
 def matmul_gflops(m: int, k: int, n: int, device: torch.device, seconds: float = 0.5) -> float:
     a, w = torch.randn(m, k, device=device), torch.randn(k, n, device=device)
-    timer, reps = P.Timer(device), 0
+    timer, reps = P.run_io.Timer(device), 0
     for _ in range(3):
         a @ w
     with timer("mm"):
@@ -55,11 +55,11 @@ def bench(args: Bench) -> dict:
     P.validate(args)
     if args.updates < 1:
         raise ValueError(f"--updates {args.updates}: must be >= 1")
-    rank, world, local_rank = P.setup_distributed(args)
-    torch.set_num_threads(P.cpu_share(args.torch_threads))
+    rank, world, local_rank = P.run_io.setup_distributed(args)
+    torch.set_num_threads(P.run_io.cpu_share(args.torch_threads))
     run = P.make_run(args, P.make_env, rank, world, local_rank)
     device, h = run.obs.device, P.horizon_for(args, run.curriculum.stage)
-    timer = P.Timer(device)
+    timer = P.run_io.Timer(device)
     for i in range(1 + args.updates):
         if i == 1:  # the warm-up update (compilation, allocation) is not timed
             timer.totals.clear()

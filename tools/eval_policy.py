@@ -24,7 +24,7 @@ def evaluate(args: Args, env_fn: EnvFn = P.make_env) -> dict[int, tuple[int, int
     """Success and mean episode length of the deterministic policy at every number of active objects.
     Returns {S: (successes, episodes, mean_length, mean final end-effector distance)}; the last printed line is for the checkpoint's stage."""
     P.validate(args)
-    torch.set_num_threads(P.cpu_share(args.torch_threads))
+    torch.set_num_threads(P.run_io.cpu_share(args.torch_threads))
     if args.video is not None:
         os.environ.setdefault("MUJOCO_GL", "egl")  # offscreen rendering on a headless machine
     agent, env, trained_stage = load_policy(args, env_fn)
@@ -64,9 +64,9 @@ def evaluate(args: Args, env_fn: EnvFn = P.make_env) -> dict[int, tuple[int, int
 def load_policy(args: Args, env_fn: EnvFn = P.make_env) -> tuple[Agent, object, int]:
     """The --eval checkpoint's deterministic policy, an environment per episode built from its settings, and the
     stage it trained up to."""
-    ckpt = P.load_checkpoint(args.eval, "--eval")
-    env = env_fn(args, num_envs=args.episodes, seed=args.seed, device=P.resolve_device(args, 0),
-                 nthread=P.cpu_share(args.env_threads))
+    ckpt = P.run_io.load_checkpoint(args.eval, "--eval")
+    env = env_fn(args, num_envs=args.episodes, seed=args.seed, device=P.run_io.resolve_device(args, 0),
+                 nthread=P.run_io.cpu_share(args.env_threads))
     agent = P.make_agent(args, env).to(torch.device(env.device))
     agent.load_state_dict(ckpt["agent"])
     return agent.eval(), env, int(ckpt["curriculum"]["stage"])

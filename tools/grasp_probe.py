@@ -65,8 +65,8 @@ def pinch_features(env, st: dict, kin: dict, obj: torch.Tensor, quat: torch.Tens
 @torch.no_grad()
 def main(p: Probe) -> None:
     args = ppo_cli.parse_args(["--eval", p.checkpoint, "--torch-threads", "1"])
-    ckpt = P.load_checkpoint(p.checkpoint, "--eval")
-    env = P.make_env(args, num_envs=p.envs, seed=p.seed, device="cpu", nthread=P.cpu_share(0))
+    ckpt = P.run_io.load_checkpoint(p.checkpoint, "--eval")
+    env = P.make_env(args, num_envs=p.envs, seed=p.seed, device="cpu", nthread=P.run_io.cpu_share(0))
     agent = P.make_agent(args, env).eval()
     agent.load_state_dict(ckpt["agent"])
     P.set_stage(env, args, 1)

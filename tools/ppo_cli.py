@@ -1,12 +1,15 @@
 """The command line of ppo_stack.py: `python ppo_stack.py ...` runs main() here. It parses the flags with tyro over
 ppo_stack.Args, takes the defaults from --preset or from a checkpoint (--resume, --eval, --init-from: which settings
-come from the checkpoint and which a flag may change), checks the machine, and then trains, evaluates
-(tools/eval_policy.py) or plots (tools/plot.py). Code that builds Args itself calls ppo_stack.train directly.
+come from the checkpoint and which a flag may change), checks the settings (validate: ppo_stack.train runs the same
+checks on Args built in code) and the machine, and then trains, evaluates (tools/eval_policy.py) or plots
+(tools/plot.py). Code that builds Args itself calls ppo_stack.train directly.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
+import os
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -17,9 +20,12 @@ import tyro
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the trainer beside this folder
 import ppo_stack as P  # noqa: E402
-from ppo_stack import (CHECKPOINT_FLAGS, LAMBDA_FLAGS, PRESETS, RELEASE_VALUES, STAGED_CURRICULA, Args,  # noqa: E402
-                       checkpoint_flag, load_checkpoint, policy_export, save_atomic, validate)
+from ppo_stack import (CURRICULA, LAMBDA_FLAGS, PRESETS, RELEASE_VALUES, STAGED_CURRICULA,  # noqa: E402
+                       Args, episode_length_for, first_stage, horizon_for, last_stage)
+from ppo_stack import run_io  # noqa: E402
 
+# The flags that name a checkpoint; at most one is given.
+CHECKPOINT_FLAGS = ("resume", "eval", "init_from")
 # Behaviour of runs made before these fields existed (their checkpoints lack them).
 LEGACY_VALUES = dict(heights="resting", current_object="first_pending", clip_observations=None, separate_critic=False)
 # What may differ from the checkpoint's settings when a run is resumed or evaluated (the rest is the run's).
@@ -35,6 +41,107 @@ RESUME_MAY_CHANGE = ("total_timesteps", "save_interval", "torch_threads", "env_t
 INIT_MUST_KEEP = ("num_objects", "shapes", "random_orientation", "hidden", "normalize_obs", "normalize_value",
                   "separate_critic")
 EVAL_MAY_CHANGE = ("episodes", "eval_stages", "video", "seed", "torch_threads", "env_threads", "backend", "device")
+
+
+# ----------------------------------------------------------------------------------------------
+# The settings' checks: the command line's, and ppo_stack.train's for Args built in code
+# ----------------------------------------------------------------------------------------------
+def _choices(name: str, value, allowed) -> None:
+    if value not in allowed:
+        raise ValueError(f"--{name} {value!r}: must be one of {', '.join(map(str, allowed))}")
+
+
+def validate(args: Args) -> None:
+    """Raise ValueError naming the bad value and what is allowed. On the command line tyro's Literal types
+    refuse bad choices first; the environment's own choices (shapes, distance, ...) are checked by StackEnv."""
+    _choices("curriculum", args.curriculum, tuple(CURRICULA))  # the trainer's own choices, for Args built in code
+    _choices("lr-schedule", args.lr_schedule, ("fixed", "adaptive"))
+    _choices("preset", args.preset, tuple(PRESETS))
+    if not 1 <= args.num_objects <= 6:  # before the stage checks below, which depend on it
+        raise ValueError(f"--num-objects {args.num_objects}: must be 1 to 6")
+    if args.start_stage is not None:
+        if args.curriculum not in STAGED_CURRICULA:
+            raise ValueError(f"--start-stage {args.start_stage} with --curriculum {args.curriculum}: only the staged "
+                             f"curricula ({', '.join(STAGED_CURRICULA)}) have stages; {args.curriculum} trains with "
+                             f"all objects active")
+        if not 1 <= args.start_stage <= args.num_objects:
+            raise ValueError(f"--start-stage {args.start_stage}: must be 1 to --num-objects ({args.num_objects})")
+    if args.max_stage is not None:
+        if args.curriculum not in STAGED_CURRICULA:
+            raise ValueError(f"--max-stage {args.max_stage} with --curriculum {args.curriculum}: only the staged "
+                             f"curricula ({', '.join(STAGED_CURRICULA)}) have stages")
+        if not first_stage(args) <= args.max_stage <= args.num_objects:
+            raise ValueError(f"--max-stage {args.max_stage}: must be from the start stage ({first_stage(args)}) "
+                             f"to --num-objects ({args.num_objects})")
+    for name in ("num_envs", "horizon", "episode_length", "num_minibatches", "update_epochs", "total_timesteps",
+                 "episodes", "save_interval"):
+        if getattr(args, name) < 1:
+            raise ValueError(f"--{name.replace('_', '-')} {getattr(args, name)}: must be >= 1")
+    for name in ("horizon_curriculum", "torch_threads", "env_threads"):
+        if getattr(args, name) < 0:
+            raise ValueError(f"--{name.replace('_', '-')} {getattr(args, name)}: must be >= 0")
+    unit, positive, nonneg = (lambda v: 0 < v <= 1, "in (0, 1]"), (lambda v: v > 0, "> 0"), (lambda v: v >= 0, ">= 0")
+    ranges = {"gamma": unit, "gae_lambda": (lambda v: 0 <= v <= 1, "in [0, 1]"), "learning_rate": positive,
+              "clip_coef": positive, "max_grad_norm": positive, "reward_scale": positive, "kl_threshold": positive,
+              "vf_coef": nonneg, "ent_coef": nonneg, "bounds_loss_coef": nonneg}
+    for name, (ok, allowed) in ranges.items():
+        value = getattr(args, name)
+        if not (math.isfinite(value) and ok(value)):
+            raise ValueError(f"--{name.replace('_', '-')} {value}: must be finite and {allowed}")
+    for name in LAMBDA_FLAGS.values():
+        value = getattr(args, name)
+        if value is not None and not (math.isfinite(value) and value >= 0):
+            raise ValueError(f"--{name.replace('_', '-')} {value}: must be finite and >= 0, or None (the paper's)")
+    if args.clip_observations is not None and not (math.isfinite(args.clip_observations) and args.clip_observations > 0):
+        raise ValueError(f"--clip-observations {args.clip_observations}: must be finite and > 0, or None (no clip)")
+    if args.seed < 0:
+        raise ValueError(f"--seed {args.seed}: must be >= 0")
+    if args.stage_window is not None and args.stage_window < 1:
+        raise ValueError(f"--stage-window {args.stage_window}: must be >= 1, or None (num_envs episodes)")
+    if not 0.0 < args.stage_threshold <= 1.0:
+        raise ValueError(f"--stage-threshold {args.stage_threshold}: must be in (0, 1]")
+    if args.hidden is not None and (len(args.hidden) == 0 or min(args.hidden) < 1):
+        raise ValueError(f"--hidden {args.hidden}: must be one or more positive layer widths")
+    for name, field in LAMBDA_FLAGS.items():
+        if name in args.reward_scales:
+            raise ValueError(f"--reward-scales {name} {args.reward_scales[name]}: set this lambda with "
+                             f"--{field.replace('_', '-')}")
+    if args.fixed_episode_length and args.horizon_curriculum == 0:
+        raise ValueError("--fixed-episode-length needs --horizon-curriculum > 0")
+    for stage in range(first_stage(args), last_stage(args) + 1):
+        h, e = horizon_for(args, stage), episode_length_for(args, stage)
+        if h > e:  # paper, Types of curriculum: "H must be smaller than the episode length"
+            what = f"--horizon-curriculum {args.horizon_curriculum} gives H = {h} at stage {stage}" \
+                if args.horizon_curriculum else f"--horizon {h}"
+            raise ValueError(f"{what}, which exceeds the episode length {e}: the rollout length H must not exceed "
+                             f"the episode length; pass --episode-length >= {h} or a smaller horizon")
+        if args.minibatch_size is not None and not 1 <= args.minibatch_size <= h * args.num_envs:
+            raise ValueError(f"--minibatch-size {args.minibatch_size}: must be from 1 to the rollout of H * num_envs = "
+                             f"{h} * {args.num_envs} = {h * args.num_envs} samples (stage {stage})")
+    checkpoint_flag(args)
+    if args.eval_stages is not None:
+        allowed = range(1, args.num_objects + 1) if args.curriculum in STAGED_CURRICULA else [args.num_objects]
+        bad = [s for s in args.eval_stages if s not in allowed]
+        if args.eval is None or bad or not args.eval_stages:
+            raise ValueError(f"--eval-stages {' '.join(map(str, args.eval_stages))}: needs --eval PATH and numbers of "
+                             f"active objects from {', '.join(map(str, allowed))} (curriculum {args.curriculum})")
+    if args.video is not None and args.eval is None:
+        raise ValueError(f"--video {args.video} needs --eval PATH")
+    if args.video is not None:
+        video = Path(args.video)
+        if video.suffix.lower() not in (".mp4", ".gif") or not video.parent.resolve().is_dir():
+            raise ValueError(f"--video {args.video}: must end in .mp4 or .gif, in a folder that exists")
+    if args.plot is not None and not (os.path.isdir(args.plot) and list(Path(args.plot).glob("events.out.tfevents*"))):
+        raise ValueError(f"--plot {args.plot}: not a run directory (no TensorBoard events in it)")
+
+
+def checkpoint_flag(args) -> Optional[str]:
+    """The one of --resume/--eval/--init-from that args (Args, or the command line's launch flags) gives, or None; two are refused."""
+    given = [n for n in CHECKPOINT_FLAGS if getattr(args, n) is not None]
+    if len(given) > 1:
+        raise ValueError(f"{' and '.join('--' + n.replace('_', '-') for n in given)} exclude each other: pass one "
+                         f"checkpoint")
+    return given[0] if given else None
 
 
 @dataclass
@@ -65,7 +172,7 @@ def parse_args(argv: Optional[list[str]] = None) -> Args:
     if checkpoint is not None and known.preset is not None:
         raise ValueError(f"--preset cannot be combined with {flag}: the checkpoint's settings are the defaults")
     if checkpoint is not None:
-        ckpt = load_checkpoint(checkpoint, flag)
+        ckpt = run_io.load_checkpoint(checkpoint, flag)
         if known.resume and ckpt.get("policy_only"):
             raise ValueError(f"--resume {checkpoint}: a policy-only export (no optimiser or environment state) "
                              f"can be evaluated with --eval, or trained on with --init-from, not resumed")
@@ -111,7 +218,7 @@ def parse_args(argv: Optional[list[str]] = None) -> Args:
 
 def check_machine(args: Args) -> None:
     """What this machine must have for the run (checked by main before any work): a GPU, the Warp extra."""
-    if P.resolve_device(args, 0).startswith("cuda") and not torch.cuda.is_available():
+    if run_io.resolve_device(args, 0).startswith("cuda") and not torch.cuda.is_available():
         raise ValueError(f"--device {args.device} with --backend {args.backend}: no CUDA GPU is visible to torch "
                          f"(--preset paper needs one); on a CPU use the default preset")
     if args.backend == "warp":
@@ -123,10 +230,10 @@ def check_machine(args: Args) -> None:
 
 def export_policy(checkpoint: str, out: str) -> Path:
     """A policy-only copy of any checkpoint of this trainer (e.g. runs/<run>/last.pt -> checkpoints/<name>.pt)."""
-    ckpt = load_checkpoint(checkpoint, "export")
+    ckpt = run_io.load_checkpoint(checkpoint, "export")
     cur = ckpt["curriculum"]
     window = sum(cur["successes"]) / len(cur["successes"]) if cur.get("successes") else float("nan")
-    save_atomic(policy_export(ckpt["args"], ckpt["agent"], int(cur["stage"]), ckpt["global_step"],
+    run_io.save_atomic(run_io.policy_export(ckpt["args"], ckpt["agent"], int(cur["stage"]), ckpt["global_step"],
                               ckpt.get("elapsed", float("nan")), ckpt.get("success_window", window)), Path(out))
     return Path(out)
 
@@ -137,7 +244,7 @@ def main(argv: Optional[list[str]] = None) -> None:
         if args.plot is None:
             check_machine(args)  # before any work
         if args.plot is None and args.eval is None:
-            P.check_run_dir(args)
+            run_io.check_run_dir(args)
         tool = P.load_tool("plot", "--plot") if args.plot else P.load_tool("eval_policy", "--eval") if args.eval else None
     except ValueError as e:
         raise SystemExit(f"ppo_stack.py: error: {e}")
@@ -150,5 +257,5 @@ def main(argv: Optional[list[str]] = None) -> None:
             raise SystemExit("ppo_stack.py: evaluation interrupted; nothing was written")
     else:
         P.train(args)
-    if P.dist_on():
-        P.dist.destroy_process_group()
+    if run_io.dist_on():
+        run_io.dist.destroy_process_group()

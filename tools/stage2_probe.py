@@ -97,7 +97,7 @@ def main(p: Probe) -> dict[int, dict]:
         raise ValueError(f"--rise {p.rise}: not allowed; use a height from 0 to 0.3 m")
     args = ppo_cli.parse_args(["--eval", p.checkpoint, "--episodes", str(p.episodes), "--seed", str(p.seed),
                                "--eval-stages", "2"])
-    torch.set_num_threads(P.cpu_share(args.torch_threads))
+    torch.set_num_threads(P.run_io.cpu_share(args.torch_threads))
     out = {}
     for k in p.release_steps:
         agent, env, _ = E.load_policy(args)

@@ -105,7 +105,7 @@ def main(split: Split) -> dict:
             raise ValueError(f"{flag} {bands}: not allowed; use rising bands, each upper edge above the one before")
     args = ppo_cli.parse_args(["--eval", split.checkpoint, "--episodes", str(split.episodes), "--eval-stages", "1",
                          "--seed", str(split.seed)])
-    torch.set_num_threads(P.cpu_share(args.torch_threads))
+    torch.set_num_threads(P.run_io.cpu_share(args.torch_threads))
     agent, env, _ = E.load_policy(args)
     follow = Follow()
     r = E.run_episodes(agent, env, args, 1, frames=[], watch=follow)  # as --eval runs stage 1
