@@ -171,8 +171,8 @@ class Args:
     fixed_episode_length: bool = False
     """with --horizon-curriculum: keep --episode-length fixed and scale only H (Table 4, row 100 / 50-100)"""
     # --- PPO (docs/reference.md "PPO": the release's rl_games configuration) ------------------------
-    hidden: Optional[tuple[int, ...]] = None
-    """MLP widths (default 256 256 256; one more 256 layer for tetrominoes, paper Increasing complexity)"""
+    hidden: Optional[tuple[int, ...]] = (256, 128, 64)
+    """MLP widths; CPU preset 256 128 64 (None: the paper's 256 256 256, one more 256 layer for tetrominoes)"""
     learning_rate: float = 5e-4
     """Adam learning rate (paper Table A2)"""
     lr_schedule: Literal["fixed", "adaptive"] = "adaptive"
@@ -219,7 +219,7 @@ class Args:
 # Where the CPU preset (the Args defaults) departs from the release's configuration; each departure was
 # measured at CPU scale (README, Training: the CPU-default table). The paper preset puts the release's values back.
 RELEASE_VALUES = dict(gamma=0.99, grasp_scale=None, touching_table_scale=None, grip_scale=None,  # None: the paper's
-                      lr_schedule="fixed", stage_window=None)
+                      lr_schedule="fixed", stage_window=None, hidden=None)
 
 
 # The reward lambdas that have flags of their own (the rest go through --reward-scales): term -> Args field.

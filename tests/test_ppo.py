@@ -533,6 +533,10 @@ def test_presets_from_one_dataclass():
     assert paper.learning_rate == Args().learning_rate  # everything else from Args
     assert ppo_cli.parse_args(["--preset", "paper", "--num-envs", "8192"]).num_envs == 8192
     assert ppo_cli.parse_args([]) == Args()
+    # the network: the paper's 256-256-256 (one more layer for tetrominoes) in the paper preset and with --hidden None
+    assert ppo_stack.default_hidden(paper) == (256, 256, 256) != ppo_stack.default_hidden(Args())
+    release_net = ppo_cli.parse_args(["--hidden", "None", "--shapes", "tetrominoes"])
+    assert release_net.hidden is None and ppo_stack.default_hidden(release_net) == (256,) * 4
 
 
 # ----------------------------------------------------------------------------------------------
