@@ -269,13 +269,6 @@ def pointing_down_error(R: torch.Tensor) -> torch.Tensor:
     return 0.5 * squares.clamp(min=0).sqrt().sum(-1)
 
 
-def quat_to_mat(q: torch.Tensor) -> torch.Tensor:
-    w, x, y, z = q.unbind(-1)
-    return torch.stack((1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-                        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-                        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)), -1).reshape(q.shape[:-1] + (3, 3))
-
-
 def mat_to_quat(R: torch.Tensor) -> torch.Tensor:
     """Rotation matrices [..., 3, 3] -> unit quaternions (w, x, y, z) with w >= 0 (Shepperd's method)."""
     r = R.flatten(-2)
@@ -303,10 +296,13 @@ class PandaKinematics:
     def __init__(self, model: mujoco.MjModel, device):
         chain = [f"link{i}" for i in range(1, 8)] + ["hand"]
         f = lambda a: torch.tensor(np.asarray(a), dtype=torch.float32, device=device)  # noqa: E731
+        bodies, rot = ["link0"] + chain, np.zeros((9, 9))
+        for r, b in zip(rot, bodies):
+            mujoco.mju_quat2Mat(r, model.body(b).quat)
         frames = torch.zeros(9, 4, 4, device=device)  # homogeneous body frames: base (link0), link1..7, hand
         frames[:, 3, 3] = 1
-        frames[:, :3, :3] = quat_to_mat(f([model.body(b).quat for b in ["link0"] + chain]))
-        frames[:, :3, 3] = f([model.body(b).pos for b in ["link0"] + chain])
+        frames[:, :3, :3] = f(rot.reshape(9, 3, 3))
+        frames[:, :3, 3] = f([model.body(b).pos for b in bodies])
         self.base, self.links, self.hand = frames[0], frames[1:8], frames[8]
         self.finger_base = f(model.body("left_finger").pos)  # both fingers' origins, in the hand frame
         grip = f(model.body("left_finger").pos + model.geom("left_pad").pos * [0, 0, 1])
