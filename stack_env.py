@@ -515,9 +515,9 @@ class StackEnv:
         return torch.where(torch.isfinite(obs), obs.clamp(-self.obs_clip, self.obs_clip), obs)
 
     # -- the reward: every term of the paper's Table "Reward function set", named, gated or absolute ----
-    def compute_reward(self, st: dict, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Returns (weighted terms [N, terms] in the order of reward_scales, placed [N, K] by tower position,
-        new sub-goals [N, K], success [N])."""
+    def compute_reward(self, st: dict, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Returns (weighted terms [N, terms] in the order of reward_scales, new sub-goals [N, K] by tower
+        position, success [N])."""
         N, K = self.num_envs, self.num_objects
         rows = torch.arange(N, device=self.device)
         ordered = st["obj_pos"].gather(1, self.order[..., None].expand(N, K, 3))  # object at tower position k
@@ -560,7 +560,7 @@ class StackEnv:
             "grasp": near_current.float(),
             "grip": (pads_on & ((q[:, 7] + q[:, 8] - 2 * self._h).abs() <= GRIP_TOL)).float(),
         }
-        return torch.stack(tuple(raw.values()), 1) * self._scales, placed, new_sub_goals, success
+        return torch.stack(tuple(raw.values()), 1) * self._scales, new_sub_goals, success
 
     def _dist(self, d: torch.Tensor) -> torch.Tensor:
         return d.abs().sum(-1) if self.distance == "l1" else (d ** 2).sum(-1)
@@ -641,7 +641,7 @@ class StackEnv:
         unstable = self.physics.step(self.targets)
         self.t += 1
         st = self._read_state()
-        term_matrix, placed, new_sub_goals, success = self.compute_reward(st, a)
+        term_matrix, new_sub_goals, success = self.compute_reward(st, a)
         reward = term_matrix.sum(1)
         obs = self._observe(st)
         unstable |= ~(obs.abs().amax(1) + reward.abs() < math.inf)  # NaN compares false
@@ -659,8 +659,7 @@ class StackEnv:
         self._episode_return += reward
         self._episode_terms += term_matrix
         done = terminated | truncated
-        infos = self._step_infos(st, dict(zip(self.reward_scales, term_matrix.unbind(1))), placed, done, success,
-                                 unstable)
+        infos = self._step_infos(st, dict(zip(self.reward_scales, term_matrix.unbind(1))), done, success, unstable)
         infos["final_obs"] = obs
         infos["nan_actions"] = int(bad_actions.sum())
         done_ids = done.nonzero().squeeze(1)
@@ -676,19 +675,14 @@ class StackEnv:
         c = self._current_position(self._active_mask())
         return c, st["obj_pos"][rows, self.order[rows, c]]
 
-    def _step_infos(self, st, terms, placed, done, success, unstable) -> dict:
-        rows = torch.arange(self.num_envs, device=self.device)
-        c, current = self._current_object(st)
-        ee_to_object = (st["ee"] - current).norm(dim=-1)
-        metrics = {"ee_to_object": ee_to_object,
-                   "object_to_slot": (current - self._slots()[rows, c]).norm(dim=-1),
-                   "placed": placed.sum(1).float()}
+    def _step_infos(self, st, terms, done, success, unstable) -> dict:
+        _, current = self._current_object(st)
         episode = {"r": self._episode_return.clone(), "l": self.t.float(), "success": success.float(),
-                   "stage": self.active_objects.float(), "ee_to_object": ee_to_object,
+                   "stage": self.active_objects.float(), "ee_to_object": (st["ee"] - current).norm(dim=-1),
                    "object_lift": current[:, 2] - (TABLE_TOP + self._h)}
         episode.update(zip((f"reward/{k}" for k in self.reward_scales), self._episode_terms.clone().unbind(1)))
         return {"_final_obs": done, "episode": episode, "_episode": done, "reward_terms": terms,
-                "sim_resets": int(unstable.sum()), "metrics": metrics}
+                "sim_resets": int(unstable.sum())}
 
     # -- rendering -----------------------------------------------------------------------------------
     def render(self, env_id: int = 0, camera: str = "front", width: int = 480, height: int = 480,
