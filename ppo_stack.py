@@ -150,6 +150,9 @@ class Args:
     """torch device for the env and the network (auto: cpu for backend cpu, cuda:<local rank> for warp)"""
     env_threads: int = 0
     """physics threads per process (0: the machine's cores divided by the processes on this node)"""
+    rollout_torch_threads: int = 1
+    """torch CPU threads while a rollout is collected (the environment's and the policy's small ops, between MuJoCo's
+    own threads' steps; 0: as --torch-threads): README, Training speed"""
     # --- curricula (paper Table 3 rows and Table 4) --------------------------------------------
     curriculum: Literal["absolute", "fixed", "padded", "staggered", "permute"] = "permute"
     """absolute | padded (1a) | fixed (1b) | staggered | permute (1c); see CURRICULA"""
@@ -539,22 +542,23 @@ def collect_rollout(agent: Agent, env, obs: torch.Tensor, horizon: int, args: Ar
     for k in ("logprobs", "values", "rewards", "dones"):
         buf[k] = torch.zeros(horizon, n, device=dev)
     keys, rows, sim_resets = ["_t"], [], 0
-    for t in range(horizon):
-        with timer("inference"), torch.no_grad():
-            action, logprob, _, value = agent.get_action_and_value(obs)
-        buf["obs"][t], buf["actions"][t], buf["logprobs"][t], buf["values"][t] = obs, action, logprob, value
-        with timer("env"):
-            obs, reward, terminated, truncated, infos = env.step(action)
-        reward = reward.to(dev).float() * args.reward_scale
-        bootstrap = (truncated & ~terminated).nonzero().squeeze(1)
-        if bootstrap.numel():  # time limit: bootstrap through truncation, not through termination
+    with run_io.torch_threads(args.rollout_torch_threads):
+        for t in range(horizon):
             with timer("inference"), torch.no_grad():
-                reward[bootstrap] += args.gamma * agent.get_value(infos["final_obs"][bootstrap])
-        buf["rewards"][t], buf["dones"][t] = reward, (terminated | truncated).float()
-        if "episode" in infos:
-            keys, done = ["_t", *infos["episode"]], infos["_episode"]
-            rows.append(torch.stack([torch.full_like(buf["rewards"][t], t), *infos["episode"].values()], 1)[done])
-        sim_resets += int(infos.get("sim_resets", 0))
+                action, logprob, _, value = agent.get_action_and_value(obs)
+            buf["obs"][t], buf["actions"][t], buf["logprobs"][t], buf["values"][t] = obs, action, logprob, value
+            with timer("env"):
+                obs, reward, terminated, truncated, infos = env.step(action)
+            reward = reward.to(dev).float() * args.reward_scale
+            bootstrap = (truncated & ~terminated).nonzero().squeeze(1)
+            if bootstrap.numel():  # time limit: bootstrap through truncation, not through termination
+                with timer("inference"), torch.no_grad():
+                    reward[bootstrap] += args.gamma * agent.get_value(infos["final_obs"][bootstrap])
+            buf["rewards"][t], buf["dones"][t] = reward, (terminated | truncated).float()
+            if "episode" in infos:
+                keys, done = ["_t", *infos["episode"]], infos["_episode"]
+                rows.append(torch.stack([torch.full_like(buf["rewards"][t], t), *infos["episode"].values()], 1)[done])
+            sim_resets += int(infos.get("sim_resets", 0))
     episodes = torch.cat(rows).float() if rows else torch.zeros(0, len(keys), device=dev)
     return {"buf": buf, "next_obs": obs, "episodes": episodes, "episode_keys": keys, "sim_resets": sim_resets}
 

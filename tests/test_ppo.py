@@ -504,6 +504,7 @@ def test_stop_request_saves_last_checkpoint(tmp_path, monkeypatch):
     (["--learning-rate", "nan"], "--learning-rate nan: must be finite"),
     (["--reward-scale", "nan"], "--reward-scale nan: must be finite"),
     (["--seed", "-5"], "--seed -5: must be >= 0"),
+    (["--rollout-torch-threads", "-1"], "--rollout-torch-threads -1: must be >= 0"),
     (["--clip-observations", "0"], "--clip-observations 0.0: must be finite and > 0"),
     (["--grasp-scale", "-1"], "--grasp-scale -1.0: must be finite and >= 0"),
     (["--reward-scales", "grasp", "2"], "set this lambda with --grasp-scale"),
@@ -512,6 +513,22 @@ def test_bad_arguments_raise_value_error(argv, message):
     with pytest.raises(ValueError) as e:
         ppo_cli.parse_args(argv)
     assert message in str(e.value)
+
+
+@pytest.mark.parametrize("rollout_threads, expected", [(1, 1), (0, 2)])
+def test_rollout_runs_at_its_own_torch_threads(tmp_path, rollout_threads, expected):
+    """The environment steps at --rollout-torch-threads (0: as the update's), and the update's count comes back."""
+    args = tiny_args(tmp_path, torch_threads=2, rollout_torch_threads=rollout_threads)
+    env, seen = fake_env_fn()(args, args.num_envs, args.seed, "cpu", 1), []
+    step = env.step
+    env.step = lambda a: seen.append(torch.get_num_threads()) or step(a)
+    agent, before = ppo_stack.make_agent(args, env), torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        ppo_stack.collect_rollout(agent, env, env.reset()[0], args.horizon, args, ppo_stack.run_io.Timer(torch.device("cpu")))
+        assert seen == [expected] * args.horizon and torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(before)
 
 
 def test_unknown_choices_are_refused(capsys):

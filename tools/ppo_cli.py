@@ -34,13 +34,15 @@ LEGACY_VALUES = dict(heights="resting", current_object="first_pending", clip_obs
 # learning rate and its schedule (a change restarts the optimiser's rate at --learning-rate; make_run), and the entropy
 # coefficient (a weight of the loss, like the KL target one of the step size), and how the update cuts each rollout
 # (minibatches, epochs): no state depends on them. A new success window keeps the last --stage-window recorded episodes.
-RESUME_MAY_CHANGE = ("total_timesteps", "save_interval", "torch_threads", "env_threads", "gamma", "learning_rate",
+RESUME_MAY_CHANGE = ("total_timesteps", "save_interval", "torch_threads", "env_threads", "rollout_torch_threads",
+                     "gamma", "learning_rate",
                      "lr_schedule", "kl_threshold", "ent_coef", "num_minibatches", "minibatch_size", "update_epochs",
                      "stage_window", *LAMBDA_FLAGS.values())
 # What --init-from must keep: what the network's shape (and its normalisers') depends on.
 INIT_MUST_KEEP = ("num_objects", "shapes", "random_orientation", "hidden", "normalize_obs", "normalize_value",
                   "separate_critic")
-EVAL_MAY_CHANGE = ("episodes", "eval_stages", "video", "seed", "torch_threads", "env_threads", "backend", "device")
+EVAL_MAY_CHANGE = ("episodes", "eval_stages", "video", "seed", "torch_threads", "env_threads", "rollout_torch_threads",
+                   "backend", "device")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -77,7 +79,7 @@ def validate(args: Args) -> None:
                  "episodes", "save_interval"):
         if getattr(args, name) < 1:
             raise ValueError(f"--{name.replace('_', '-')} {getattr(args, name)}: must be >= 1")
-    for name in ("horizon_curriculum", "torch_threads", "env_threads"):
+    for name in ("horizon_curriculum", "torch_threads", "env_threads", "rollout_torch_threads"):
         if getattr(args, name) < 0:
             raise ValueError(f"--{name.replace('_', '-')} {getattr(args, name)}: must be >= 0")
     unit, positive, nonneg = (lambda v: 0 < v <= 1, "in (0, 1]"), (lambda v: v > 0, "> 0"), (lambda v: v >= 0, ">= 0")

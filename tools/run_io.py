@@ -72,6 +72,19 @@ def cpu_share(requested: int) -> int:
     return requested or max(1, (os.cpu_count() or 1) // per_node)
 
 
+@contextlib.contextmanager
+def torch_threads(n: int):
+    """The block runs with n torch CPU threads (0: as it is), then the count is restored. The rollout's torch ops
+    are small; with more threads, torch's idle workers wait spinning while MuJoCo's threads step the physics."""
+    before = torch.get_num_threads()
+    if n:
+        torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
 # ----------------------------------------------------------------------------------------------
 # Checkpoints and run directories
 # ----------------------------------------------------------------------------------------------
