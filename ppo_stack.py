@@ -151,8 +151,7 @@ class Args:
     env_threads: int = 0
     """physics threads per process (0: the machine's cores divided by the processes on this node)"""
     rollout_torch_threads: int = 1
-    """torch CPU threads while a rollout is collected (the environment's and the policy's small ops, between MuJoCo's
-    own threads' steps; 0: as --torch-threads): README, Training speed"""
+    """torch CPU threads while a rollout is collected, its ops small (0: as --torch-threads): README, Training speed"""
     # --- curricula (paper Table 3 rows and Table 4) --------------------------------------------
     curriculum: Literal["absolute", "fixed", "padded", "staggered", "permute"] = "permute"
     """absolute | padded (1a) | fixed (1b) | staggered | permute (1c); see CURRICULA"""
@@ -767,16 +766,13 @@ def episode_length_for(args: Args, stage: int) -> int:
     return args.horizon_curriculum * stage if scaled else args.episode_length
 
 
-def default_hidden(args: Args) -> tuple[int, ...]:
-    if args.hidden is not None:
-        return tuple(args.hidden)
-    return (256,) * (4 if args.shapes == "tetrominoes" else 3)  # paper: one more layer for tetrominoes
+def default_hidden(args: Args) -> tuple[int, ...]:  # None: the paper's, one more layer for tetrominoes
+    return tuple(args.hidden) if args.hidden is not None else (256,) * (4 if args.shapes == "tetrominoes" else 3)
 
 
 def make_agent(args: Args, env) -> Agent:
-    return Agent(env.obs_dim, env.single_action_space, hidden=default_hidden(args), normalize_obs=args.normalize_obs,
-                 normalize_value=args.normalize_value, init_logstd=args.init_logstd,
-                 separate_critic=args.separate_critic)
+    return Agent(env.obs_dim, env.single_action_space, hidden=default_hidden(args),
+                 **{k: getattr(args, k) for k in ("normalize_obs", "normalize_value", "init_logstd", "separate_critic")})
 
 
 def first_stage(args: Args) -> int:
