@@ -41,8 +41,7 @@ RESUME_MAY_CHANGE = ("total_timesteps", "save_interval", "torch_threads", "env_t
 # What --init-from must keep: what the network's shape (and its normalisers') depends on.
 INIT_MUST_KEEP = ("num_objects", "shapes", "random_orientation", "hidden", "normalize_obs", "normalize_value",
                   "separate_critic")
-EVAL_MAY_CHANGE = ("episodes", "eval_stages", "video", "seed", "torch_threads", "env_threads", "rollout_torch_threads",
-                   "backend", "device")
+EVAL_MAY_CHANGE = ("episodes", "eval_stages", "video", "seed", "torch_threads", "env_threads", "backend", "device")
 
 
 # ----------------------------------------------------------------------------------------------
