@@ -35,9 +35,8 @@ LEGACY_VALUES = dict(heights="resting", current_object="first_pending", clip_obs
 # coefficient (a weight of the loss, like the KL target one of the step size), and how the update cuts each rollout
 # (minibatches, epochs): no state depends on them. A new success window keeps the last --stage-window recorded episodes.
 RESUME_MAY_CHANGE = ("total_timesteps", "save_interval", "torch_threads", "env_threads", "rollout_torch_threads",
-                     "gamma", "learning_rate",
-                     "lr_schedule", "kl_threshold", "ent_coef", "num_minibatches", "minibatch_size", "update_epochs",
-                     "stage_window", *LAMBDA_FLAGS.values())
+                     "gamma", "learning_rate", "lr_schedule", "kl_threshold", "ent_coef", "num_minibatches",
+                     "minibatch_size", "update_epochs", "stage_window", *LAMBDA_FLAGS.values())
 # What --init-from must keep: what the network's shape (and its normalisers') depends on.
 INIT_MUST_KEEP = ("num_objects", "shapes", "random_orientation", "hidden", "normalize_obs", "normalize_value",
                   "separate_critic")
