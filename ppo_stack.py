@@ -151,7 +151,7 @@ class Args:
     env_threads: int = 0
     """physics threads per process (0: the machine's cores divided by the processes on this node)"""
     rollout_torch_threads: int = 1
-    """torch CPU threads while a rollout is collected, its ops small (0: as --torch-threads): README, Training speed"""
+    """torch threads while a rollout is collected (0: as --torch-threads); more would spin while MuJoCo steps"""
     # --- curricula (paper Table 3 rows and Table 4) --------------------------------------------
     curriculum: Literal["absolute", "fixed", "padded", "staggered", "permute"] = "permute"
     """absolute | padded (1a) | fixed (1b) | staggered | permute (1c); see CURRICULA"""
