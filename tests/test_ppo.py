@@ -364,6 +364,16 @@ def test_tiny_run_with_stub_env_logs_reward_terms(tmp_path):
     assert (out["run_dir"] / "best.pt").exists()
 
 
+def test_progress_line_of_an_update_in_which_no_episode_ended(tmp_path, capsys):
+    # H 4 within 8-step episodes: every other update ends no episode (the first: the window is empty too); its
+    # line says so rather than "nan"
+    train(tiny_args(tmp_path, horizon=4, total_timesteps=4 * 4 * 4), env_fn=fake_env_fn({1: 0.0, 2: 0.0, 3: 0.0}))
+    lines = [s for s in capsys.readouterr().out.splitlines() if s.startswith("[ppo] step")]
+    assert len(lines) == 4 and "nan" not in "".join(lines)
+    assert [s.split("ep_len ")[1].split(" |")[0] for s in lines] == ["-", "8.0", "-", "8.0"]
+    assert lines[0].split("success ")[1].startswith("- (0 ep)")
+
+
 def test_eval_counts_one_episode_per_env_and_ends_with_summary_line(tmp_path, capsys):
     env_fn = fake_env_fn({1: 1.0, 2: 0.0, 3: 0.0})  # stage 1 succeeds after 3 steps, stage 2 never
     out = train(tiny_args(tmp_path, num_envs=8, minibatch_size=32, total_timesteps=2 * 8 * 8), env_fn=env_fn)

@@ -289,8 +289,10 @@ def start_banner(args, run, run_dir: Optional[Path], world: int, h: int, mb: int
 
 def progress_line(r: dict, total: int, num_objects: int, elapsed: float) -> str:
     eta = max(0, total - r["global_step"]) / max(r["sps"], 1e-9)
+    shown = lambda x, f: format(x, f) if math.isfinite(x) else "-"  # noqa: E731  (no episode in it yet)
     return (f"[ppo] step {r['global_step']:,}/{total:,} | SPS {r['sps']:,.0f} | stage {r['stage']}/{num_objects} | "
-            f"success {r['success_window']:.2f} ({r['window_episodes']} ep) | ep_len {r.get('l', float('nan')):.1f}"
+            f"success {shown(r['success_window'], '.2f')} ({r['window_episodes']} ep) | "
+            f"ep_len {shown(r.get('l', math.nan), '.1f')}"
             f" | H {r['horizon']} | elapsed {fmt_time(elapsed)} | ETA {fmt_time(eta)}"
             + (f" | -> stage {r['next_stage']}" if r["next_stage"] != r["stage"] else ""))
 
