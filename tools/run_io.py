@@ -273,6 +273,11 @@ def fmt_time(seconds: float) -> str:
     return f"{s // 3600}:{s % 3600 // 60:02d}:{s % 60:02d}"
 
 
+def fmt_value(x: float, spec: str) -> str:
+    """x formatted, or "-" when it is not finite (an update in which no episode ended, an empty window)."""
+    return format(x, spec) if math.isfinite(x) else "-"
+
+
 def start_banner(args, run, run_dir: Optional[Path], world: int, h: int, mb: int) -> str:
     """The first line a run prints: where, on what, and the update's shape (H, minibatch mb)."""
     rollout = h * args.num_envs
@@ -289,10 +294,9 @@ def start_banner(args, run, run_dir: Optional[Path], world: int, h: int, mb: int
 
 def progress_line(r: dict, total: int, num_objects: int, elapsed: float) -> str:
     eta = max(0, total - r["global_step"]) / max(r["sps"], 1e-9)
-    shown = lambda x, f: format(x, f) if math.isfinite(x) else "-"  # noqa: E731  (no episode in it yet)
     return (f"[ppo] step {r['global_step']:,}/{total:,} | SPS {r['sps']:,.0f} | stage {r['stage']}/{num_objects} | "
-            f"success {shown(r['success_window'], '.2f')} ({r['window_episodes']} ep) | "
-            f"ep_len {shown(r.get('l', math.nan), '.1f')}"
+            f"success {fmt_value(r['success_window'], '.2f')} ({r['window_episodes']} ep) | "
+            f"ep_len {fmt_value(r.get('l', math.nan), '.1f')}"
             f" | H {r['horizon']} | elapsed {fmt_time(elapsed)} | ETA {fmt_time(eta)}"
             + (f" | -> stage {r['next_stage']}" if r["next_stage"] != r["stage"] else ""))
 
