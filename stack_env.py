@@ -33,10 +33,8 @@ def installed_file(name: str) -> Path:
 
     here = Path(__file__).parent / name
     prefixes = [sysconfig.get_path("data"), sys.prefix, getattr(site, "USER_BASE", None) or ""]
-    for p in [here] + [Path(q) / "share" / "achieving-goals-cl" / name for q in prefixes if q]:
-        if p.exists():
-            return p
-    return here
+    candidates = [here] + [Path(q) / "share" / "achieving-goals-cl" / name for q in prefixes if q]
+    return next((p for p in candidates if p.exists()), here)
 
 
 SCENE_XML = installed_file("franka_scene.xml")
@@ -87,10 +85,8 @@ REWARD_SCALES = {
 ARM_JOINTS = tuple(f"joint{i}" for i in range(1, 8))
 FINGER_JOINTS = ("finger_joint1", "finger_joint2")
 ROBOT_JOINTS = ARM_JOINTS + FINGER_JOINTS
-OBJECT_COLORS = (
-    (0.85, 0.15, 0.15, 1), (0.15, 0.7, 0.2, 1), (0.2, 0.35, 0.9, 1),
-    (0.95, 0.75, 0.1, 1), (0.7, 0.2, 0.8, 1), (0.1, 0.75, 0.8, 1),
-)
+OBJECT_COLORS = ((0.85, 0.15, 0.15, 1), (0.15, 0.7, 0.2, 1), (0.2, 0.35, 0.9, 1), (0.95, 0.75, 0.1, 1),
+                 (0.7, 0.2, 0.8, 1), (0.1, 0.75, 0.8, 1))
 MAX_OBJECTS = 6
 SHAPES = ("cubes", "tetrominoes")
 
@@ -174,8 +170,7 @@ class CpuPhysics:
 
         self.model, self.num_envs, self.substeps = model, num_envs, substeps
         self.device = torch.device("cpu")
-        self.batch = mj_batch.Batch(model, nsim=num_envs, nthread=nthread or (os.cpu_count() or 1))
-        b = self.batch
+        self.batch = b = mj_batch.Batch(model, nsim=num_envs, nthread=nthread or (os.cpu_count() or 1))
         self._qpos, self._qvel, self._ctrl = b.bind("qpos"), b.bind("qvel"), b.bind("ctrl")
         b.reset()
         self._refresh()
@@ -195,11 +190,9 @@ class CpuPhysics:
 
     def step(self, ctrl: torch.Tensor) -> torch.Tensor:
         self._ctrl[:] = ctrl.cpu().numpy()
-        # MuJoCo 4.1 crashes (segfault) when it steps a state that holds NaN or inf. A state written from
-        # outside is checked here, and a sim that holds one is parked at the model's rest pose and flagged.
-        # Within the call, rollout stops stepping a sim as soon as its warning counters rise (a diverging
-        # step warns), so a diverged state is never stepped; those sims are flagged too. (The counters do
-        # not rise in normal stepping; a reset clears them.)
+        # MuJoCo 4.1 segfaults stepping a state that holds NaN or inf. A state written from outside is checked
+        # here (one that holds one is parked at the rest pose and flagged); within the call, rollout stops a sim
+        # as soon as its warning counters rise (a diverging step warns; normal steps do not), flagged too.
         failed = ~(np.isfinite(self._qpos).all(1) & np.isfinite(self._qvel).all(1))
         if failed.any():
             self.batch.reset(np.flatnonzero(failed), stage=mujoco.mjtStage.mjSTAGE_NONE)
@@ -233,10 +226,7 @@ class CpuPhysics:
         self._refresh()
 
     def mjdata(self, env_id: int) -> mujoco.MjData:
-        """One environment's MjData (positions current), for rendering."""
-        d = mujoco.MjData(self.model)
-        d.qpos[:] = self._qpos[env_id]
-        d.qvel[:] = self._qvel[env_id]
+        d = self.batch.get_data(env_id)  # its state; the derived fields follow from mj_forward
         mujoco.mj_forward(self.model, d)
         return d
 
@@ -286,17 +276,13 @@ def mat_to_quat(R: torch.Tensor) -> torch.Tensor:
 
 
 class PandaKinematics:
-    """Forward kinematics of the Panda in torch, from the MjModel's body frames: hand (link7) pose,
-    finger midpoint, grip point (the pads' centre) and the grip point's Jacobian.
-
-    The environment reads the robot's poses from qpos with this rather than from MuJoCo's derived
-    fields, so physics steps bare (a forward pass per control step would cost 20 % of the physics).
-    """
+    """Forward kinematics of the Panda in torch, from the MjModel's body frames: hand (link7) pose, finger
+    midpoint, grip point (the pads' centre) and its Jacobian. Reading poses from qpos with this lets the physics
+    step bare (a forward pass per control step would cost 20 % of the physics)."""
 
     def __init__(self, model: mujoco.MjModel, device):
-        chain = [f"link{i}" for i in range(1, 8)] + ["hand"]
         f = lambda a: torch.tensor(np.asarray(a), dtype=torch.float32, device=device)  # noqa: E731
-        bodies, rot = ["link0"] + chain, np.zeros((9, 9))
+        bodies, rot = [f"link{i}" for i in range(8)] + ["hand"], np.zeros((9, 9))
         for r, b in zip(rot, bodies):
             mujoco.mju_quat2Mat(r, model.body(b).quat)
         frames = torch.zeros(9, 4, 4, device=device)  # homogeneous body frames: base (link0), link1..7, hand
@@ -376,11 +362,10 @@ class StackEnv:
         if not math.isfinite(grasp_scale) or grasp_scale < 0:
             raise ValueError(f"grasp_scale={grasp_scale!r} is not allowed; use a finite value >= 0")
         self.num_envs, self.num_objects, self.shape = int(num_envs), int(num_objects), shape
-        self.random_orientation, self.episode_length = random_orientation, int(episode_length)
+        self.random_orientation, self.episode_length, self.obs_clip = random_orientation, int(episode_length), obs_clip
         self.reward_mode, self.stop_on, self.pad_inactive, self.order_mode = reward_mode, stop_on, pad_inactive, order
         self.distance, self.start_noise, self.joint_penalty = distance, start_noise, joint_penalty
         self.air_goal_single, self.heights, self.current_object = air_goal_single, heights, current_object
-        self.obs_clip = obs_clip
         self.reward_scales = dict(REWARD_SCALES, grasp=float(grasp_scale))
         for name, value in (reward_scales or {}).items():  # the paper's lambdas, overridden by name
             if name not in REWARD_SCALES:
@@ -392,8 +377,7 @@ class StackEnv:
         self.physics = make_physics(backend, self.model, self.num_envs, substeps, nthread, device)
         self.device = dev = self.physics.device
         self._scales = torch.tensor(list(self.reward_scales.values()), device=dev)  # columns of compute_reward
-        self._rng = torch.Generator(device=dev)
-        self._rng.manual_seed(seed)
+        self._rng = torch.Generator(device=dev).manual_seed(seed)
         self._setup_indices()
 
         K, N = self.num_objects, self.num_envs
@@ -430,14 +414,10 @@ class StackEnv:
         self.kinematics = PandaKinematics(m, dev)
         self._read_q, self._read_dq = _reader(self._q_adr), _reader(self._dq_adr)
         self._read_obj_q, self._read_obj_v = _reader(self._obj_q_adr), _reader(self._obj_v_adr)
-        lo, hi = m.jnt_range[[m.joint(n).id for n in ROBOT_JOINTS]].T
-        self.q_low = torch.tensor(lo, dtype=torch.float32, device=dev)
-        self.q_high = torch.tensor(hi, dtype=torch.float32, device=dev)
-        self.q_home = torch.tensor(Q_HOME, dtype=torch.float32, device=dev)
-        self._speed = torch.tensor(SPEED_SCALES, dtype=torch.float32, device=dev)
-        grid_x = torch.linspace(*GRID_X, 5, device=dev)
-        grid_y = torch.linspace(*GRID_Y, 5, device=dev)
-        self._cells = torch.stack(torch.meshgrid(grid_x, grid_y, indexing="ij"), -1).reshape(25, 2)
+        f32 = lambda a: torch.tensor(a, dtype=torch.float32, device=dev)  # noqa: E731
+        self.q_low, self.q_high = map(f32, m.jnt_range[[m.joint(n).id for n in ROBOT_JOINTS]].T)
+        self.q_home, self._speed = f32(Q_HOME), f32(SPEED_SCALES)
+        self._cells = torch.cartesian_prod(*(torch.linspace(*r, 5, device=dev) for r in (GRID_X, GRID_Y)))  # [25, 2]
         self._h = object_half_height(self.shape)
         self._slot_height = 2 * self._h
         rest = TABLE_TOP + self._h  # a resting object's centre
@@ -526,8 +506,7 @@ class StackEnv:
         if self.reward_mode == "absolute":
             # Release: slot k counts as filled by any object; distances over all objects to the goal.
             err = (st["obj_pos"][:, None, :, :] - slots[:, :, None, :]).abs()  # [N, slot, object, 3]
-            in_place = self._in_slot(err, slots[:, :, None, 2], st["obj_pos"][:, None, :, 2]).any(2)
-            placed = in_place
+            placed = in_place = self._in_slot(err, slots[:, :, None, 2], st["obj_pos"][:, None, :, 2]).any(2)
             box_to_goal = self._dist(st["obj_pos"] - self.goal[:, None]).mean(1)
             ee_to_box = self._dist(st["obj_pos"] - st["ee"][:, None]).mean(1)
             near_current = pads_on = torch.zeros(N, dtype=torch.bool, device=self.device)
@@ -590,8 +569,6 @@ class StackEnv:
 
     def _reset_envs(self, ids: torch.Tensor) -> None:
         n, K = len(ids), self.num_objects
-        if n == 0:
-            return
         self.active_objects[ids] = self._pending_active[ids]
         if self.start_noise == "release":
             q = self.q_home + 0.25 * (self._rand(n, 9) - 0.5)
@@ -617,10 +594,7 @@ class StackEnv:
         self.physics.reset(ids, qpos, torch.zeros(n, self.model.nv, device=self.device),
                            torch.cat((q, torch.zeros(n, self.model.nu - 9, device=self.device)), 1))
         self.targets[ids], self.q_initial[ids], self.goal[ids] = q, q, goal
-        self.ever_placed[ids] = False
-        self.t[ids] = 0
-        self._episode_return[ids] = 0
-        self._episode_terms[ids] = 0
+        self.ever_placed[ids], self.t[ids], self._episode_return[ids], self._episode_terms[ids] = False, 0, 0, 0
 
     def reset(self, seed: int | None = None, options: dict | None = None):
         if seed is not None:
@@ -660,8 +634,7 @@ class StackEnv:
         self._episode_terms += term_matrix
         done = terminated | truncated
         infos = self._step_infos(st, dict(zip(self.reward_scales, term_matrix.unbind(1))), done, success, unstable)
-        infos["final_obs"] = obs
-        infos["nan_actions"] = int(bad_actions.sum())
+        infos.update(final_obs=obs, nan_actions=int(bad_actions.sum()))
         done_ids = done.nonzero().squeeze(1)
         if len(done_ids):
             self._reset_envs(done_ids)
@@ -669,14 +642,13 @@ class StackEnv:
         self._obs = obs
         return obs.clone(), reward, terminated, truncated, infos
 
-    def _current_object(self, st: dict) -> tuple[torch.Tensor, torch.Tensor]:
-        """(tower position [N], position [N, 3]) of each env's current object in the state `st`."""
+    def _current_object(self, st: dict) -> torch.Tensor:
+        """The position [N, 3] of each env's current object in the state `st`."""
         rows = torch.arange(self.num_envs, device=self.device)
-        c = self._current_position(self._active_mask())
-        return c, st["obj_pos"][rows, self.order[rows, c]]
+        return st["obj_pos"][rows, self.order[rows, self._current_position(self._active_mask())]]
 
     def _step_infos(self, st, terms, done, success, unstable) -> dict:
-        _, current = self._current_object(st)
+        current = self._current_object(st)
         episode = {"r": self._episode_return.clone(), "l": self.t.float(), "success": success.float(),
                    "stage": self.active_objects.float(), "ee_to_object": (st["ee"] - current).norm(dim=-1),
                    "object_lift": current[:, 2] - (TABLE_TOP + self._h)}
@@ -725,5 +697,4 @@ class StackEnv:
 if __name__ == "__main__":  # `python stack_env.py demo|bench`: the scripted stacker's CLI (tools/stacker.py)
     sys.path.insert(0, str(installed_file("tools/stacker.py").parent))  # the checkout's tools, or a wheel's copy
     import stacker
-
     stacker.main()

@@ -76,7 +76,7 @@ class Follow:
 
     def __call__(self, env, done: torch.Tensor) -> None:
         st = env._read_state()
-        _, obj = env._current_object(st)
+        obj = env._current_object(st)
         lift, dist = obj[:, 2] - (TABLE_TOP + env._h), (st["grip"] - obj).norm(dim=1)
         if self.start is None:  # the first step: every extreme starts from it
             inf = torch.full_like(lift, math.inf)
