@@ -199,8 +199,8 @@ class Args:
     """clipped value loss (rl_games clip_value)"""
     vf_coef: float = PPOConfig.vf_coef
     """critic coefficient (rl_games critic_coef)"""
-    ent_coef: float = PPOConfig.ent_coef
-    """entropy coefficient"""
+    ent_coef: float = 0.005
+    """entropy coefficient; CPU preset 0.005 (the release: 0, paper Table A2)"""
     init_logstd: float = 0.0
     """initial log standard deviation of the Gaussian policy (the release: 0, i.e. std 1); with --init-from, a
     value other than the policy's own run's replaces its learned log-std in every action dimension"""
@@ -221,7 +221,7 @@ class Args:
 # Where the CPU preset (the Args defaults) departs from the release's configuration; each departure was
 # measured at CPU scale (README, Training: the CPU-default table). The paper preset puts the release's values back.
 RELEASE_VALUES = dict(gamma=0.99, grasp_scale=None, touching_table_scale=None, grip_scale=None,  # None: the paper's
-                      lr_schedule="fixed", stage_window=None, hidden=None)
+                      lr_schedule="fixed", stage_window=None, hidden=None, ent_coef=0.0)
 
 
 # The reward lambdas that have flags of their own (the rest go through --reward-scales): term -> Args field.

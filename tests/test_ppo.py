@@ -736,7 +736,7 @@ def test_paper_preset_keeps_the_release_values():
     paper, cpu = ppo_stack.PRESETS["paper"], Args()
     # the release's (docs/reference.md: PPO, reward lambdas): discount 0.99, the paper's lambdas
     assert (paper.gamma, paper.grasp_scale, paper.touching_table_scale, paper.grip_scale, paper.box_to_goal_scale,
-            paper.action_penalty_scale, paper.reward_scales) == (0.99, None, None, None, None, None, {})
+            paper.action_penalty_scale, paper.reward_scales, paper.ent_coef) == (0.99, None, None, None, None, None, {}, 0.0)
     differs = {f.name for f in dataclasses.fields(Args) if getattr(paper, f.name) != getattr(cpu, f.name)}
     assert differs == {"preset", "num_envs", "minibatch_size", "backend", "total_timesteps", *ppo_stack.RELEASE_VALUES}
 
@@ -819,8 +819,8 @@ def test_resume_and_eval_accept_only_the_flags_that_may_change(tmp_path):
     assert ppo_stack.reward_overrides(success_worth)["goal_achieved"] == 1000.0
     assert "goal_achieved" not in ppo_stack.reward_overrides(ppo_cli.parse_args(["--resume", last]))  # the paper's 150
     assert ppo_cli.parse_args(["--resume", last, "--gamma", "0.99"]).gamma == 0.99  # the discount may change too
-    bonus = ppo_cli.parse_args(["--resume", last, "--ent-coef", "0.005"])  # and the entropy coefficient
-    assert bonus.ent_coef == 0.005 and ppo_stack.ppo_config(bonus, bonus.horizon, 1).ent_coef == 0.005
+    bonus = ppo_cli.parse_args(["--resume", last, "--ent-coef", "0.02"])  # and the entropy coefficient
+    assert bonus.ent_coef == 0.02 and ppo_stack.ppo_config(bonus, bonus.horizon, 1).ent_coef == 0.02
     cut = ppo_cli.parse_args(["--resume", last, "--minibatch-size", "32", "--update-epochs", "3"])  # and the cuts
     assert (ppo_stack.ppo_config(cut, cut.horizon, 1).minibatch_size, cut.update_epochs) == (32, 3)
     with pytest.raises(ValueError, match="--gamma 1.5: must be finite and in"):
