@@ -31,6 +31,9 @@
     the pad's stiffness, friction and condim (MuJoCo >= 4.1 has no solmix to weigh the pair's parameters).
   - the robot links carry gravcomp="1": the release disabled gravity on the Franka, which is what a
     real Panda's controller does too, so the position drives only track targets.
+  - sleep enabled (MuJoCo's default tolerance, 1 mm/s): a cube at rest costs nothing until the hand or
+    another object touches it; MuJoCo wakes it then. Under the scripted stacker's contacts the physics runs
+    1.9x faster with every guard unchanged (tools/physics_study.py). The robot never sleeps (it is actuated).
   - fingers: position actuators with kp 1000 (the release's 1e6 would need a far smaller timestep)
     and force limit 30 N, enough to pinch a 0.22 kg cube with margin (50 N squeezed cubes out).
 -->
@@ -38,8 +41,9 @@
   <compiler angle="radian" autolimits="true"/>
   <option timestep="0.0041666667" integrator="implicitfast" cone="pyramidal" impratio="1"
           iterations="30" ls_iterations="10">
-    <!-- No silent MuJoCo auto-reset: a diverged env keeps its NaN, stack_env detects and resets it. -->
-    <flag warmstart="enable" autoreset="disable"/>
+    <!-- No silent MuJoCo auto-reset: a diverged env keeps its NaN, stack_env detects and resets it.
+         sleep: an object at rest (below 1 mm/s for 10 steps) is not simulated until something touches it. -->
+    <flag warmstart="enable" autoreset="disable" sleep="enable"/>
   </option>
 
   <visual>

@@ -170,7 +170,8 @@ class CpuPhysics:
 
         self.model, self.num_envs, self.substeps = model, num_envs, substeps
         self.device = torch.device("cpu")
-        self.batch = b = mj_batch.Batch(model, nsim=num_envs, nthread=nthread or (os.cpu_count() or 1))
+        sleep = bool(model.opt.enableflags & mujoco.mjtEnableBit.mjENBL_SLEEP)  # needs one MjData per sim
+        self.batch = b = mj_batch.Batch(model, nsim=num_envs, nthread=nthread or (os.cpu_count() or 1), persistent=sleep)
         self._qpos, self._qvel, self._ctrl = b.bind("qpos"), b.bind("qvel"), b.bind("ctrl")
         b.reset()
         self._refresh()
@@ -218,9 +219,14 @@ class CpuPhysics:
         pass  # mujoco.batch returns when the step is done
 
     def state_dict(self) -> dict:
-        return {f: torch.from_numpy(self.batch.bind(f).copy()) for f in STATE_FIELDS}
+        """Which bodies sleep is MuJoCo bookkeeping outside the state, and a batch takes none from outside: so
+        taking the state wakes every body, as loading one does, and a run that saved steps on as one resumed."""
+        state = {f: torch.from_numpy(self.batch.bind(f).copy()) for f in STATE_FIELDS}
+        self.load_state_dict(state)
+        return state
 
     def load_state_dict(self, state: dict) -> None:
+        self.batch.reset(stage=mujoco.mjtStage.mjSTAGE_NONE)  # every body awake, its sleep countdown restarted
         for f in STATE_FIELDS:
             self.batch.bind(f)[:] = state[f].numpy()
         self._refresh()

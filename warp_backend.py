@@ -67,7 +67,7 @@ def default_sizes(model: mujoco.MjModel) -> tuple[int, int]:
 
 
 def _warp_model(model: mujoco.MjModel) -> mujoco.MjModel:
-    """The MjModel given to mujoco_warp: a copy with two disable flags adjusted.
+    """The MjModel given to mujoco_warp: a copy with two disable flags and one enable flag adjusted.
 
     - mjDSBL_AUTORESET is rejected by mujoco_warp, which never auto-resets: a diverged world keeps its
       state and step() flags it, which is what the flag asks of C MuJoCo. Cleared.
@@ -75,8 +75,11 @@ def _warp_model(model: mujoco.MjModel) -> mujoco.MjModel:
       analytic box-box collider, the one C MuJoCo always uses for boxes. The GJK path drops face-face
       contacts of stacked cubes now and then (mujoco_warp issue #1526): a resting tower sinks ~1 mm and
       pops back; with the analytic collider it rests like C's.
+    - mjENBL_SLEEP is cleared: sleep saves a CPU the work of resting objects; on a GPU every world steps in
+      lockstep with the others, and what sleep would save there is not measured. Every body stays awake.
     """
     model = copy.copy(model)
+    model.opt.enableflags &= ~int(mujoco.mjtEnableBit.mjENBL_SLEEP)
     model.opt.disableflags &= ~int(mujoco.mjtDisableBit.mjDSBL_AUTORESET)
     model.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_NATIVECCD)
     return model

@@ -37,6 +37,8 @@ VARIANTS = {  # name -> changes to franka_scene.xml's settings (4 substeps of 1/
     "tolerance 1e-6": {"opt": {"tolerance": 1e-6}},
     "tolerance 1e-5, iterations 10": {"opt": {"tolerance": 1e-5, "iterations": 10}},
     "no warm start": {"disable": ["mjDSBL_WARMSTART"]},
+    "sleep": {"enable": ["mjENBL_SLEEP"]},
+    "sleep, tolerance 1e-2": {"enable": ["mjENBL_SLEEP"], "opt": {"sleep_tolerance": 1e-2}},
     "elliptic cones": {"opt": {"cone": int(mujoco.mjtCone.mjCONE_ELLIPTIC)}},
     "CG solver": {"opt": {"solver": int(mujoco.mjtSolver.mjSOL_CG)}},
     "no contacts above the wrist": {"no_contacts": UPPER_LINKS},
@@ -55,6 +57,8 @@ def variant_model(v: dict) -> mujoco.MjModel:
         setattr(m.opt, k, val)
     for flag in v.get("disable", ()):
         m.opt.disableflags |= int(getattr(mujoco.mjtDisableBit, flag))
+    for flag in v.get("enable", ()):
+        m.opt.enableflags |= int(getattr(mujoco.mjtEnableBit, flag))
     pad = m.mat("pad").id
     for g in range(m.ngeom):
         if m.geom_matid[g] == pad and "pad_solref" in v:
