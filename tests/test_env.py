@@ -824,16 +824,18 @@ def test_bug_set_active_objects_rejects_wrong_length_or_fractional_stages(small_
 
 
 def test_state_dict_resumes_the_same_episodes():
-    """A second env loaded from the first's state_dict continues bit-identically (checkpoint resume)."""
+    """A second env loaded from the first's state_dict continues bit-identically (checkpoint resume), with
+    objects asleep when the state is taken (MuJoCo keeps that outside the state; taking it wakes them)."""
     a = StackEnv(4, 3, seed=0)
     a.reset()
-    actions = 2 * torch.rand(30, 4, 9, generator=torch.Generator().manual_seed(0)) - 1
-    for x in actions[:10]:
+    actions = 2 * torch.rand(50, 4, 9, generator=torch.Generator().manual_seed(0)) - 1
+    for x in actions[:30]:
         a.step(x)
+    assert (a.physics.batch.bind("tree_asleep")[:, 1:] >= 0).sum() >= 4  # most resting cubes sleep by now
     b = StackEnv(4, 3, seed=123)
     b.reset()
     b.load_state_dict(a.state_dict())
-    for x in actions[10:]:
+    for x in actions[30:]:
         obs_a, rew_a, term_a, trunc_a, _ = a.step(x)
         obs_b, rew_b, term_b, trunc_b, _ = b.step(x)
         assert torch.equal(obs_a, obs_b) and torch.equal(rew_a, rew_b)

@@ -166,3 +166,27 @@ def test_three_cube_tower_stands_still_for_ten_seconds(source):
     assert moved.max() < 0.005, moved
     tilt = 2 * np.degrees(np.arccos(np.clip(np.abs(end[:, 3]), 0, 1)))  # rotation from upright
     assert tilt.max() < 2.0, tilt
+
+
+def test_a_resting_cube_sleeps_and_wakes_when_another_lands_on_it():
+    """Sleep is on in the scene: a cube at rest stops being simulated, and one dropped on it wakes it and
+    comes to rest on top (MuJoCo wakes a sleeping body that an awake one touches)."""
+    m = build_model(3)
+    assert m.opt.enableflags & int(mujoco.mjtEnableBit.mjENBL_SLEEP)
+    d = mujoco.MjData(m)
+    d.qpos[:9] = d.ctrl[:9] = Q_HOME
+    a, b = (m.joint(f"object{j}").qposadr[0] for j in range(2))
+    tree_a = m.body_treeid[m.body("object0").id]
+    d.qpos[a:a + 7] = (0.5, 0.2, 0.15 + CUBE / 2, 1, 0, 0, 0)
+    d.qpos[b:b + 7] = (0.5, -0.2, 0.15 + CUBE / 2, 1, 0, 0, 0)
+    mujoco.mj_step(m, d, 240)  # 1 s
+    assert d.tree_asleep[tree_a] >= 0
+    d.qpos[b:b + 7] = (0.505, 0.2, 0.15 + 2.5 * CUBE, 1, 0, 0, 0)  # 3 cm above cube a's top
+    d.qvel[m.joint("object1").dofadr[0]:][:6] = 0
+    woke = False
+    for _ in range(480):  # 2 s
+        mujoco.mj_step(m, d)
+        woke |= d.tree_asleep[tree_a] < 0
+    assert woke
+    assert d.qpos[b + 2] == pytest.approx(0.15 + 1.5 * CUBE, abs=0.002)  # resting on cube a
+    assert np.abs(d.qpos[a:a + 2] - (0.5, 0.2)).max() < 0.01
