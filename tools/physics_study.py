@@ -29,7 +29,8 @@ import stack_env as S  # noqa: E402
 from stacker import ScriptedStacker, run_stacker  # noqa: E402
 
 UPPER_LINKS = ("link1", "link2", "link3", "link4", "link5")
-VARIANTS = {  # name -> changes to franka_scene.xml's settings (4 substeps of 1/240 s, 30 / 10 iterations, 1e-8)
+VARIANTS = {  # name -> changes to franka_scene.xml's settings (4 substeps of 1/240 s, 30 / 10 iterations, 1e-8,
+    # pyramidal cones, resting objects sleep at 1 mm/s)
     "baseline": {},
     "iterations 10": {"opt": {"iterations": 10}},
     "iterations 5": {"opt": {"iterations": 5}},
@@ -37,8 +38,8 @@ VARIANTS = {  # name -> changes to franka_scene.xml's settings (4 substeps of 1/
     "tolerance 1e-6": {"opt": {"tolerance": 1e-6}},
     "tolerance 1e-5, iterations 10": {"opt": {"tolerance": 1e-5, "iterations": 10}},
     "no warm start": {"disable": ["mjDSBL_WARMSTART"]},
-    "sleep": {"enable": ["mjENBL_SLEEP"]},
-    "sleep, tolerance 1e-2": {"enable": ["mjENBL_SLEEP"], "opt": {"sleep_tolerance": 1e-2}},
+    "no sleep": {"enable_off": ["mjENBL_SLEEP"]},
+    "sleep tolerance 1e-2": {"opt": {"sleep_tolerance": 1e-2}},
     "elliptic cones": {"opt": {"cone": int(mujoco.mjtCone.mjCONE_ELLIPTIC)}},
     "CG solver": {"opt": {"solver": int(mujoco.mjtSolver.mjSOL_CG)}},
     "no contacts above the wrist": {"no_contacts": UPPER_LINKS},
@@ -57,8 +58,8 @@ def variant_model(v: dict) -> mujoco.MjModel:
         setattr(m.opt, k, val)
     for flag in v.get("disable", ()):
         m.opt.disableflags |= int(getattr(mujoco.mjtDisableBit, flag))
-    for flag in v.get("enable", ()):
-        m.opt.enableflags |= int(getattr(mujoco.mjtEnableBit, flag))
+    for flag in v.get("enable_off", ()):
+        m.opt.enableflags &= ~int(getattr(mujoco.mjtEnableBit, flag))
     pad = m.mat("pad").id
     for g in range(m.ngeom):
         if m.geom_matid[g] == pad and "pad_solref" in v:
