@@ -44,12 +44,9 @@ CONTROL_DT = 1.0 / 60.0  # 60 Hz control (docs/reference.md "Scene, physics")
 ACTION_SCALE = 7.5  # joint targets += speed_scale * dt * action * 7.5
 SPEED_SCALES = (1.0,) * 7 + (0.1, 0.1)  # arm, fingers
 Q_HOME = (0.1, 0.348, -0.103, -1.95, 0.0, 2.26, 0.785398, 0.024, 0.024)
-TABLE_TOP = 0.15
-CUBE_SIZE = 0.06
-GRID_X = (0.35, 0.75)  # 5 x 5 grid of initial object cells (paper, Methods)
-GRID_Y = (-0.3, 0.3)
-GOAL_X = (0.35, 0.75)  # goal uniform over the table region
-GOAL_Y = (-0.3, 0.3)
+TABLE_TOP, CUBE_SIZE = 0.15, 0.06
+GRID_X, GRID_Y = (0.35, 0.75), (-0.3, 0.3)  # 5 x 5 grid of initial object cells (paper, Methods)
+GOAL_X, GOAL_Y = (0.35, 0.75), (-0.3, 0.3)  # goal uniform over the table region
 SINGLE_OBJECT_GOAL_ZMAX = 0.45  # release: with one active object the goal may be in the air
 RELEASE_HEIGHT = 0.193  # release: goals (the first slot) and spawned objects at this z; a resting cube's is 0.18
 SUCCESS_TOL = 0.03  # per axis (docs/reference.md "success of an object")
@@ -61,11 +58,8 @@ GRASP_DROP = 0.04  # release (Tetris task): the grasp test uses the finger midpo
 TETROMINO_UNIT = CUBE_SIZE / 4 ** (1 / 3)  # 4 unit cubes with the volume of one 6 cm cube
 TETROMINO_STEP = 0.01  # tetromino success: each piece higher than the one before by > 0.01 m
 # Unit-cube cells (x, y) of each piece lying flat; their centre of mass is the body origin.
-TETROMINOES = {
-    "L": ((-1, 0), (0, 0), (1, 0), (1, 1)),
-    "T": ((-1, 0), (0, 0), (1, 0), (0, 1)),
-    "I": ((-1.5, 0), (-0.5, 0), (0.5, 0), (1.5, 0)),
-}
+TETROMINOES = {"L": ((-1, 0), (0, 0), (1, 0), (1, 1)), "T": ((-1, 0), (0, 0), (1, 0), (0, 1)),
+               "I": ((-1.5, 0), (-0.5, 0), (0.5, 0), (1.5, 0))}
 TETROMINO_ORDER = ("L", "T", "I")
 
 # Reward lambdas (paper, Table "Reward function set"); grasp from "Increasing complexity".
@@ -171,7 +165,7 @@ class CpuPhysics:
         self.model, self.num_envs, self.substeps = model, num_envs, substeps
         self.device = torch.device("cpu")
         sleep = bool(model.opt.enableflags & mujoco.mjtEnableBit.mjENBL_SLEEP)  # needs one MjData per sim
-        self.batch = b = mj_batch.Batch(model, nsim=num_envs, nthread=nthread or (os.cpu_count() or 1), persistent=sleep)
+        self.batch = b = mj_batch.Batch(model, num_envs, nthread or (os.cpu_count() or 1), persistent=sleep)
         self._qpos, self._qvel, self._ctrl = b.bind("qpos"), b.bind("qvel"), b.bind("ctrl")
         b.reset()
         self._refresh()
@@ -219,8 +213,8 @@ class CpuPhysics:
         pass  # mujoco.batch returns when the step is done
 
     def state_dict(self) -> dict:
-        """Which bodies sleep is MuJoCo bookkeeping outside the state, and a batch takes none from outside: so
-        taking the state wakes every body, as loading one does, and a run that saved steps on as one resumed."""
+        """Taking the state wakes every body, as loading one does: which bodies sleep is MuJoCo bookkeeping outside
+        the state that a batch cannot be given, so the run that saved and one resumed from it step alike."""
         state = {f: torch.from_numpy(self.batch.bind(f).copy()) for f in STATE_FIELDS}
         self.load_state_dict(state)
         return state
