@@ -182,7 +182,8 @@ def test_a_resting_cube_sleeps_and_wakes_when_another_lands_on_it():
     mujoco.mj_step(m, d, 240)  # 1 s
     assert d.tree_asleep[tree_a] >= 0
     d.qpos[b:b + 7] = (0.505, 0.2, 0.15 + 2.5 * CUBE, 1, 0, 0, 0)  # 3 cm above cube a's top
-    d.qvel[m.joint("object1").dofadr[0]:][:6] = 0
+    dof_b = m.joint("object1").dofadr[0]
+    d.qvel[dof_b:dof_b + 6] = 0
     woke = False
     for _ in range(480):  # 2 s
         mujoco.mj_step(m, d)
