@@ -152,6 +152,9 @@ class Args:
     """physics threads per process (0: the machine's cores divided by the processes on this node)"""
     rollout_torch_threads: int = 1
     """torch threads while a rollout is collected (0: as --torch-threads); more would spin while MuJoCo steps"""
+    compile_env: bool = False
+    """the environment's per-step torch work through torch.compile (fewer, fused ops: README, Speed; ~30 s to compile)"""
+    """torch threads while a rollout is collected (0: as --torch-threads); more would spin while MuJoCo steps"""
     # --- curricula (paper Table 3 rows and Table 4) --------------------------------------------
     curriculum: Literal["absolute", "fixed", "padded", "staggered", "permute"] = "permute"
     """absolute | padded (1a) | fixed (1b) | staggered | permute (1c); see CURRICULA"""
@@ -513,7 +516,8 @@ def make_env(args: Args, num_envs: int, seed: int, device: str, nthread: int):
                     random_orientation=args.random_orientation, episode_length=episode_length_for(args, 1),
                     reward_scales=reward_overrides(args), distance=args.distance, start_noise=args.start_noise,
                     heights=args.heights, current_object=args.current_object, obs_clip=args.clip_observations,
-                    backend=args.backend, device=device, nthread=nthread, **CURRICULA[args.curriculum])
+                    backend=args.backend, device=device, nthread=nthread, compile=args.compile_env,
+                    **CURRICULA[args.curriculum])
 
 
 def set_stage(env, args: Args, stage: int) -> None:

@@ -289,7 +289,7 @@ class PandaKinematics:
         frames[:, 3, 3] = 1
         frames[:, :3, :3] = f(rot.reshape(9, 3, 3))
         frames[:, :3, 3] = f([model.body(b).pos for b in bodies])
-        self.base, self.links, self.hand = frames[0], frames[1:8], frames[8]
+        self.first, self.links, self.hand = (frames[0] @ frames[1])[:3], frames[1:8], frames[8]  # first: base, link1
         self.finger_base = f(model.body("left_finger").pos)  # both fingers' origins, in the hand frame
         grip = f(model.body("left_finger").pos + model.geom("left_pad").pos * [0, 0, 1])
         self.grip_offset = torch.cat((grip, grip.new_ones(1)))[:, None]
@@ -297,26 +297,27 @@ class PandaKinematics:
     def __call__(self, q: torch.Tensor, jacobian: bool = False) -> dict:
         """q [N, 9] (7 arm joints, 2 fingers) -> positions [N, 3], link7 rotation [N, 3, 3], and with
         `jacobian` the hand rotation and the grip point's Jacobian [N, 6, 7]."""
-        n = q.shape[0]
-        c, s, o, i = torch.cos(q[:, :7]), torch.sin(q[:, :7]), torch.zeros_like(q[:, :7]), torch.ones_like(q[:, :7])
-        joint = torch.stack((c, -s, o, o, s, c, o, o, o, o, i, o, o, o, o, i), -1).reshape(n, 7, 4, 4)  # about z
-        link = self.links @ joint  # each body frame, then its joint: [N, 7, 4, 4]
-        T = self.base.expand(n, 4, 4)
-        frames = []
+        # Poses as the top 3 rows of 4 x 4 frames. A frame times a constant one is one plain matrix product; the
+        # joint's turn about z mixes two columns. (Batched 4 x 4 products, bmm, cost 5-8x as much at 256 envs.)
+        c, s = torch.cos(q[:, :7, None]), torch.sin(q[:, :7, None])
+        M, frames = self.first.expand(q.shape[0], 3, 4), []
         for k in range(7):
-            T = T @ link[:, k]
+            if k:
+                M = T @ self.links[k]  # the body frame, then its joint
+            x, y = M[..., 0], M[..., 1]
+            T = torch.stack((c[:, k] * x + s[:, k] * y, c[:, k] * y - s[:, k] * x, M[..., 2], M[..., 3]), -1)
             frames.append(T)  # joint k's axis is this frame's z, through its origin
-        out = {"link7_pos": T[:, :3, 3], "link7_rot": T[:, :3, :3]}
+        out = {"link7_pos": T[..., 3], "link7_rot": T[..., :3]}
         hand = T @ self.hand
         # Fingers slide along the hand's y, the right one mirrored (rotated 180 degrees about z).
         mid = self.finger_base + torch.stack((0 * q[:, 7], 0.5 * (q[:, 7] - q[:, 8]), 0 * q[:, 7]), -1)
-        out["finger_mid"] = hand[:, :3, 3] + (hand[:, :3, :3] @ mid[..., None]).squeeze(-1)
-        out["grip"] = (hand @ self.grip_offset)[:, :3, 0]
+        out["finger_mid"] = hand[..., 3] + (hand[..., :3] * mid[:, None, :]).sum(-1)
+        out["grip"] = (hand @ self.grip_offset)[..., 0]
         if jacobian:
-            F = torch.stack(frames, 1)  # [N, 7, 4, 4]
-            z, o = F[:, :, :3, 2].transpose(1, 2), F[:, :, :3, 3].transpose(1, 2)  # [N, 3, 7]
+            F = torch.stack(frames, 1)  # [N, 7, 3, 4]
+            z, o = F[..., 2].transpose(1, 2), F[..., 3].transpose(1, 2)  # [N, 3, 7]
             out["jac"] = torch.cat((torch.linalg.cross(z, out["grip"][:, :, None] - o, dim=1), z), 1)
-            out["hand_rot"] = hand[:, :3, :3]
+            out["hand_rot"] = hand[..., :3]
         return out
 
 
@@ -346,7 +347,8 @@ class StackEnv:
                  substeps: int = 4, backend: Literal["cpu", "warp"] = "cpu", device: str = "cpu",
                  nthread: int = 0, active_objects: int | None = None, reward_scales: dict | None = None,
                  heights: Literal["release", "resting"] = "release",
-                 current_object: Literal["release", "first_pending"] = "release", obs_clip: float | None = 5.0):
+                 current_object: Literal["release", "first_pending"] = "release", obs_clip: float | None = 5.0,
+                 compile: bool = False):
         for name, value, least in (("num_envs", num_envs, 1), ("episode_length", episode_length, 1),
                                    ("substeps", substeps, 1), ("nthread", nthread, 0)):  # nthread 0: all cores
             if not isinstance(value, (int, np.integer)) or value < least:
@@ -401,6 +403,10 @@ class StackEnv:
         self._episode_return = zeros(N)
         self._episode_terms = zeros(N, len(self.reward_scales))  # per-term sums, columns as reward_scales
         self._obs = zeros(N, self.obs_dim)
+        # The torch work after each physics step (state read-out, reward, observation) is a few hundred small ops;
+        # torch.compile fuses them into a few C++ loops (README, Speed), after a first call of ~20-40 s.
+        self._measure = torch.compile(self._measure, dynamic=False) if compile else self._measure
+        self._observe_now = torch.compile(self._observe_now, dynamic=False) if compile else self._observe_now
 
     # -- indices into the physics state ---------------------------------------------------------------
     def _setup_indices(self):
@@ -493,6 +499,29 @@ class StackEnv:
         # the release's clipObservations, on the raw observation (only object angular velocities reach it);
         # a non-finite value stays visible to step()'s divergence check
         return torch.where(torch.isfinite(obs), obs.clamp(-self.obs_clip, self.obs_clip), obs)
+
+    def _observe_now(self) -> torch.Tensor:
+        return self._observe(self._read_state())
+
+    def _measure(self, action: torch.Tensor, unstable: torch.Tensor) -> tuple:
+        """After a physics step: the reward terms, success and observation, and what the episode statistics read
+        (the hand's distance to the current object and its lift); sub-goals and episode sums are booked. A diverged
+        simulation's step is dropped (zero reward, the last good observation): the env restarts, and the step
+        counts as a truncation so the trainer bootstraps rather than learns a crash."""
+        st = self._read_state()
+        term_matrix, new_sub_goals, success = self.compute_reward(st, action)
+        obs = self._observe(st)
+        unstable = unstable | ~(obs.abs().amax(1) + term_matrix.sum(1).abs() < math.inf)  # NaN compares false
+        ok = ~unstable
+        obs = torch.where(ok[:, None], obs, self._obs)
+        term_matrix = torch.where(ok[:, None], term_matrix, 0.0)
+        reward = term_matrix.sum(1)
+        self.ever_placed |= new_sub_goals & ok[:, None]
+        self._episode_return += reward
+        self._episode_terms += term_matrix
+        current = self._current_object(st)
+        return (obs, reward, term_matrix, success & ok, unstable, (st["ee"] - current).norm(dim=-1),
+                current[:, 2] - (TABLE_TOP + self._h))
 
     # -- the reward: every term of the paper's Table "Reward function set", named, gated or absolute ----
     def compute_reward(self, st: dict, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -600,7 +629,7 @@ class StackEnv:
         if seed is not None:
             self._rng.manual_seed(seed)
         self._reset_envs(torch.arange(self.num_envs, device=self.device))
-        self._obs = self._observe(self._read_state())
+        self._obs = self._observe_now()
         return self._obs.clone(), {}
 
     # -- step ----------------------------------------------------------------------------------------
@@ -614,31 +643,20 @@ class StackEnv:
                                                    self.q_low), self.q_high)
         unstable = self.physics.step(self.targets)
         self.t += 1
-        st = self._read_state()
-        term_matrix, new_sub_goals, success = self.compute_reward(st, a)
-        reward = term_matrix.sum(1)
-        obs = self._observe(st)
-        unstable |= ~(obs.abs().amax(1) + reward.abs() < math.inf)  # NaN compares false
-        # A diverged simulation: this step is dropped (zero reward, the last good observation) and the
-        # env restarts; it counts as a truncation so the trainer bootstraps rather than learns a crash.
-        if unstable.any():
-            obs = torch.where(unstable[:, None], self._obs, obs)
-            reward = torch.where(unstable, 0.0, reward)
-            term_matrix = torch.where(unstable[:, None], 0.0, term_matrix)
-            success &= ~unstable
-            new_sub_goals &= ~unstable[:, None]
-        self.ever_placed |= new_sub_goals
+        obs, reward, term_matrix, success, unstable, ee_to_object, object_lift = self._measure(a, unstable)
         terminated = success
         truncated = ~terminated & ((self.t >= self.episode_length) | unstable)
-        self._episode_return += reward
-        self._episode_terms += term_matrix
         done = terminated | truncated
-        infos = self._step_infos(st, dict(zip(self.reward_scales, term_matrix.unbind(1))), done, success, unstable)
+        episode = {"r": self._episode_return.clone(), "l": self.t.float(), "success": success.float(),
+                   "stage": self.active_objects.float(), "ee_to_object": ee_to_object, "object_lift": object_lift}
+        episode.update(zip((f"reward/{k}" for k in self.reward_scales), self._episode_terms.clone().unbind(1)))
+        infos = {"_final_obs": done, "episode": episode, "_episode": done, "sim_resets": int(unstable.sum()),
+                 "reward_terms": dict(zip(self.reward_scales, term_matrix.unbind(1)))}
         infos.update(final_obs=obs, nan_actions=int(bad_actions.sum()))
         done_ids = done.nonzero().squeeze(1)
         if len(done_ids):
             self._reset_envs(done_ids)
-            obs = torch.where(done[:, None], self._observe(self._read_state()), obs)
+            obs = torch.where(done[:, None], self._observe_now(), obs)
         self._obs = obs
         return obs.clone(), reward, terminated, truncated, infos
 
@@ -646,15 +664,6 @@ class StackEnv:
         """The position [N, 3] of each env's current object in the state `st`."""
         rows = torch.arange(self.num_envs, device=self.device)
         return st["obj_pos"][rows, self.order[rows, self._current_position(self._active_mask())]]
-
-    def _step_infos(self, st, terms, done, success, unstable) -> dict:
-        current = self._current_object(st)
-        episode = {"r": self._episode_return.clone(), "l": self.t.float(), "success": success.float(),
-                   "stage": self.active_objects.float(), "ee_to_object": (st["ee"] - current).norm(dim=-1),
-                   "object_lift": current[:, 2] - (TABLE_TOP + self._h)}
-        episode.update(zip((f"reward/{k}" for k in self.reward_scales), self._episode_terms.clone().unbind(1)))
-        return {"_final_obs": done, "episode": episode, "_episode": done, "reward_terms": terms,
-                "sim_resets": int(unstable.sum())}
 
     # -- rendering -----------------------------------------------------------------------------------
     def render(self, env_id: int = 0, camera: str = "front", width: int = 480, height: int = 480,

@@ -1000,3 +1000,28 @@ def test_pace_floor_inverse_kinematics_and_push_table():
     # (4 steps); 0.09 m: 4 steps plus 0.03 m at 1.2 m/s (1.5 steps), against 2 + 0.075 m at 0.6 m/s.
     got = tool.move_steps(np.array([0.0, 0.012, 0.05, 0.09]), table)
     assert np.allclose(got, [0.0, 2.0, 4.0, 5.5]), got
+
+
+def test_the_compiled_environment_steps_as_the_eager_one():
+    """StackEnv(compile=True) runs the same per-step torch code through torch.compile: driven by the scripted
+    stacker's actions (reaches, pinches, lifts, successes, resets), the two give the same episodes."""
+    kw = dict(episode_length=60, active_objects=1, grasp_scale=5.0, reward_scales={"grip": 5.0})
+    eager, compiled = StackEnv(32, 3, seed=4, **kw), StackEnv(32, 3, seed=4, compile=True, **kw)
+    obs_e, _ = eager.reset()
+    obs_c, _ = compiled.reset()
+    stacker = ScriptedStacker(eager)
+    terms = {k: 0.0 for k in eager.reward_scales}
+    worst, successes = (obs_e - obs_c).abs().max().item(), 0
+    for _ in range(150):
+        a = stacker.act()
+        obs_e, r_e, term_e, trunc_e, info_e = eager.step(a)
+        obs_c, r_c, term_c, trunc_c, info_c = compiled.step(a)
+        assert torch.equal(term_e, term_c) and torch.equal(trunc_e, trunc_c)
+        worst = max(worst, (obs_e - obs_c).abs().max().item(), (r_e - r_c).abs().max().item())
+        for k, v in info_e["reward_terms"].items():
+            terms[k] += v.abs().sum().item()
+            assert torch.allclose(v, info_c["reward_terms"][k], atol=1e-4), k
+        successes += int(term_e.sum())
+        stacker.reset(term_e | trunc_e)
+    assert worst < 1e-3
+    assert successes >= 5 and terms["grip"] > 0 and terms["grasp"] > 0  # the terms that matter were exercised

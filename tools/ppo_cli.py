@@ -34,13 +34,15 @@ LEGACY_VALUES = dict(heights="resting", current_object="first_pending", clip_obs
 # learning rate and its schedule (a change restarts the optimiser's rate at --learning-rate; make_run), and the entropy
 # coefficient (a weight of the loss, like the KL target one of the step size), and how the update cuts each rollout
 # (minibatches, epochs): no state depends on them. A new success window keeps the last --stage-window recorded episodes.
+# Whether the environment runs compiled changes its results only by float rounding.
 RESUME_MAY_CHANGE = ("total_timesteps", "save_interval", "torch_threads", "env_threads", "rollout_torch_threads",
-                     "gamma", "learning_rate", "lr_schedule", "kl_threshold", "ent_coef", "num_minibatches",
+                     "compile_env", "gamma", "learning_rate", "lr_schedule", "kl_threshold", "ent_coef", "num_minibatches",
                      "minibatch_size", "update_epochs", "stage_window", *LAMBDA_FLAGS.values())
 # What --init-from must keep: what the network's shape (and its normalisers') depends on.
 INIT_MUST_KEEP = ("num_objects", "shapes", "random_orientation", "hidden", "normalize_obs", "normalize_value",
                   "separate_critic")
-EVAL_MAY_CHANGE = ("episodes", "eval_stages", "video", "seed", "torch_threads", "env_threads", "backend", "device")
+EVAL_MAY_CHANGE = ("episodes", "eval_stages", "video", "seed", "torch_threads", "env_threads", "backend", "device",
+                   "compile_env")
 
 
 # ----------------------------------------------------------------------------------------------

@@ -274,6 +274,8 @@ class Bench:
     backend: Literal["cpu", "warp"] = "cpu"
     device: str = "cpu"
     nthread: int = 0
+    compile: bool = False
+    """the environment's per-step torch work through torch.compile (StackEnv(compile=True))"""
 
 
 def _check_cli(args) -> None:
@@ -304,7 +306,7 @@ def bench(args: Bench) -> None:
     ratios = {}
     for n in args.num_envs:
         env = StackEnv(n, 3, seed=0, backend=args.backend, device=args.device, nthread=args.nthread,
-                       episode_length=args.steps + 1)
+                       episode_length=args.steps + 1, compile=args.compile)
         env.reset()
         actions = 2 * torch.rand(args.steps, n, 9, device=env.device) - 1
         env.step(actions[0])  # warm-up (and Warp's kernel compilation)
