@@ -153,8 +153,7 @@ class Args:
     rollout_torch_threads: int = 1
     """torch threads while a rollout is collected (0: as --torch-threads); more would spin while MuJoCo steps"""
     compile_env: bool = False
-    """the environment's per-step torch work through torch.compile (fewer, fused ops: README, Speed; ~30 s to compile)"""
-    """torch threads while a rollout is collected (0: as --torch-threads); more would spin while MuJoCo steps"""
+    """the environment's per-step torch work through torch.compile (fused ops: README, Speed; ~30 s to compile)"""
     # --- curricula (paper Table 3 rows and Table 4) --------------------------------------------
     curriculum: Literal["absolute", "fixed", "padded", "staggered", "permute"] = "permute"
     """absolute | padded (1a) | fixed (1b) | staggered | permute (1c); see CURRICULA"""

@@ -405,8 +405,9 @@ class StackEnv:
         self._obs = zeros(N, self.obs_dim)
         # The torch work after each physics step (state read-out, reward, observation) is a few hundred small ops;
         # torch.compile fuses them into a few C++ loops (README, Speed), after a first call of ~20-40 s.
-        self._measure = torch.compile(self._measure, dynamic=False) if compile else self._measure
-        self._observe_now = torch.compile(self._observe_now, dynamic=False) if compile else self._observe_now
+        if compile:
+            self._measure, self._observe_now = (torch.compile(f, dynamic=False)
+                                                for f in (self._measure, self._observe_now))
 
     # -- indices into the physics state ---------------------------------------------------------------
     def _setup_indices(self):
