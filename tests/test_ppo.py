@@ -836,29 +836,31 @@ COMMITTED_POLICY = REPO / "checkpoints" / "cpu_permute_seed1.pt"
 
 @pytest.mark.parametrize("name, settings, succeeds", [
     # trained before the release's heights and current-object rule became the defaults, and before the grip term
-    ("cpu_permute_seed1.pt", ("resting", "first_pending", None, None), False),
-    ("cpu_grip5_seed1.pt", ("release", "release", 5.0, None), False),  # grip through reward_scales, first definition
-    ("cpu_grip2cm_seed1.pt", ("release", "release", 5.0, None), False),  # the CPU preset's run
-    ("cpu_b50warm_seed1.pt", ("release", "release", 5.0, 50.0), False),  # then box-to-goal 25 and 50 (warm starts)
-    ("cpu_b50g1000warm_seed1.pt", ("release", "release", 5.0, 50.0), False),  # and then goal achieved 1000
-    ("cpu_adaptwarm_seed1.pt", ("release", "release", 5.0, 50.0), True),  # and then the adaptive learning rate
-    ("cpu_adaptwarm2_seed1.pt", ("release", "release", 5.0, 50.0), True),  # continued with it
-    ("cpu_adaptwarm3_seed1.pt", ("release", "release", 5.0, 50.0), True),  # and further
-    ("cpu_kl16warm_seed1.pt", ("release", "release", 5.0, 50.0), True),  # then a KL target of 0.016
-    ("cpu_ent20warm_seed1.pt", ("release", "release", 5.0, 50.0), True),  # then an entropy bonus of 0.02 (the best)
-    ("cpu_g99advance_seed1.pt", ("release", "release", 5.0, 50.0), True),  # --init-from it, discount 0.99: stage 2
-    ("cpu_ap10advance_seed1.pt", ("release", "release", 5.0, 50.0), True),  # and action penalty 0.1: stage 2
-    ("cpu_ap10polish_seed1.pt", ("release", "release", 5.0, 50.0), True),  # --init-from it, kept on stage 1: the best
-    ("cpu_ap10advance_seed2.pt", ("release", "release", 5.0, 50.0), True),  # the action penalty's run, seed 2: stage 2
-    ("cpu_ap10polish512_seed1.pt", ("release", "release", 5.0, 50.0), True),  # kept on stage 1 at 512 envs: the best
+    ("cpu_permute_seed1.pt", ("resting", "first_pending", None, None, None), False),
+    ("cpu_grip5_seed1.pt", ("release", "release", 5.0, None, None), False),  # grip through reward_scales, first definition
+    ("cpu_grip2cm_seed1.pt", ("release", "release", 5.0, None, None), False),  # the CPU preset's run
+    ("cpu_b50warm_seed1.pt", ("release", "release", 5.0, 50.0, None), False),  # then box-to-goal 25 and 50 (warm starts)
+    ("cpu_b50g1000warm_seed1.pt", ("release", "release", 5.0, 50.0, None), False),  # and then goal achieved 1000
+    ("cpu_adaptwarm_seed1.pt", ("release", "release", 5.0, 50.0, None), True),  # and then the adaptive learning rate
+    ("cpu_adaptwarm2_seed1.pt", ("release", "release", 5.0, 50.0, None), True),  # continued with it
+    ("cpu_adaptwarm3_seed1.pt", ("release", "release", 5.0, 50.0, None), True),  # and further
+    ("cpu_kl16warm_seed1.pt", ("release", "release", 5.0, 50.0, None), True),  # then a KL target of 0.016
+    ("cpu_ent20warm_seed1.pt", ("release", "release", 5.0, 50.0, None), True),  # then an entropy bonus of 0.02 (the best)
+    ("cpu_g99advance_seed1.pt", ("release", "release", 5.0, 50.0, None), True),  # --init-from it, discount 0.99: stage 2
+    ("cpu_ap10advance_seed1.pt", ("release", "release", 5.0, 50.0, None), True),  # and action penalty 0.1: stage 2
+    ("cpu_ap10polish_seed1.pt", ("release", "release", 5.0, 50.0, None), True),  # --init-from it, kept on stage 1: the best
+    ("cpu_ap10advance_seed2.pt", ("release", "release", 5.0, 50.0, None), True),  # the action penalty's run, seed 2: stage 2
+    ("cpu_ap10polish512_seed1.pt", ("release", "release", 5.0, 50.0, None), True),  # kept on stage 1 at 512 envs: the best
+    # one run from scratch: the preset with the success lambda at 1000, the entropy bonus off once it lifted: stage 2
+    ("cpu_ga1000_seed1.pt", ("release", "release", 5.0, None, 5.0), True),
 ])
 def test_committed_policy_loads_evaluates_and_still_reaches(name, settings, succeeds, capsys):
     policy = COMMITTED_POLICY.parent / name
     assert policy.stat().st_size < 2_000_000  # a policy-only export
     args = ppo_cli.parse_args(["--eval", str(policy), "--episodes", "8", "--eval-stages", "1",
-                                 "--seed", "3", "--torch-threads", "1", "--env-threads", "1"])
-    assert (args.heights, args.current_object, args.grip_scale, args.box_to_goal_scale) == settings  # each keeps the settings it trained with
-    assert args.clip_observations is None  # all trained before the raw-observation clip was followed
+                                 "--seed", "3", "--torch-threads", "1", "--env-threads", "1", "--no-compile-env"])
+    # each keeps the settings it trained with (the raw-observation clip: None for those trained before it was followed)
+    assert (args.heights, args.current_object, args.grip_scale, args.box_to_goal_scale, args.clip_observations) == settings
     # the action penalty's lambda, set through --reward-scales before it had a flag, is read into the flag's field
     assert (args.action_penalty_scale, args.reward_scales) == (0.1 if "ap10" in name else None, {})
     assert (ppo_stack.Args().heights, ppo_stack.Args().current_object) == ("release", "release")
@@ -867,8 +869,10 @@ def test_committed_policy_loads_evaluates_and_still_reaches(name, settings, succ
     assert episodes == 8 and 1 <= length <= 150
     if succeeds:  # the best (README: 0.47-0.91 of 500 episodes); untrained policies never succeed
         assert args.lr_schedule == "adaptive" and successes >= 1, successes
-        if "polish512" in name:  # 0.908 of 1,000 episodes (README): at least 6 of these 8
+        if "polish512" in name or "ga1000" in name:  # 0.904 and 0.879 of 1,000 episodes (README): 6 or more of these 8
             assert successes >= 6, successes
+        if "ga1000" in name:
+            assert (args.goal_achieved_scale, args.ent_coef) == (1000.0, 0.0), (args.goal_achieved_scale, args.ent_coef)
     else:  # trained: the hand ends at the cube (README: ~0.1 m at the episodes' ends); untrained policies ~0.6 m away
         assert ee_dist < 0.2, ee_dist
     assert capsys.readouterr().out.strip().splitlines()[-1].startswith("success_rate: ")
