@@ -289,7 +289,7 @@ class PandaKinematics:
         frames[:, 3, 3] = 1
         frames[:, :3, :3] = f(rot.reshape(9, 3, 3))
         frames[:, :3, 3] = f([model.body(b).pos for b in bodies])
-        self.first, self.links, self.hand = (frames[0] @ frames[1])[:3], frames[1:8], frames[8]  # first: base, link1
+        self.first, self.links, self.hand = (frames[0] @ frames[1])[:3], frames[2:8], frames[8]  # first: base, link1
         self.finger_base = f(model.body("left_finger").pos)  # both fingers' origins, in the hand frame
         grip = f(model.body("left_finger").pos + model.geom("left_pad").pos * [0, 0, 1])
         self.grip_offset = torch.cat((grip, grip.new_ones(1)))[:, None]
@@ -303,7 +303,7 @@ class PandaKinematics:
         M, frames = self.first.expand(q.shape[0], 3, 4), []
         for k in range(7):
             if k:
-                M = T @ self.links[k]  # the body frame, then its joint
+                M = T @ self.links[k - 1]  # the body frame, then its joint
             x, y = M[..., 0], M[..., 1]
             T = torch.stack((c[:, k] * x + s[:, k] * y, c[:, k] * y - s[:, k] * x, M[..., 2], M[..., 3]), -1)
             frames.append(T)  # joint k's axis is this frame's z, through its origin
