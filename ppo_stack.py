@@ -203,6 +203,9 @@ class Args:
     """critic coefficient (rl_games critic_coef)"""
     ent_coef: float = 0.005
     """entropy coefficient; CPU preset 0.005 (the release: 0, paper Table A2)"""
+    ent_coef_until: Optional[float] = None
+    """switch the entropy bonus off for the rest of the run once a full success window of the first stage reaches this
+    (or the curriculum has moved on); None: --ent-coef throughout"""
     init_logstd: float = 0.0
     """initial log standard deviation of the Gaussian policy (the release: 0, i.e. std 1); with --init-from, a
     value other than the policy's own run's replaces its learned log-std in every action dimension"""
@@ -644,14 +647,25 @@ def learn(run: Run, roll: dict, horizon: int) -> dict[str, float]:
     advantages, returns = compute_gae(b["rewards"], b["values"], b["dones"], next_value, args.gamma, args.gae_lambda)
     batch = {k: b[k].flatten(0, 1) for k in ("obs", "actions", "logprobs", "values")}
     batch["advantages"], batch["returns"] = advantages.flatten(), returns.flatten()
-    return ppo_update(run.model, run.optimizer, batch, ppo_config(args, horizon, run.world))
+    cfg = ppo_config(args, horizon, run.world, ent_coef_now(args, run.best_score))
+    return {**ppo_update(run.model, run.optimizer, batch, cfg), "ent_coef": cfg.ent_coef}
 
 
-def ppo_config(args: Args, horizon: int, world: int) -> PPOConfig:
-    """The Args fields of the same names, with the minibatch per process and the schedule's KL target."""
+def ppo_config(args: Args, horizon: int, world: int, ent_coef: Optional[float] = None) -> PPOConfig:
+    """The Args fields of the same names, with the minibatch per process, the schedule's KL target and the entropy
+    coefficient in force (ent_coef_now)."""
     same = {f.name: getattr(args, f.name) for f in dataclasses.fields(PPOConfig)}
     return PPOConfig(**{**same, "minibatch_size": max(1, minibatch_for(args, horizon) // world),
-                        "kl_threshold": args.kl_threshold if args.lr_schedule == "adaptive" else None})
+                        "kl_threshold": args.kl_threshold if args.lr_schedule == "adaptive" else None,
+                        "ent_coef": args.ent_coef if ent_coef is None else ent_coef})
+
+
+def ent_coef_now(args: Args, best_score: tuple) -> float:
+    """--ent-coef until the run's best full window (stage, success), which checkpoints keep, reaches
+    (first stage, --ent-coef-until); 0 from then on. The bonus keeps the action noise open while the hand learns to
+    pinch and lift, and brakes the climb once it lifts (README, Learning on a CPU)."""
+    off = args.ent_coef_until is not None and tuple(best_score) >= (first_stage(args), args.ent_coef_until)
+    return 0.0 if off else args.ent_coef
 
 
 def episode_stats(run: Run, roll: dict) -> dict:

@@ -430,6 +430,26 @@ def flat_state(agent) -> torch.Tensor:
     return torch.cat([v.reshape(-1).double() for v in agent.state_dict().values()])
 
 
+def test_ent_coef_until_switches_the_bonus_off_once_a_full_window_reaches_it(tmp_path):
+    common = dict(num_envs=8, minibatch_size=32, stage_window=8, stage_threshold=0.99, ent_coef=0.01,
+                  ent_coef_until=0.4, total_timesteps=4 * 8 * 8)
+    out = train(tiny_args(tmp_path, run_name="off", **common), env_fn=fake_env_fn({1: 0.5, 2: 0.0, 3: 0.0}))
+    best, expected = (-1, -1.0), []
+    for r in out["history"]:  # oracle: the bonus is off from the update after a full window first reached 0.4
+        expected.append(0.0 if best >= (1, 0.4) else 0.01)
+        if r["window_full"]:
+            best = max(best, (r["stage"], r["success_window"]))
+    assert [r["ent_coef"] for r in out["history"]] == expected
+    assert expected[0] == 0.01 and expected[-1] == 0.0
+    resumed = train(ppo_cli.parse_args(["--resume", str(out["run_dir"] / "last.pt"), "--total-timesteps",
+                                        str(5 * 8 * 8)]), env_fn=fake_env_fn({1: 0.5, 2: 0.0, 3: 0.0}))
+    assert [r["ent_coef"] for r in resumed["history"]] == [0.0]  # the switch is kept in the checkpoint
+    never = train(tiny_args(tmp_path, run_name="never", **common), env_fn=fake_env_fn({1: 0.0, 2: 0.0, 3: 0.0}))
+    assert [r["ent_coef"] for r in never["history"]] == [0.01] * 4
+    with pytest.raises(ValueError, match="--ent-coef-until 0.0: must be a success level in"):
+        ppo_stack.validate(tiny_args(tmp_path, ent_coef_until=0.0))
+
+
 def test_resume_matches_uninterrupted_run(tmp_path):
     env_fn = fake_env_fn({1: 0.9, 2: 0.5, 3: 0.5})
     common = dict(num_envs=8, minibatch_size=16, total_timesteps=6 * 8 * 8, stage_threshold=0.8)
