@@ -441,6 +441,9 @@ def test_ent_coef_until_switches_the_bonus_off_once_a_full_window_reaches_it(tmp
             best = max(best, (r["stage"], r["success_window"]))
     assert [r["ent_coef"] for r in out["history"]] == expected
     assert expected[0] == 0.01 and expected[-1] == 0.0
+    off_at = next(r["global_step"] for r in out["history"] if r["ent_coef"] == 0.0)  # the curves mark the switch
+    assert plot.ent_coef_changes(*zip(*[(r["global_step"], r["ent_coef"]) for r in out["history"]])) == [
+        (off_at, "entropy bonus 0")]
     resumed = train(ppo_cli.parse_args(["--resume", str(out["run_dir"] / "last.pt"), "--total-timesteps",
                                         str(5 * 8 * 8)]), env_fn=fake_env_fn({1: 0.5, 2: 0.0, 3: 0.0}))
     assert [r["ent_coef"] for r in resumed["history"]] == [0.0]  # the switch is kept in the checkpoint

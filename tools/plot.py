@@ -52,6 +52,11 @@ def setting_changes(run_dir: str) -> list[tuple[int, str]]:
     return changes
 
 
+def ent_coef_changes(steps, coefs) -> list[tuple[int, str]]:
+    """(step, "entropy bonus C") for each update whose entropy coefficient differs from the update before."""
+    return [(int(steps[i]), f"entropy bonus {coefs[i]:g}") for i in range(1, len(coefs)) if coefs[i] != coefs[i - 1]]
+
+
 def plot_run(run_dir: str, out: Optional[str] = None) -> Path:
     """The learning curves of a run (for the README), against environment steps and wall time: success per
     stage and of the curriculum window, the stage, the end-effector to object distance, the return, the grasp,
@@ -79,6 +84,9 @@ def plot_run(run_dir: str, out: Optional[str] = None) -> Path:
         clock_steps, minutes = steps, (wall - wall[0]) / 60
     to_minutes = lambda x: np.interp(x, clock_steps, minutes)  # noqa: E731
     changes = setting_changes(run_dir)
+    if "charts/ent_coef" in series:  # where --ent-coef-until switched the entropy bonus off within a start
+        marked = {step for step, _ in changes}
+        changes += [c for c in ent_coef_changes(*series["charts/ent_coef"]) if c[0] not in marked]
     fig, axes = plt.subplots(2, 3, figsize=(15, 7.5))
     ax = axes[0, 0]
     for t in sorted(t for t in tags if t.startswith("charts/success_stage_")):
