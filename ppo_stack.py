@@ -166,6 +166,12 @@ class Args:
     stage_window: Optional[int] = 2048
     """episodes in the stage's success window; CPU preset 2048 (None: num_envs, the release's rule, which a 256-env
     run can cross by chance: README, Learning on a CPU)"""
+    switch_at: Optional[float] = None
+    """once a full success window of the first stage reaches this (or the curriculum has moved on), the run goes on
+    with --switch's settings, as a --resume with them would (checkpoints keep whether it has); None: never"""
+    switch: dict[str, float] = dataclasses.field(default_factory=dict)
+    """the settings from --switch-at on, by field name: ent_coef, gamma and the lambda flags' fields, e.g.
+    --switch ent_coef 0 goal_achieved_scale 1000"""
     horizon: int = 150
     """horizon length H: rollout steps per env per update (paper Table A2: 150)"""
     episode_length: int = 150
@@ -203,9 +209,6 @@ class Args:
     """critic coefficient (rl_games critic_coef)"""
     ent_coef: float = 0.005
     """entropy coefficient; CPU preset 0.005 (the release: 0, paper Table A2)"""
-    ent_coef_until: Optional[float] = None
-    """switch the entropy bonus off for the rest of the run once a full success window of the first stage reaches this
-    (or the curriculum has moved on); None: --ent-coef throughout"""
     init_logstd: float = 0.0
     """initial log standard deviation of the Gaussian policy (the release: 0, i.e. std 1); with --init-from, a
     value other than the policy's own run's replaces its learned log-std in every action dimension"""
@@ -639,33 +642,34 @@ def make_run(args: Args, env_fn: EnvFn, rank: int, world: int, local_rank: int) 
     return run
 
 
-def learn(run: Run, roll: dict, horizon: int) -> dict[str, float]:
-    """GAE over the rollout, then the PPO update on this rank's H * num_envs/world samples."""
-    args, agent, b = run.args, run.agent, roll["buf"]
+def learn(run: Run, roll: dict, horizon: int, args: Args) -> dict[str, float]:
+    """GAE over the rollout, then the PPO update on this rank's H * num_envs/world samples (args: the settings in
+    force, --switch's once switched)."""
+    agent, b = run.agent, roll["buf"]
     with torch.no_grad():
         next_value = agent.get_value(roll["next_obs"])
     advantages, returns = compute_gae(b["rewards"], b["values"], b["dones"], next_value, args.gamma, args.gae_lambda)
     batch = {k: b[k].flatten(0, 1) for k in ("obs", "actions", "logprobs", "values")}
     batch["advantages"], batch["returns"] = advantages.flatten(), returns.flatten()
-    cfg = ppo_config(args, horizon, run.world, ent_coef_now(args, run.best_score))
-    return {**ppo_update(run.model, run.optimizer, batch, cfg), "ent_coef": cfg.ent_coef}
+    return ppo_update(run.model, run.optimizer, batch, ppo_config(args, horizon, run.world))
 
 
-def ppo_config(args: Args, horizon: int, world: int, ent_coef: Optional[float] = None) -> PPOConfig:
-    """The Args fields of the same names, with the minibatch per process, the schedule's KL target and the entropy
-    coefficient in force (ent_coef_now)."""
+def ppo_config(args: Args, horizon: int, world: int) -> PPOConfig:
+    """The Args fields of the same names, with the minibatch per process and the schedule's KL target."""
     same = {f.name: getattr(args, f.name) for f in dataclasses.fields(PPOConfig)}
     return PPOConfig(**{**same, "minibatch_size": max(1, minibatch_for(args, horizon) // world),
-                        "kl_threshold": args.kl_threshold if args.lr_schedule == "adaptive" else None,
-                        "ent_coef": args.ent_coef if ent_coef is None else ent_coef})
+                        "kl_threshold": args.kl_threshold if args.lr_schedule == "adaptive" else None})
 
 
-def ent_coef_now(args: Args, best_score: tuple) -> float:
-    """--ent-coef until the run's best full window (stage, success), which checkpoints keep, reaches
-    (first stage, --ent-coef-until); 0 from then on. The bonus keeps the action noise open while the hand learns to
-    pinch and lift, and brakes the climb once it lifts (README, Learning on a CPU)."""
-    off = args.ent_coef_until is not None and tuple(best_score) >= (first_stage(args), args.ent_coef_until)
-    return 0.0 if off else args.ent_coef
+# What --switch may set: what a --resume may change about the loss and the return (tools/ppo_cli.py).
+SWITCHABLE = ("ent_coef", "gamma", *LAMBDA_FLAGS.values())
+
+
+def switched(args: Args, best_score: tuple) -> bool:
+    """Whether the run's best full window (stage, success), which checkpoints keep, has reached (first stage,
+    --switch-at). The CPU preset's use: an entropy bonus and a small success lambda while the hand learns to pinch and
+    lift, then neither, once it lifts (README, Learning on a CPU)."""
+    return args.switch_at is not None and tuple(best_score) >= (first_stage(args), args.switch_at)
 
 
 def episode_stats(run: Run, roll: dict) -> dict:
@@ -718,13 +722,20 @@ def train(args: Args, env_fn: EnvFn = make_env) -> dict:
         print(run_io.start_banner(args, run, run_dir, world, h, minibatch_for(args, h)), flush=True)
     timer, stopper, history = run_io.Timer(device), run_io.GracefulStop(), []
     start, step0, elapsed0, env_time0 = time.time(), run.global_step, run.elapsed, 0.0
+    live = args
     try:
         while run.global_step < total:
             horizon = horizon_for(args, run.curriculum.stage)
+            if live is args and switched(args, run.best_score):  # from this rollout on (a resumed run: its first)
+                live = dataclasses.replace(args, **args.switch)
+                run.env.set_reward_scales(reward_overrides(live))
+                if rank == 0:
+                    print(f"[ppo] success window {run.best_score[1]:.3f} at stage {run.best_score[0]}: --switch "
+                          + " ".join(f"{k} {v:g}" for k, v in args.switch.items()), flush=True)
             roll = collect_rollout(run.agent, run.env, run.obs, horizon, args, timer)
             run.obs = roll["next_obs"]
             with timer("update"):
-                stats = learn(run, roll, horizon)
+                stats = learn(run, roll, horizon, live)
             run.global_step += horizon * args.num_envs
             run.update += 1
             run.elapsed = elapsed0 + time.time() - start
@@ -733,6 +744,7 @@ def train(args: Args, env_fn: EnvFn = make_env) -> dict:
                  "episode_length_limit": episode_length_for(args, run.curriculum.stage),
                  "sps": (run.global_step - step0) / max(time.time() - start, 1e-9),
                  "env_sps": horizon * args.num_envs / max(env_time, 1e-9),  # ranks step concurrently
+                 "switched": float(live is not args), "ent_coef": live.ent_coef,
                  **stats, **episode_stats(run, roll)}
             if r["window_full"] and (r["stage"], r["success_window"]) > run.best_score:
                 run.best_score = (r["stage"], r["success_window"])  # best by success at the highest stage

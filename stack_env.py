@@ -368,17 +368,11 @@ class StackEnv:
         self.reward_mode, self.stop_on, self.pad_inactive, self.order_mode = reward_mode, stop_on, pad_inactive, order
         self.distance, self.start_noise, self.joint_penalty = distance, start_noise, joint_penalty
         self.air_goal_single, self.heights, self.current_object = air_goal_single, heights, current_object
-        self.reward_scales = dict(REWARD_SCALES, grasp=float(grasp_scale))
-        for name, value in (reward_scales or {}).items():  # the paper's lambdas, overridden by name
-            if name not in REWARD_SCALES:
-                raise ValueError(f"reward_scales: {name!r} is not a reward term; use one of {', '.join(REWARD_SCALES)}")
-            if not math.isfinite(value) or value < 0:
-                raise ValueError(f"reward_scales[{name!r}]={value!r} is not allowed; use a finite value >= 0")
-            self.reward_scales[name] = float(value)
-        self.reward_scales = types.MappingProxyType(self.reward_scales)  # fixed: the scales below are cached
         self.physics = make_physics(backend, self.model, self.num_envs, substeps, nthread, device)
         self.device = dev = self.physics.device
-        self._scales = torch.tensor(list(self.reward_scales.values()), device=dev)  # columns of compute_reward
+        self._scales = torch.zeros(len(REWARD_SCALES), device=dev)  # columns of compute_reward
+        self._grasp_scale = float(grasp_scale)  # the grasp lambda unless reward_scales names one
+        self.set_reward_scales(dict(reward_scales or {}))
         self._rng = torch.Generator(device=dev).manual_seed(seed)
         self._setup_indices()
 
@@ -446,6 +440,19 @@ class StackEnv:
         if ((s < 1) | (s > self.num_objects)).any():
             raise ValueError(f"active_objects={active_objects!r} is not allowed; {allowed}")
         self._pending_active = s.clone()
+
+    def set_reward_scales(self, reward_scales: dict) -> None:
+        """The lambdas from now on: the paper's (the grasp lambda: grasp_scale's), overridden by name. A trainer may
+        change them mid-run (ppo_stack's --switch); the episode sums then mix the old and the new."""
+        scales = dict(REWARD_SCALES, grasp=self._grasp_scale)
+        for name, value in reward_scales.items():
+            if name not in REWARD_SCALES:
+                raise ValueError(f"reward_scales: {name!r} is not a reward term; use one of {', '.join(REWARD_SCALES)}")
+            if not math.isfinite(value) or value < 0:
+                raise ValueError(f"reward_scales[{name!r}]={value!r} is not allowed; use a finite value >= 0")
+            scales[name] = float(value)
+        self.reward_scales = types.MappingProxyType(scales)  # read-only: change them through this method
+        self._scales.copy_(torch.tensor(list(scales.values())))  # in place: the compiled step reads this tensor
 
     # -- state read-out -------------------------------------------------------------------------------
     def _read_state(self) -> dict:

@@ -10,11 +10,13 @@ import dataclasses
 import glob
 import math
 import os
+import re
 import shutil
 import signal
 import socket
 import subprocess
 import sys
+import unittest.mock
 from pathlib import Path
 
 import gymnasium as gym
@@ -57,9 +59,13 @@ class FakeStackEnv:
         self.goal = torch.zeros(num_envs, 3)
         self.will_succeed = torch.zeros(num_envs, dtype=torch.bool)
         self.ep = {k: torch.zeros(num_envs) for k in ("r", "reward/dist", "reward/bonus")}
+        self.steps, self.scale_changes = 0, []
 
     def set_active_objects(self, s):
         self._pending = torch.as_tensor(s).long().expand(self.num_envs).clone()
+
+    def set_reward_scales(self, scales):  # recorded only: this env's reward has no lambdas to change
+        self.scale_changes.append((int(self.steps), dict(scales)))
 
     def _reset(self, mask):
         n = int(mask.sum())
@@ -80,6 +86,7 @@ class FakeStackEnv:
 
     def step(self, actions):
         a = torch.as_tensor(actions, dtype=torch.float32).clamp(-1, 1)
+        self.steps += 1
         self.state[:, :9] += 0.1 * a
         self.state += 0.05 * torch.randn(self.state.shape, generator=self.gen)
         self.t += 1
@@ -430,27 +437,62 @@ def flat_state(agent) -> torch.Tensor:
     return torch.cat([v.reshape(-1).double() for v in agent.state_dict().values()])
 
 
-def test_ent_coef_until_switches_the_bonus_off_once_a_full_window_reaches_it(tmp_path):
-    common = dict(num_envs=8, minibatch_size=32, stage_window=8, stage_threshold=0.99, ent_coef=0.01,
-                  ent_coef_until=0.4, total_timesteps=4 * 8 * 8)
-    out = train(tiny_args(tmp_path, run_name="off", **common), env_fn=fake_env_fn({1: 0.5, 2: 0.0, 3: 0.0}))
+def test_switch_at_a_success_level_changes_the_loss_and_the_reward_from_the_next_update(tmp_path):
+    common = dict(num_envs=8, minibatch_size=32, stage_window=8, stage_threshold=0.99, ent_coef=0.01, switch_at=0.4,
+                  switch={"ent_coef": 0.0, "goal_achieved_scale": 1000.0, "gamma": 0.9}, total_timesteps=4 * 8 * 8)
+    envs = []
+    env_fn = lambda *a, **kw: envs.append(fake_env_fn({1: 0.5, 2: 0.0, 3: 0.0})(*a, **kw)) or envs[-1]  # noqa: E731
+    seen = []  # the gamma each update's GAE used
+    real_gae = ppo_stack.compute_gae
+    with unittest.mock.patch.object(ppo_stack, "compute_gae", lambda *a: seen.append(a[4]) or real_gae(*a)):
+        out = train(tiny_args(tmp_path, run_name="on", **common), env_fn=env_fn)
     best, expected = (-1, -1.0), []
-    for r in out["history"]:  # oracle: the bonus is off from the update after a full window first reached 0.4
-        expected.append(0.0 if best >= (1, 0.4) else 0.01)
+    for r in out["history"]:  # oracle: switched from the update after a full window first reached 0.4
+        expected.append(best >= (1, 0.4))
         if r["window_full"]:
             best = max(best, (r["stage"], r["success_window"]))
-    assert [r["ent_coef"] for r in out["history"]] == expected
-    assert expected[0] == 0.01 and expected[-1] == 0.0
-    off_at = next(r["global_step"] for r in out["history"] if r["ent_coef"] == 0.0)  # the curves mark the switch
-    assert plot.ent_coef_changes(*zip(*[(r["global_step"], r["ent_coef"]) for r in out["history"]])) == [
-        (off_at, "entropy bonus 0")]
-    resumed = train(ppo_cli.parse_args(["--resume", str(out["run_dir"] / "last.pt"), "--total-timesteps",
-                                        str(5 * 8 * 8)]), env_fn=fake_env_fn({1: 0.5, 2: 0.0, 3: 0.0}))
-    assert [r["ent_coef"] for r in resumed["history"]] == [0.0]  # the switch is kept in the checkpoint
+    assert [bool(r["switched"]) for r in out["history"]] == expected and expected[0] is False and expected[-1]
+    assert [r["ent_coef"] for r in out["history"]] == [0.0 if e else 0.01 for e in expected]
+    assert seen == [0.9 if e else Args.gamma for e in expected]
+    first = expected.index(True)  # the env's reward changed once, before that update's rollout
+    lambdas = ppo_stack.reward_overrides(dataclasses.replace(tiny_args(tmp_path), goal_achieved_scale=1000.0))
+    assert envs[0].scale_changes == [(first * 8, lambdas)]
+    on_at = out["history"][first]["global_step"]  # the curves mark it
+    assert plot.switch_marks(*zip(*[(r["global_step"], r["switched"]) for r in out["history"]])) == [(on_at, "--switch")]
+    resumed = ppo_cli.parse_args(["--resume", str(out["run_dir"] / "last.pt"), "--total-timesteps", str(5 * 8 * 8)])
+    assert [r["switched"] for r in train(resumed, env_fn=env_fn)["history"]] == [1.0]  # a resumed run switches again
+    assert envs[1].scale_changes == [(0, lambdas)]
     never = train(tiny_args(tmp_path, run_name="never", **common), env_fn=fake_env_fn({1: 0.0, 2: 0.0, 3: 0.0}))
     assert [r["ent_coef"] for r in never["history"]] == [0.01] * 4
-    with pytest.raises(ValueError, match="--ent-coef-until 0.0: must be a success level in"):
-        ppo_stack.validate(tiny_args(tmp_path, ent_coef_until=0.0))
+    for kw, message in ((dict(switch_at=0.0), "--switch-at 0.0: must be a success level in"),
+                        (dict(switch={"learning_rate": 1e-4}), "--switch learning_rate: not a setting it may change"),
+                        (dict(switch={"gamma": 1.5}), "--switch: --gamma 1.5: must be finite and in (0, 1]"),
+                        (dict(switch_at=None), "--switch ent_coef 0 goal_achieved_scale 1000 gamma 0.9 needs")):
+        with pytest.raises(ValueError, match=re.escape(message)):
+            ppo_stack.validate(tiny_args(tmp_path, **{**common, **kw}))
+
+
+def test_env_reward_scales_changed_mid_run_give_the_rewards_of_an_env_built_with_them():
+    from stack_env import StackEnv
+
+    actions = 2 * torch.rand(6, 4, 9, generator=torch.Generator().manual_seed(0)) - 1
+
+    def rewards(compiled=False, scales=None, switch_after=None):
+        env = StackEnv(4, 3, seed=0, nthread=1, episode_length=50, active_objects=1, compile=compiled,
+                       reward_scales=scales)
+        env.reset(seed=0)
+        out = []
+        for t, a in enumerate(actions):
+            if t == switch_after:
+                env.set_reward_scales({"ee_to_box": 50.0})
+            out.append(env.step(a)[1])
+        return torch.stack(out)
+
+    paper, tenfold = rewards(), rewards(scales={"ee_to_box": 50.0})  # ten times the paper's lambda
+    assert (tenfold < paper - 1.0).all()  # the term is large here: a switch that did nothing would show
+    for compiled in (False, True):  # the compiled step reads the scales' tensor, changed in place
+        switched = rewards(compiled, switch_after=3)
+        assert torch.allclose(switched[:3], paper[:3], atol=1e-3) and torch.allclose(switched[3:], tenfold[3:], atol=1e-3)
 
 
 def test_resume_matches_uninterrupted_run(tmp_path):

@@ -67,7 +67,7 @@ def bench(args: Bench) -> dict:
         roll = P.collect_rollout(run.agent, run.env, run.obs, h, args, timer)
         run.obs = roll["next_obs"]
         with timer("update"):
-            P.learn(run, roll, h)
+            P.learn(run, roll, h, args)
     wall, steps = time.perf_counter() - t0, args.updates * h * args.num_envs
     t = dict(timer.totals)
     t["other"] = max(wall - t.get("env", 0) - t.get("inference", 0) - t.get("update", 0), 0.0)

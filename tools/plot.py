@@ -52,9 +52,9 @@ def setting_changes(run_dir: str) -> list[tuple[int, str]]:
     return changes
 
 
-def ent_coef_changes(steps, coefs) -> list[tuple[int, str]]:
-    """(step, "entropy bonus C") for each update whose entropy coefficient differs from the update before."""
-    return [(int(steps[i]), f"entropy bonus {coefs[i]:g}") for i in range(1, len(coefs)) if coefs[i] != coefs[i - 1]]
+def switch_marks(steps, switched) -> list[tuple[int, str]]:
+    """(step, "--switch") for the first update of a run with --switch's settings in force."""
+    return [(int(steps[i]), "--switch") for i in range(len(switched)) if switched[i] and (i == 0 or not switched[i - 1])]
 
 
 def plot_run(run_dir: str, out: Optional[str] = None) -> Path:
@@ -84,9 +84,9 @@ def plot_run(run_dir: str, out: Optional[str] = None) -> Path:
         clock_steps, minutes = steps, (wall - wall[0]) / 60
     to_minutes = lambda x: np.interp(x, clock_steps, minutes)  # noqa: E731
     changes = setting_changes(run_dir)
-    if "charts/ent_coef" in series:  # where --ent-coef-until switched the entropy bonus off within a start
+    if "charts/switched" in series:  # where --switch-at was reached within a start
         marked = {step for step, _ in changes}
-        changes += [c for c in ent_coef_changes(*series["charts/ent_coef"]) if c[0] not in marked]
+        changes += [c for c in switch_marks(*series["charts/switched"]) if c[0] not in marked]
     fig, axes = plt.subplots(2, 3, figsize=(15, 7.5))
     ax = axes[0, 0]
     for t in sorted(t for t in tags if t.startswith("charts/success_stage_")):

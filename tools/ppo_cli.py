@@ -20,7 +20,7 @@ import tyro
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the trainer beside this folder
 import ppo_stack as P  # noqa: E402
-from ppo_stack import (CURRICULA, LAMBDA_FLAGS, PRESETS, RELEASE_VALUES, STAGED_CURRICULA,  # noqa: E402
+from ppo_stack import (CURRICULA, LAMBDA_FLAGS, PRESETS, RELEASE_VALUES, STAGED_CURRICULA, SWITCHABLE,  # noqa: E402
                        Args, episode_length_for, first_stage, horizon_for, last_stage)
 from ppo_stack import run_io  # noqa: E402
 
@@ -28,7 +28,7 @@ from ppo_stack import run_io  # noqa: E402
 CHECKPOINT_FLAGS = ("resume", "eval", "init_from")
 # Behaviour of runs made before these fields existed (their checkpoints lack them).
 LEGACY_VALUES = dict(heights="resting", current_object="first_pending", clip_observations=None, separate_critic=False,
-                     ent_coef_until=None)
+                     switch_at=None, switch={})
 # What may differ from the checkpoint's settings when a run is resumed or evaluated (the rest is the run's).
 # A flagged lambda, or the discount, may change on resume: the return from then on is the new one (README, Learning
 # on a CPU); the value normaliser and the critic adapt to it as they do to any change of the return. So may the
@@ -37,8 +37,8 @@ LEGACY_VALUES = dict(heights="resting", current_object="first_pending", clip_obs
 # (minibatches, epochs): no state depends on them. A new success window keeps the last --stage-window recorded episodes.
 # Whether the environment runs compiled changes its results only by float rounding.
 RESUME_MAY_CHANGE = ("total_timesteps", "save_interval", "torch_threads", "env_threads", "rollout_torch_threads",
-                     "compile_env", "gamma", "learning_rate", "lr_schedule", "kl_threshold", "ent_coef", "ent_coef_until",
-                     "num_minibatches",
+                     "compile_env", "gamma", "learning_rate", "lr_schedule", "kl_threshold", "ent_coef", "switch_at",
+                     "switch", "num_minibatches",
                      "minibatch_size", "update_epochs", "stage_window", *LAMBDA_FLAGS.values())
 # What --init-from must keep: what the network's shape (and its normalisers') depends on.
 INIT_MUST_KEEP = ("num_objects", "shapes", "random_orientation", "hidden", "normalize_obs", "normalize_value",
@@ -96,8 +96,19 @@ def validate(args: Args) -> None:
         value = getattr(args, name)
         if value is not None and not (math.isfinite(value) and value >= 0):
             raise ValueError(f"--{name.replace('_', '-')} {value}: must be finite and >= 0, or None (the paper's)")
-    if args.ent_coef_until is not None and not (math.isfinite(args.ent_coef_until) and 0 < args.ent_coef_until <= 1):
-        raise ValueError(f"--ent-coef-until {args.ent_coef_until}: must be a success level in (0, 1], or None (never)")
+    if args.switch_at is not None and not (math.isfinite(args.switch_at) and 0 < args.switch_at <= 1):
+        raise ValueError(f"--switch-at {args.switch_at}: must be a success level in (0, 1], or None (never)")
+    if args.switch:
+        unknown = sorted(set(args.switch) - set(SWITCHABLE))
+        if unknown:
+            raise ValueError(f"--switch {unknown[0]}: not a setting it may change; use {', '.join(SWITCHABLE)}")
+        if args.switch_at is None:
+            raise ValueError(f"--switch {' '.join(f'{k} {v:g}' for k, v in args.switch.items())} needs --switch-at "
+                             "(the success level at which it takes effect)")
+        try:
+            validate(dataclasses.replace(args, **args.switch, switch={}, switch_at=None))
+        except ValueError as e:
+            raise ValueError(f"--switch: {e}") from None
     if args.clip_observations is not None and not (math.isfinite(args.clip_observations) and args.clip_observations > 0):
         raise ValueError(f"--clip-observations {args.clip_observations}: must be finite and > 0, or None (no clip)")
     if args.seed < 0:

@@ -305,7 +305,7 @@ def progress_line(r: dict, total: int, num_objects: int, elapsed: float) -> str:
 TB_TAGS = {"stage": "curriculum/stage", "success_window": "curriculum/success_window", "horizon": "charts/horizon",
            "episode_length_limit": "charts/episode_length_limit", "sps": "charts/SPS", "elapsed_s": "charts/elapsed_s", "env_sps": "charts/env_SPS",
            "sim_resets": "charts/sim_resets", "episodes": "charts/episodes", "learning_rate": "charts/learning_rate",
-           "ent_coef": "charts/ent_coef",
+           "ent_coef": "charts/ent_coef", "switched": "charts/switched",
            "r": "charts/episodic_return", "l": "charts/episodic_length", "success": "charts/success",
            "ee_to_object": "charts/ee_to_object", "object_lift": "charts/object_lift", "policy_loss": "losses/policy_loss",
            "value_loss": "losses/value_loss", "entropy": "losses/entropy", "approx_kl": "losses/approx_kl",
