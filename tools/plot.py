@@ -19,7 +19,8 @@ import numpy as np
 
 
 # Fields a resume may change (init_from: where a run began, cleared on resume) that do not change what is learned.
-BOOKKEEPING = ("resume", "init_from", "total_timesteps", "save_interval", "torch_threads", "env_threads")
+BOOKKEEPING = ("resume", "init_from", "total_timesteps", "save_interval", "torch_threads", "env_threads",
+               "rollout_torch_threads", "compile_env")
 
 
 def _first_update(path: Path) -> Optional[tuple[int, dict]]:
@@ -44,9 +45,9 @@ def setting_changes(run_dir: str) -> list[tuple[int, str]]:
     starts.sort(key=lambda s: s[0])  # by first step: file names order by the second, not by the start
     changes = []
     for (_, before), (step, settings) in zip(starts, starts[1:]):
-        # a field that the start before lacked (older code) counts where it is set to something other than None
+        # a field that the start before lacked (older code) counts where it is set to something other than None or {}
         new = [f"--{k.replace('_', '-')} {v}" for k, v in settings.items()
-               if k not in BOOKKEEPING and before.get(k, "None") != v]
+               if k not in BOOKKEEPING and before.get(k, v if v == "{}" else "None") != v]
         if new:
             changes.append((step, " ".join(new)))
     return changes
