@@ -921,6 +921,7 @@ COMMITTED_POLICY = REPO / "checkpoints" / "cpu_permute_seed1.pt"
     ("cpu_ga1000polish_seed1.pt", ("release", "release", 5.0, None, 5.0), True),  # --init-from it, kept on stage 1
     # the preset's seed 2 from scratch, then the bonus off, the success lambda at 1000 and the action penalty 0.1: stage 2
     ("cpu_e0ga1000ap10_seed2.pt", ("release", "release", 5.0, None, 5.0), True),
+    ("cpu_e0ga1000ap10polish_seed2.pt", ("release", "release", 5.0, None, 5.0), True),  # --init-from it, on stage 1
 ])
 def test_committed_policy_loads_evaluates_and_still_reaches(name, settings, succeeds, capsys):
     policy = COMMITTED_POLICY.parent / name
@@ -937,7 +938,7 @@ def test_committed_policy_loads_evaluates_and_still_reaches(name, settings, succ
     assert episodes == 8 and 1 <= length <= 150
     if succeeds:  # the best (README: 0.47-0.91 of 500 episodes); untrained policies never succeed
         assert args.lr_schedule == "adaptive" and successes >= 1, successes
-        if "polish512" in name or "ga1000" in name:  # 0.879-0.914 of 1,000 episodes (README): 6 or more of these 8
+        if "polish512" in name or "ga1000" in name:  # 0.879-0.924 of 1,000 episodes (README): 6 or more of these 8
             assert successes >= 6, successes
         if "ga1000" in name:
             assert (args.goal_achieved_scale, args.ent_coef) == (1000.0, 0.0), (args.goal_achieved_scale, args.ent_coef)
