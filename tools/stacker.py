@@ -302,7 +302,8 @@ def demo(args: Demo) -> None:
 
 def bench(args: Bench) -> None:
     torch.set_num_threads(1)  # the physics threads are MuJoCo's; torch's small ops run on this one
-    print(f"{'num_envs':>9} {'env steps/s':>12} {'raw physics env-steps/s':>24} {'ratio':>6}")
+    print(f"{'num_envs':>9} {'env steps/s':>12} {'raw physics env-steps/s':>24} {'ratio':>6} "
+          f"{'physics with its checks / raw':>30}")
     ratios = {}
     for n in args.num_envs:
         env = StackEnv(n, 3, seed=0, backend=args.backend, device=args.device, nthread=args.nthread,
@@ -322,17 +323,23 @@ def bench(args: Bench) -> None:
             for ctrl in controls:
                 env.physics.raw_step(env.physics.substeps, ctrl)
 
-        seconds = {run_env: [], run_raw: []}
-        for _ in range(args.repeats):  # back-to-back pairs: the machines here drift by 2x within a minute
-            for fn in (run_env, run_raw):
+        def run_checked():  # the physics seam's own call: the same stepping with its divergence checks
+            for ctrl in controls:
+                env.physics.step(ctrl)
+
+        seconds = {run_env: [], run_raw: [], run_checked: []}
+        for _ in range(args.repeats):  # back-to-back runs: the machines here drift by 2x within a minute
+            for fn in (run_env, run_raw, run_checked):
                 env.load_state_dict(start)
                 t0 = time.perf_counter()
                 fn()
                 env.physics.synchronize()
                 seconds[fn].append(time.perf_counter() - t0)
         env_rate, raw_rate = (n * args.steps / float(np.median(seconds[f])) for f in (run_env, run_raw))
-        ratios[n] = float(np.median(np.array(seconds[run_raw]) / np.array(seconds[run_env])))  # median of pairs
-        print(f"{n:>9} {env_rate:>12,.0f} {raw_rate:>24,.0f} {ratios[n]:>6.2f}")
+        raw = np.array(seconds[run_raw])
+        ratios[n] = float(np.median(raw / np.array(seconds[run_env])))  # median of pairs
+        checked = float(np.median(raw / np.array(seconds[run_checked])))
+        print(f"{n:>9} {env_rate:>12,.0f} {raw_rate:>24,.0f} {ratios[n]:>6.2f} {checked:>30.2f}")
     key = 256 if 256 in ratios else args.num_envs[-1]
     print(f"env/raw physics ratio at {key} envs: {ratios[key]:.2f}")
 
