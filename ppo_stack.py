@@ -667,8 +667,8 @@ SWITCHABLE = ("ent_coef", "gamma", *LAMBDA_FLAGS.values())
 
 def switched(args: Args, best_score: tuple) -> bool:
     """Whether the run's best full window (stage, success), which checkpoints keep, has reached (first stage,
-    --switch-at). The CPU preset's use: an entropy bonus and a small success lambda while the hand learns to pinch and
-    lift, then neither, once it lifts (README, Learning on a CPU)."""
+    --switch-at). A use: the entropy bonus and the paper's success lambda while the hand learns to pinch and lift, then
+    no bonus and a larger lambda once it lifts (README, Learning on a CPU: "Levers once the hand lifts")."""
     return args.switch_at is not None and tuple(best_score) >= (first_stage(args), args.switch_at)
 
 
