@@ -264,7 +264,8 @@ class Demo:
 @dataclass
 class Bench:
     """Environment steps per second (random actions, full observation and reward) against the bare
-    physics rate of the same model, same substeps and threads, measured in the same run."""
+    physics rate of the same model, same substeps and threads, measured in the same run; and the physics
+    seam's own call (the same stepping with its divergence checks) against the bare rate."""
 
     num_envs: tuple[int, ...] = (64, 256, 1024)
     steps: int = 100
