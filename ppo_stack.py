@@ -187,8 +187,8 @@ class Args:
     """Adam learning rate (paper Table A2)"""
     lr_schedule: Literal["fixed", "adaptive"] = "adaptive"
     """adaptive: rl_games' KL schedule (x/÷ 1.5 per epoch; CPU preset); fixed: the release's (paper Table A2)"""
-    kl_threshold: float = 0.008
-    """KL target of the adaptive schedule (paper Table A2)"""
+    kl_threshold: float = 0.016
+    """KL target of the adaptive schedule; CPU preset 0.016 (the release's rl_games file: 0.008, paper Table A2)"""
     num_minibatches: int = 12
     """minibatches per epoch: the rollout of H * num_envs samples is cut into this many (256 x 150 / 12 = 3200)"""
     minibatch_size: Optional[int] = None
@@ -229,7 +229,7 @@ class Args:
 # Where the CPU preset (the Args defaults) departs from the release's configuration; each departure was
 # measured at CPU scale (README, Training: the CPU-default table). The paper preset puts the release's values back.
 RELEASE_VALUES = dict(gamma=0.99, grasp_scale=None, touching_table_scale=None, grip_scale=None,  # None: the paper's
-                      lr_schedule="fixed", stage_window=None, hidden=None, ent_coef=0.0)
+                      lr_schedule="fixed", kl_threshold=0.008, stage_window=None, hidden=None, ent_coef=0.0)
 
 
 # The reward lambdas that have flags of their own (the rest go through --reward-scales): term -> Args field.
