@@ -193,8 +193,8 @@ class Args:
     """minibatches per epoch: the rollout of H * num_envs samples is cut into this many (256 x 150 / 12 = 3200)"""
     minibatch_size: Optional[int] = None
     """samples per gradient step over all ranks, instead of --num-minibatches (near-equal minibatches)"""
-    update_epochs: int = PPOConfig.update_epochs
-    """mini-epochs over each rollout"""
+    update_epochs: int = 4
+    """mini-epochs over each rollout; CPU preset 4 (the release: 8, its rl_games file's mini_epochs)"""
     gamma: float = 0.95
     """discount factor; CPU preset 0.95 (the release: 0.99, paper Table A2)"""
     gae_lambda: float = 0.95
@@ -229,7 +229,8 @@ class Args:
 # Where the CPU preset (the Args defaults) departs from the release's configuration; each departure was
 # measured at CPU scale (README, Training: the CPU-default table). The paper preset puts the release's values back.
 RELEASE_VALUES = dict(gamma=0.99, grasp_scale=None, touching_table_scale=None, grip_scale=None,  # None: the paper's
-                      lr_schedule="fixed", kl_threshold=0.008, stage_window=None, hidden=None, ent_coef=0.0)
+                      lr_schedule="fixed", kl_threshold=0.008, update_epochs=8, stage_window=None, hidden=None,
+                      ent_coef=0.0)
 
 
 # The reward lambdas that have flags of their own (the rest go through --reward-scales): term -> Args field.

@@ -801,8 +801,8 @@ def test_paper_preset_keeps_the_release_values():
     paper, cpu = ppo_stack.PRESETS["paper"], Args()
     # the release's (docs/reference.md: PPO, reward lambdas): discount 0.99, the paper's lambdas
     assert (paper.gamma, paper.grasp_scale, paper.touching_table_scale, paper.grip_scale, paper.box_to_goal_scale,
-            paper.action_penalty_scale, paper.reward_scales, paper.ent_coef, paper.kl_threshold
-            ) == (0.99, None, None, None, None, None, {}, 0.0, 0.008)
+            paper.action_penalty_scale, paper.reward_scales, paper.ent_coef, paper.kl_threshold, paper.update_epochs
+            ) == (0.99, None, None, None, None, None, {}, 0.0, 0.008, 8)
     differs = {f.name for f in dataclasses.fields(Args) if getattr(paper, f.name) != getattr(cpu, f.name)}
     assert differs == {"preset", "num_envs", "minibatch_size", "backend", "total_timesteps", *ppo_stack.RELEASE_VALUES}
 
