@@ -923,7 +923,7 @@ COMMITTED_POLICY = REPO / "checkpoints" / "cpu_permute_seed1.pt"
     # the preset's seed 2 from scratch, then the bonus off, the success lambda at 1000 and the action penalty 0.1: stage 2
     ("cpu_e0ga1000ap10_seed2.pt", ("release", "release", 5.0, None, 5.0), True),
     ("cpu_e0ga1000ap10polish_seed2.pt", ("release", "release", 5.0, None, 5.0), True),  # --init-from it, on stage 1
-    ("cpu_kl16_seed2.pt", ("release", "release", 5.0, None, 5.0), True),  # the preset (KL target 0.016), unchanged: stage 2
+    ("cpu_kl16_seed2.pt", ("release", "release", 5.0, None, 5.0), True),  # the preset with 8 epochs, unchanged: stage 2
 ])
 def test_committed_policy_loads_evaluates_and_still_reaches(name, settings, succeeds, capsys):
     policy = COMMITTED_POLICY.parent / name
@@ -942,8 +942,9 @@ def test_committed_policy_loads_evaluates_and_still_reaches(name, settings, succ
         assert args.lr_schedule == "adaptive" and successes >= 1, successes
         if "polish512" in name or "ga1000" in name or "kl16_" in name:  # 0.879-0.924 of 1,000 episodes (README): 6+ of 8
             assert successes >= 6, successes
-        if "kl16_" in name:  # the CPU preset's own settings from scratch
-            assert (args.kl_threshold, args.ent_coef, args.goal_achieved_scale) == (0.016, 0.005, None)
+        if "kl16_" in name:  # the CPU preset's settings from scratch, with the 8 epochs of its day
+            trained = (args.kl_threshold, args.ent_coef, args.goal_achieved_scale, args.update_epochs)
+            assert trained == (0.016, 0.005, None, 8), trained
         if "ga1000" in name:
             assert (args.goal_achieved_scale, args.ent_coef) == (1000.0, 0.0), (args.goal_achieved_scale, args.ent_coef)
     else:  # trained: the hand ends at the cube (README: ~0.1 m at the episodes' ends); untrained policies ~0.6 m away
