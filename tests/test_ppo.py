@@ -924,6 +924,7 @@ COMMITTED_POLICY = REPO / "checkpoints" / "cpu_permute_seed1.pt"
     ("cpu_e0ga1000ap10_seed2.pt", ("release", "release", 5.0, None, 5.0), True),
     ("cpu_e0ga1000ap10polish_seed2.pt", ("release", "release", 5.0, None, 5.0), True),  # --init-from it, on stage 1
     ("cpu_kl16_seed2.pt", ("release", "release", 5.0, None, 5.0), True),  # the preset with 8 epochs, unchanged: stage 2
+    ("cpu_e4_seed2.pt", ("release", "release", 5.0, None, 5.0), True),  # the CPU preset itself, unchanged: stage 2
 ])
 def test_committed_policy_loads_evaluates_and_still_reaches(name, settings, succeeds, capsys):
     policy = COMMITTED_POLICY.parent / name
@@ -940,11 +941,15 @@ def test_committed_policy_loads_evaluates_and_still_reaches(name, settings, succ
     assert episodes == 8 and 1 <= length <= 150
     if succeeds:  # the best (README: 0.47-0.91 of 500 episodes); untrained policies never succeed
         assert args.lr_schedule == "adaptive" and successes >= 1, successes
-        if "polish512" in name or "ga1000" in name or "kl16_" in name:  # 0.879-0.924 of 1,000 episodes (README): 6+ of 8
+        if any(k in name for k in ("polish512", "ga1000", "kl16_", "e4_")):  # 0.879-0.924 of 1,000 (README): 6+ of 8
             assert successes >= 6, successes
+        trained = (args.kl_threshold, args.ent_coef, args.goal_achieved_scale, args.update_epochs)
         if "kl16_" in name:  # the CPU preset's settings from scratch, with the 8 epochs of its day
-            trained = (args.kl_threshold, args.ent_coef, args.goal_achieved_scale, args.update_epochs)
             assert trained == (0.016, 0.005, None, 8), trained
+        if "e4_" in name:  # the CPU preset's settings from scratch, as they are today
+            preset = ppo_stack.Args()
+            assert trained == (preset.kl_threshold, preset.ent_coef, preset.goal_achieved_scale, 4), trained
+            assert preset.update_epochs == 4
         if "ga1000" in name:
             assert (args.goal_achieved_scale, args.ent_coef) == (1000.0, 0.0), (args.goal_achieved_scale, args.ent_coef)
     else:  # trained: the hand ends at the cube (README: ~0.1 m at the episodes' ends); untrained policies ~0.6 m away
