@@ -925,6 +925,7 @@ COMMITTED_POLICY = REPO / "checkpoints" / "cpu_permute_seed1.pt"
     ("cpu_e0ga1000ap10polish_seed2.pt", ("release", "release", 5.0, None, 5.0), True),  # --init-from it, on stage 1
     ("cpu_kl16_seed2.pt", ("release", "release", 5.0, None, 5.0), True),  # the preset with 8 epochs, unchanged: stage 2
     ("cpu_e4_seed2.pt", ("release", "release", 5.0, None, 5.0), True),  # the CPU preset itself, unchanged: stage 2
+    ("cpu_e4_seed1.pt", ("release", "release", 5.0, None, 5.0), True),  # the default command itself: stage 2 in 54 min
 ])
 def test_committed_policy_loads_evaluates_and_still_reaches(name, settings, succeeds, capsys):
     policy = COMMITTED_POLICY.parent / name

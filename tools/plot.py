@@ -132,6 +132,8 @@ def plot_run(run_dir: str, out: Optional[str] = None) -> Path:
         top = ax.secondary_xaxis("top", functions=(lambda m: np.interp(m, minutes, clock_steps) / 1e6,
                                                    lambda x: to_minutes(x * 1e6)))
         top.set_xlabel("million steps", fontsize=8)
+        lo, hi = clock_steps.min() / 1e6, clock_steps.max() / 1e6  # no tick past the run's last step (interp clamps)
+        top.set_xticks([t for t in matplotlib.ticker.MaxNLocator(8).tick_values(lo, hi) if lo <= t <= hi])
     else:  # a run of one update: each plot is a point, given a width here rather than by matplotlib's guess
         for k, ax in enumerate(axes.flat):
             x = float(to_minutes(steps[0])) if k == 5 else float(steps[0])
