@@ -926,6 +926,7 @@ COMMITTED_POLICY = REPO / "checkpoints" / "cpu_permute_seed1.pt"
     ("cpu_kl16_seed2.pt", ("release", "release", 5.0, None, 5.0), True),  # the preset with 8 epochs, unchanged: stage 2
     ("cpu_e4_seed2.pt", ("release", "release", 5.0, None, 5.0), True),  # the CPU preset itself, unchanged: stage 2
     ("cpu_e4_seed1.pt", ("release", "release", 5.0, None, 5.0), True),  # the default command itself: stage 2 in 54 min
+    ("cpu_e4_seed3.pt", ("release", "release", 5.0, None, 5.0), True),  # and with seed 3: stage 2 in 60.3 min
 ])
 def test_committed_policy_loads_evaluates_and_still_reaches(name, settings, succeeds, capsys):
     policy = COMMITTED_POLICY.parent / name
