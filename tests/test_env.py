@@ -693,6 +693,51 @@ def test_stacker_tetromino_tower():
     assert success.mean() >= STACKER_TETROMINO_THRESHOLD, (success.tolist(), length.tolist())
 
 
+def _blocked_base_scene(env):
+    """Every env: the tower's second object standing on the first slot (the goal at (0.55, 0) on the table), the
+    first and third objects on cells of the reset grid well away from it."""
+    env.reset()
+    state = env.state_dict()
+    qpos = state["physics"]["qpos"]
+    goal = torch.tensor([0.55, 0.0, env.goal[0, 2].item()])
+    env.goal[:] = goal
+    where = {0: (0.45, -0.2), 1: (0.55, 0.0), 2: (0.65, 0.2)}  # by tower position
+    for i in range(env.num_envs):
+        for k, (x, y) in where.items():
+            adr = env._obj_q_adr[env.order[i, k]]
+            qpos[i, adr] = torch.tensor([x, y, goal[2].item(), 1.0, 0.0, 0.0, 0.0], dtype=qpos.dtype)
+    env.physics.load_state_dict(state["physics"])
+
+
+def _run_blocked_base(env, steps):
+    stacker = ScriptedStacker(env)
+    success = torch.zeros(env.num_envs, dtype=torch.bool)
+    for _ in range(steps):
+        _, _, terminated, _, _ = env.step(stacker.act())
+        success |= terminated
+        stacker.reset(terminated)
+        if success.all():
+            break
+    return success, stacker
+
+
+def test_stacker_clears_an_object_standing_on_the_base_slot(monkeypatch):
+    """The release draws the goal independently of the objects' cells, so the tower's second cube may stand where
+    the first must go. The stacker first carries it to a free cell, then builds the tower; without that step
+    (the same scene, clearing switched off) no tower is built in the same time."""
+    env = StackEnv(4, 3, seed=0, episode_length=600)
+    _blocked_base_scene(env)
+    success, stacker = _run_blocked_base(env, 600)
+    assert success.float().mean() >= 0.75, success.tolist()
+
+    monkeypatch.setattr(ScriptedStacker, "CLEAR_BASE", -1.0)  # no object ever counts as in the way
+    env = StackEnv(4, 3, seed=0, episode_length=600)
+    _blocked_base_scene(env)
+    success, stacker = _run_blocked_base(env, 600)
+    assert not stacker.clearing.any()
+    assert success.float().mean() <= 0.25, success.tolist()
+
+
 class _FixedOutcomeEnv:
     """Two envs without physics: env 0 succeeds on every step, env 1 fails at the episode limit (5)."""
 

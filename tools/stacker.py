@@ -72,6 +72,8 @@ class ScriptedStacker:
     # Where the pads close on each tetromino, from its centroid in its own frame (units of its unit cube), the
     # fingers closing along the piece's y: on the long bar, clear of the foot (L) or the stem (T) that a pad
     # would land on at the centroid (pads 0.5 units wide, fingers open 1.06 units either side of the grip).
+    CLEAR_BASE = 0.02  # m beyond the first slot's footprint (per axis) within which another object is in the way
+    CLEAR_GOAL, CLEAR_OBJECTS = 0.15, 0.1  # m: a cell that takes a cleared object, from the goal and from objects
     TETROMINO_GRASP = {"L": (-0.25, -0.25), "T": (-1.0, -0.25), "I": (0.0, 0.0)}
 
     def __init__(self, env: StackEnv):
@@ -85,21 +87,30 @@ class ScriptedStacker:
         grasp = [self.TETROMINO_GRASP[tetromino_of(i)] if env.shape == "tetrominoes" else (0.0, 0.0)
                  for i in range(env.num_objects)]
         self.grasp_offset = TETROMINO_UNIT * torch.tensor([(u, v, 0.0) for u, v in grasp], device=dev)  # [K, 3]
+        # Clearing the base: an object that is not the tower's first standing on the first slot (the release draws
+        # the goal independently of the objects' cells) is first carried to a free cell of the reset grid.
+        self.fresh = torch.ones(env.num_envs, dtype=torch.bool, device=dev)  # an episode's first step is next
+        self.clearing = torch.zeros_like(self.fresh)
+        self.blocker = torch.zeros_like(self.phase)
+        self.park = torch.zeros(env.num_envs, 3, device=dev)
 
     def reset(self, done: torch.Tensor | None = None) -> None:
         mask = torch.ones_like(self.phase, dtype=torch.bool) if done is None else done
         for x in (self.phase, self.k, self.timer):
             x[mask] = 0
+        self.fresh |= mask
 
     def act(self) -> torch.Tensor:
         env, N = self.env, self.env.num_envs
         rows = torch.arange(N, device=env.device)
         st = env._read_state()
+        if self.fresh.any():
+            self._plan_clearing(st, self.fresh)
         k = self.k.clamp(max=env.num_objects - 1)
-        obj_id = env.order[rows, k]
+        obj_id = torch.where(self.clearing, self.blocker, env.order[rows, k])
         obj = st["obj_pos"][rows, obj_id]
         grasp_at = obj + quat_rotate(st["obj_quat"][rows, obj_id], self.grasp_offset[obj_id])  # where the pads close
-        slot = env._slots()[rows, k]
+        slot = torch.where(self.clearing[:, None], self.park, env._slots()[rows, k])
         kin = env.kinematics(st["q"], jacobian=True)
         grip, R, jac = kin["grip"], kin["hand_rot"], kin["jac"]
         up = torch.tensor([0.0, 0.0, 1.0], device=env.device)
@@ -156,10 +167,11 @@ class ScriptedStacker:
         nxt = torch.where((ph == self.LOWER) & ((near(0.005, 0.005) & slow) | (self.timer > 8)), self.RELEASE, nxt)
         nxt = torch.where((ph == self.RELEASE) & (fingers > 2 * env._h + 0.012), self.RETREAT, nxt)
         retreated = (ph == self.RETREAT) & (grip[:, 2] > obj[:, 2] + env._h + 0.025)
-        last = self.k + 1 >= env.active_objects
+        last = (self.k + 1 >= env.active_objects) & ~self.clearing
         nxt = torch.where(retreated & last, self.DONE, nxt)
         nxt = torch.where(retreated & ~last, self.APPROACH, nxt)
-        self.k = torch.where(retreated & ~last, self.k + 1, self.k)
+        self.k = torch.where(retreated & ~last & ~self.clearing, self.k + 1, self.k)
+        self.clearing &= ~retreated  # the base is clear: the tower's first object is next
         dropped = ((ph == self.LIFT) | (ph == self.CARRY) | (ph == self.LOWER)) & ((grasp_at - grip).norm(dim=1) > 0.05)
         nxt = torch.where(dropped, self.APPROACH, nxt)  # go back for it
         grasped = (nxt == self.LIFT) & (ph == self.CLOSE)
@@ -181,6 +193,28 @@ class ScriptedStacker:
         closed = (self.phase >= self.CLOSE) & (self.phase <= self.LOWER)
         finger_goal = torch.where(closed, 0.0, 0.04)[:, None].expand(N, 2)
         return self.joint_action(env, st["q"], jac, target - grip, 0.5 * rot_err, finger_goal)
+
+    def _plan_clearing(self, st: dict, fresh: torch.Tensor) -> None:
+        """At an episode's first step: whether another object stands on the first slot's footprint (cubes, two or
+        more active), and if so the free cell of the reset grid nearest to it (away from the goal and every
+        object) where it is set down."""
+        env, N, K = self.env, self.env.num_envs, self.env.num_objects
+        rows = torch.arange(N, device=env.device)
+        others = st["obj_pos"].gather(1, env.order[:, 1:, None].expand(N, K - 1, 3))  # [N, K-1, 3]
+        on_base = ((others[..., :2] - env.goal[:, None, :2]).abs() < 2 * env._h + self.CLEAR_BASE).all(-1)
+        blocked = on_base.any(1) & fresh & (env.active_objects > 1) & (env.shape == "cubes")
+        blocker = env.order[rows, 1 + on_base.float().argmax(1)]
+        cells = env._cells  # [25, 2]
+        free = ((cells[None] - env.goal[:, None, :2]).norm(dim=-1) > self.CLEAR_GOAL) & (
+            (cells[None, :, None] - st["obj_pos"][:, None, :, :2]).norm(dim=-1) > self.CLEAR_OBJECTS).all(-1)
+        gap = (cells[None] - st["obj_pos"][rows, blocker][:, None, :2]).norm(dim=-1)
+        cell = torch.where(free, gap, math.inf).argmin(1)
+        blocked &= free.any(1)
+        self.park = torch.where(blocked[:, None], torch.cat(
+            (cells[cell], torch.full((N, 1), TABLE_TOP + env._h, device=env.device)), 1), self.park)
+        self.blocker = torch.where(blocked, blocker, self.blocker)
+        self.clearing = torch.where(fresh, blocked, self.clearing)
+        self.fresh &= ~fresh
 
     @classmethod
     def joint_action(cls, env: StackEnv, q: torch.Tensor, jac: torch.Tensor, grip_error: torch.Tensor,
