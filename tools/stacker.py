@@ -57,7 +57,9 @@ class ScriptedStacker:
 
     A Cartesian P controller on the real grip point: joint targets = q + gain * J^+ (way point - grip),
     with the error capped so that the position drives (stiffness 400, damping 80) move at a bounded
-    speed; the fingers open or close. One phase tensor per env, no Python loop over environments.
+    speed; the fingers open or close. One phase tensor per env, no Python loop over environments. A cube
+    tower's base is cleared first: another object standing on (or beside) the first slot is carried to a free
+    cell of the reset grid before the tower's first object is picked.
     """
 
     APPROACH, CLOSE, LIFT, CARRY, LOWER, RELEASE, RETREAT, DONE = range(8)
@@ -199,10 +201,15 @@ class ScriptedStacker:
         more active), and if so the free cell of the reset grid nearest to it (away from the goal and every
         object) where it is set down."""
         env, N, K = self.env, self.env.num_envs, self.env.num_objects
+        fresh = fresh.clone()  # may be self.fresh, cleared here
+        self.clearing &= ~fresh
+        self.fresh &= ~fresh
+        if K < 2 or env.shape != "cubes":
+            return
         rows = torch.arange(N, device=env.device)
         others = st["obj_pos"].gather(1, env.order[:, 1:, None].expand(N, K - 1, 3))  # [N, K-1, 3]
         on_base = ((others[..., :2] - env.goal[:, None, :2]).abs() < 2 * env._h + self.CLEAR_BASE).all(-1)
-        blocked = on_base.any(1) & fresh & (env.active_objects > 1) & (env.shape == "cubes")
+        blocked = on_base.any(1) & fresh & (env.active_objects > 1)
         blocker = env.order[rows, 1 + on_base.float().argmax(1)]
         cells = env._cells  # [25, 2]
         free = ((cells[None] - env.goal[:, None, :2]).norm(dim=-1) > self.CLEAR_GOAL) & (
@@ -213,8 +220,7 @@ class ScriptedStacker:
         self.park = torch.where(blocked[:, None], torch.cat(
             (cells[cell], torch.full((N, 1), TABLE_TOP + env._h, device=env.device)), 1), self.park)
         self.blocker = torch.where(blocked, blocker, self.blocker)
-        self.clearing = torch.where(fresh, blocked, self.clearing)
-        self.fresh &= ~fresh
+        self.clearing |= blocked
 
     @classmethod
     def joint_action(cls, env: StackEnv, q: torch.Tensor, jac: torch.Tensor, grip_error: torch.Tensor,
