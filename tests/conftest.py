@@ -1,8 +1,11 @@
 """Shared pytest setup: the project's modules import from the repository root (the scripted stacker from tools/), torch uses one thread
 (the physics threads are MuJoCo's and the machine has two shared cores)."""
 
+import os
 import sys
 from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "egl")  # offscreen rendering on a headless machine, before anything imports mujoco
 
 import torch
 

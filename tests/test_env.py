@@ -917,6 +917,7 @@ POLICY = str(REPO / "checkpoints" / "cpu_permute_seed1.pt")
     (["ppo_stack.py", "--eval", __file__], "not a readable checkpoint"),
     (["ppo_stack.py", "--eval", POLICY, "--num-objects", "2"], "--num-objects 2: --eval"),
     (["ppo_stack.py", "--eval", POLICY, "--video", "clip.avi"], "--video clip.avi: must end in .mp4 or .gif"),
+    (["ppo_stack.py", "--eval", POLICY, "--video", str(REPO / "docs" / "cpu_e4_s1_policy.gif")], "exists; give a new"),
     (["ppo_stack.py", "--resume", POLICY], "policy-only export"),
     (["ppo_stack.py", "--plot", "/"], "--plot /: not a run directory"),
     (["ppo_stack.py", "--runs-dir", __file__], "is not a writable directory"),
@@ -928,6 +929,40 @@ def test_command_lines_give_one_line_errors(argv, message, tmp_path):
     lines = r.stderr.strip().splitlines()
     assert r.returncode != 0 and "Traceback" not in r.stderr and len(lines) == 1 and message in lines[0], r.stderr
     assert not any(tmp_path.iterdir())  # nothing written
+
+
+def test_an_episode_s_last_frame_is_drawn_from_its_final_observation():
+    """The demo's video ends each episode on its last state, which the environment has reset by the time step()
+    returns: drawn from the final observation, it is the frame the live state gives, pixel for pixel."""
+    import mujoco
+    from stacker import _frame_of
+    env = StackEnv(2, 3, seed=0)
+    env.reset()
+    for _ in range(20):
+        env.step(2 * torch.rand(2, 9, generator=torch.Generator().manual_seed(_)) - 1)
+    renderer = mujoco.Renderer(env.model, 96, 96)
+    live = env.render(0, "front", renderer=renderer)
+    assert np.array_equal(_frame_of(env, env._obs[0], renderer, mujoco.MjData(env.model)), live)
+    assert not np.array_equal(_frame_of(env, env._obs[1], renderer, mujoco.MjData(env.model)), live)  # env 1's
+
+
+def test_demo_runs_the_episodes_asked_for_and_films_env_0(tmp_path):
+    """`demo --episodes 3` runs 3 episodes (one environment each), and its video holds env 0's episode at the
+    control rate; a second run refuses to overwrite that video."""
+    video = tmp_path / "demo.mp4"
+    argv = [sys.executable, str(REPO / "stack_env.py"), "demo", "--episodes", "3", "--episode-length", "20",
+            "--video", str(video)]
+    r = subprocess.run(argv, capture_output=True, text=True, timeout=300, cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    assert "(0/3)" in r.stdout and "first 1 of the 3 episodes" in r.stdout, r.stdout
+    import imageio.v2 as imageio
+    reader = imageio.get_reader(video)
+    frames = sum(1 for _ in reader)
+    assert reader.get_meta_data()["fps"] == 60 and frames == 20, (reader.get_meta_data(), frames)  # steps 1-20 of 20
+    size = video.stat().st_size
+    r = subprocess.run(argv, capture_output=True, text=True, timeout=300, cwd=tmp_path)
+    assert r.returncode != 0 and "exists; give a new file name" in r.stderr and "Traceback" not in r.stderr, r.stderr
+    assert video.stat().st_size == size
 
 
 @pytest.mark.parametrize("rule, current_after_out_of_order, index_after_both", [

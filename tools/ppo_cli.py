@@ -148,6 +148,8 @@ def validate(args: Args) -> None:
         video = Path(args.video)
         if video.suffix.lower() not in (".mp4", ".gif") or not video.parent.resolve().is_dir():
             raise ValueError(f"--video {args.video}: must end in .mp4 or .gif, in a folder that exists")
+        if video.exists():
+            raise ValueError(f"--video {args.video}: exists; give a new file name (a run does not overwrite files)")
     if args.plot is not None and not (os.path.isdir(args.plot) and list(Path(args.plot).glob("events.out.tfevents*"))):
         raise ValueError(f"--plot {args.plot}: not a run directory (no TensorBoard events in it)")
 

@@ -238,6 +238,20 @@ def _yaw(quat: torch.Tensor) -> torch.Tensor:
     return torch.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
 
 
+def _frame_of(env: StackEnv, obs: torch.Tensor, renderer: "mujoco.Renderer", data: mujoco.MjData) -> np.ndarray:
+    """The front camera's frame of an observation's arm, objects and goal, posed in `data` (an episode's last
+    state: by the time step() returns, the environment has reset it)."""
+    obs = obs.cpu().double()
+    K = env.num_objects
+    data.qpos[env._q_adr.cpu().numpy()] = (env.q_low.cpu() + (obs[:9] + 1) / 2 * (env.q_high - env.q_low).cpu()).numpy()
+    objects = obs[21:21 + 13 * K].reshape(K, 13)  # docs/reference.md "Observation": position, quaternion, velocities
+    data.qpos[env._obj_q_adr.cpu().numpy()] = objects[:, :7].numpy()
+    data.mocap_pos[0] = obs[21 + 13 * K:24 + 13 * K].numpy()
+    mujoco.mj_forward(env.model, data)
+    renderer.update_scene(data, camera="front")
+    return renderer.render()
+
+
 def run_stacker(env: StackEnv, episodes: int, video: str | None = None, progress: bool = True,
                 label=None) -> dict:
     """Run the scripted stacker until `episodes` episodes have finished; success rate and lengths. With
@@ -252,6 +266,7 @@ def run_stacker(env: StackEnv, episodes: int, video: str | None = None, progress
     taken = torch.zeros(n, dtype=torch.long, device=env.device)
     successes, lengths, labels, frames = [], [], [], []
     renderer = mujoco.Renderer(env.model, 480, 480) if video else None
+    scratch, filmed = (mujoco.MjData(env.model) if video else None), 0
     while (taken < quota).any():
         before = label(env) if label is not None else None
         obs, reward, terminated, truncated, infos = env.step(stacker.act())
@@ -267,8 +282,10 @@ def run_stacker(env: StackEnv, episodes: int, video: str | None = None, progress
             stacker.reset(done)
             if progress:
                 print(f"episodes {len(successes)}/{episodes}  success {np.mean(successes):.2f}", end="\r")
-        if renderer is not None and taken[0] < min(int(quota[0]), 3):
-            frames.append(env.render(0, "front", renderer=renderer))
+        if renderer is not None and filmed < min(int(quota[0]), 3):  # env 0's first episodes, each to its last step
+            frames.append(_frame_of(env, infos["final_obs"][0], renderer, scratch) if done[0]
+                          else env.render(0, "front", renderer=renderer))
+            filmed += int(done[0])
     if progress:
         print()
     assert len(successes) == episodes
@@ -329,6 +346,8 @@ def _check_cli(args) -> None:
     video = getattr(args, "video", None)
     if video is not None and (Path(video).suffix.lower() != ".mp4" or not Path(video).parent.resolve().is_dir()):
         raise ValueError(f"--video {video}: must end in .mp4, in a folder that exists")
+    if video is not None and Path(video).exists():
+        raise ValueError(f"--video {video}: exists; give a new file name (a run does not overwrite files)")
 
 
 def demo(args: Demo) -> None:
