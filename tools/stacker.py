@@ -71,11 +71,11 @@ class ScriptedStacker:
     CARRY_Z = TABLE_TOP + 0.12  # carried object's centre clears the cubes on the table
     TOWER_RADIUS = 0.1  # m from the goal within which the pads may touch the tower (a piece's half-length + a finger)
     PAD_CLEARANCE = 0.025  # m of grip height over a top that clears it (the pads reach 1.25 cm below the grip)
+    CLEAR_BASE = 0.02  # m beyond the first slot's footprint (per axis) within which another object is in the way
+    CLEAR_GOAL, CLEAR_OBJECTS = 0.15, 0.1  # m: a cell that takes a cleared object, from the goal and from objects
     # Where the pads close on each tetromino, from its centroid in its own frame (units of its unit cube), the
     # fingers closing along the piece's y: on the long bar, clear of the foot (L) or the stem (T) that a pad
     # would land on at the centroid (pads 0.5 units wide, fingers open 1.06 units either side of the grip).
-    CLEAR_BASE = 0.02  # m beyond the first slot's footprint (per axis) within which another object is in the way
-    CLEAR_GOAL, CLEAR_OBJECTS = 0.15, 0.1  # m: a cell that takes a cleared object, from the goal and from objects
     TETROMINO_GRASP = {"L": (-0.25, -0.25), "T": (-1.0, -0.25), "I": (0.0, 0.0)}
 
     def __init__(self, env: StackEnv):
@@ -283,7 +283,8 @@ def run_stacker(env: StackEnv, episodes: int, video: str | None = None, progress
             if progress:
                 print(f"episodes {len(successes)}/{episodes}  success {np.mean(successes):.2f}", end="\r")
         if renderer is not None and filmed < min(int(quota[0]), 3):  # env 0's first episodes, each to its last step
-            frames.append(_frame_of(env, infos["final_obs"][0], renderer, scratch) if done[0]
+            last = done[0] and not env.pad_inactive  # (padded objects are not in the observation)
+            frames.append(_frame_of(env, infos["final_obs"][0], renderer, scratch) if last
                           else env.render(0, "front", renderer=renderer))
             filmed += int(done[0])
     if progress:
@@ -315,7 +316,7 @@ class Demo:
     """object shapes (the trainer's --shapes)"""
     seed: int = 0
     video: str | None = None
-    """write an mp4 (front camera, 60 fps, the control rate) of env 0's first episodes, up to 3"""
+    """write an mp4 (front camera, 60 fps, the control rate) of env 0's first episodes, up to 3, each to its last step"""
 
 
 @dataclass
