@@ -721,17 +721,19 @@ def _run_blocked_base(env, steps):
     return success, stacker
 
 
-def test_stacker_clears_an_object_standing_on_the_base_slot(monkeypatch):
-    """The release draws the goal independently of the objects' cells, so the tower's second cube may stand where
-    the first must go. The stacker first carries it to a free cell, then builds the tower; without that step
+@pytest.mark.parametrize("shape", ["cubes", "tetrominoes"])
+def test_stacker_clears_an_object_standing_on_the_base_slot(monkeypatch, shape):
+    """The release draws the goal independently of the objects' cells, so the tower's second object may stand
+    where the first must go. The stacker first carries it to a free cell, then builds the tower; without that step
     (the same scene, clearing switched off) no tower is built in the same time."""
-    env = StackEnv(4, 3, seed=0, episode_length=600)
+    env = StackEnv(4, 3, seed=0, episode_length=600, shape=shape)
     _blocked_base_scene(env)
     success, stacker = _run_blocked_base(env, 600)
     assert success.float().mean() >= 0.75, success.tolist()
 
     monkeypatch.setattr(ScriptedStacker, "CLEAR_BASE", -1.0)  # no object ever counts as in the way
-    env = StackEnv(4, 3, seed=0, episode_length=600)
+    monkeypatch.setattr(ScriptedStacker, "CLEAR_TETROMINO", -1.0)
+    env = StackEnv(4, 3, seed=0, episode_length=600, shape=shape)
     _blocked_base_scene(env)
     success, stacker = _run_blocked_base(env, 600)
     assert not stacker.clearing.any()

@@ -57,9 +57,9 @@ class ScriptedStacker:
 
     A Cartesian P controller on the real grip point: joint targets = q + gain * J^+ (way point - grip),
     with the error capped so that the position drives (stiffness 400, damping 80) move at a bounded
-    speed; the fingers open or close. One phase tensor per env, no Python loop over environments. A cube
-    tower's base is cleared first: another object standing on (or beside) the first slot is carried to a free
-    cell of the reset grid before the tower's first object is picked.
+    speed; the fingers open or close. One phase tensor per env, no Python loop over environments. A tower's
+    base is cleared first: another object standing on (or beside) the first slot is carried to a free cell of the
+    reset grid before the tower's first object is picked.
     """
 
     APPROACH, CLOSE, LIFT, CARRY, LOWER, RELEASE, RETREAT, DONE = range(8)
@@ -71,8 +71,10 @@ class ScriptedStacker:
     CARRY_Z = TABLE_TOP + 0.12  # carried object's centre clears the cubes on the table
     TOWER_RADIUS = 0.1  # m from the goal within which the pads may touch the tower (a piece's half-length + a finger)
     PAD_CLEARANCE = 0.025  # m of grip height over a top that clears it (the pads reach 1.25 cm below the grip)
-    CLEAR_BASE = 0.02  # m beyond the first slot's footprint (per axis) within which another object is in the way
-    CLEAR_GOAL, CLEAR_OBJECTS = 0.15, 0.1  # m: a cell that takes a cleared object, from the goal and from objects
+    CLEAR_BASE = 0.02  # m beyond the first slot's footprint (per axis) within which another cube is in the way
+    CLEAR_TETROMINO = 0.1  # m from the goal within which another tetromino's centroid is in the way
+    CLEAR_GOAL = 0.15  # m: a cell that takes a cleared object, from the goal ...
+    CLEAR_OBJECTS = {"cubes": 0.1, "tetrominoes": 0.15}  # ... and from every object
     # Where the pads close on each tetromino, from its centroid in its own frame (units of its unit cube), the
     # fingers closing along the piece's y: on the long bar, clear of the foot (L) or the stem (T) that a pad
     # would land on at the centroid (pads 0.5 units wide, fingers open 1.06 units either side of the grip).
@@ -89,8 +91,8 @@ class ScriptedStacker:
         grasp = [self.TETROMINO_GRASP[tetromino_of(i)] if env.shape == "tetrominoes" else (0.0, 0.0)
                  for i in range(env.num_objects)]
         self.grasp_offset = TETROMINO_UNIT * torch.tensor([(u, v, 0.0) for u, v in grasp], device=dev)  # [K, 3]
-        # Clearing the base: an object that is not the tower's first standing on the first slot (the release draws
-        # the goal independently of the objects' cells) is first carried to a free cell of the reset grid.
+        # Clearing the base: an object that is not the tower's first in the first slot's way (the release draws the
+        # goal independently of the objects' cells) is first carried to a free cell of the reset grid.
         self.fresh = torch.ones(env.num_envs, dtype=torch.bool, device=dev)  # an episode's first step is next
         self.clearing = torch.zeros_like(self.fresh)
         self.blocker = torch.zeros_like(self.phase)
@@ -197,23 +199,26 @@ class ScriptedStacker:
         return self.joint_action(env, st["q"], jac, target - grip, 0.5 * rot_err, finger_goal)
 
     def _plan_clearing(self, st: dict, fresh: torch.Tensor) -> None:
-        """At an episode's first step: whether another object stands on the first slot's footprint (cubes, two or
-        more active), and if so the free cell of the reset grid nearest to it (away from the goal and every
-        object) where it is set down."""
+        """At an episode's first step (two or more active): whether another object is in the first slot's way (a
+        cube on its footprint or within CLEAR_BASE of it, a tetromino's centroid within CLEAR_TETROMINO of the goal),
+        and if so the free cell of the reset grid nearest to it (away from the goal and every object) where it is
+        set down."""
         env, N, K = self.env, self.env.num_envs, self.env.num_objects
         fresh = fresh.clone()  # may be self.fresh, cleared here
         self.clearing &= ~fresh
         self.fresh &= ~fresh
-        if K < 2 or env.shape != "cubes":
+        if K < 2:
             return
         rows = torch.arange(N, device=env.device)
         others = st["obj_pos"].gather(1, env.order[:, 1:, None].expand(N, K - 1, 3))  # [N, K-1, 3]
-        on_base = ((others[..., :2] - env.goal[:, None, :2]).abs() < 2 * env._h + self.CLEAR_BASE).all(-1)
+        off_goal = others[..., :2] - env.goal[:, None, :2]
+        on_base = ((off_goal.abs() < 2 * env._h + self.CLEAR_BASE).all(-1) if env.shape == "cubes"
+                   else off_goal.norm(dim=-1) < self.CLEAR_TETROMINO)
         blocked = on_base.any(1) & fresh & (env.active_objects > 1)
         blocker = env.order[rows, 1 + on_base.float().argmax(1)]
         cells = env._cells  # [25, 2]
         free = ((cells[None] - env.goal[:, None, :2]).norm(dim=-1) > self.CLEAR_GOAL) & (
-            (cells[None, :, None] - st["obj_pos"][:, None, :, :2]).norm(dim=-1) > self.CLEAR_OBJECTS).all(-1)
+            (cells[None, :, None] - st["obj_pos"][:, None, :, :2]).norm(dim=-1) > self.CLEAR_OBJECTS[env.shape]).all(-1)
         gap = (cells[None] - st["obj_pos"][rows, blocker][:, None, :2]).norm(dim=-1)
         cell = torch.where(free, gap, math.inf).argmin(1)
         blocked &= free.any(1)
