@@ -1,12 +1,13 @@
 """Why does the scripted stacker fail? Runs it like `python stack_env.py demo` and sorts each failed episode,
 from the state one step before it ran out of time, into:
 
-  base blocked  an object that is not the tower's first stands on the first slot's footprint (the goal is drawn
-                independently of the objects' cells, as in the release)
+  base blocked  an object that is not the tower's first stands on the first slot's footprint (a tetromino: its
+                centroid within ScriptedStacker.CLEAR_TETROMINO of the goal; the goal is drawn independently of the
+                objects' cells, as in the release)
   tower fell    a sub-goal was achieved earlier in the episode and its object is no longer in place
   unfinished    neither: the tower was still being built (the controller's pace or a dropped object)
 
-    python tools/stacker_failures.py --episodes 100 --episode-length 600
+    python tools/stacker_failures.py --episodes 100 --episode-length 600 [--shapes tetrominoes]
 """
 
 from __future__ import annotations
@@ -15,12 +16,14 @@ import dataclasses
 import sys
 from pathlib import Path
 
+from typing import Literal
+
 import torch
 import tyro
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the environment beside this folder
 from stack_env import StackEnv  # noqa: E402
-from stacker import run_stacker  # noqa: E402
+from stacker import ScriptedStacker, run_stacker  # noqa: E402
 
 
 @dataclasses.dataclass
@@ -30,6 +33,7 @@ class Failures:
     num_objects: int = 3
     num_envs: int = 25
     seed: int = 0
+    shapes: Literal["cubes", "tetrominoes"] = "cubes"
 
 
 def blocked_and_fallen(env: StackEnv) -> tuple[torch.Tensor, torch.Tensor]:
@@ -40,7 +44,9 @@ def blocked_and_fallen(env: StackEnv) -> tuple[torch.Tensor, torch.Tensor]:
     ordered = st["obj_pos"].gather(1, env.order[..., None].expand(n, K, 3))
     slots = env._slots()
     placed = env._in_slot((ordered - slots).abs(), slots[..., 2], ordered[..., 2])  # the success check
-    on_base = ((ordered[:, 1:, :2] - env.goal[:, None, :2]).abs() < 2 * env._h).all(-1)
+    off_goal = ordered[:, 1:, :2] - env.goal[:, None, :2]
+    on_base = ((off_goal.abs() < 2 * env._h).all(-1) if env.shape == "cubes"
+               else off_goal.norm(dim=-1) < ScriptedStacker.CLEAR_TETROMINO)
     standing = ordered[:, 1:, 2] < slots[:, :1, 2] + env._h  # on the table, not on the tower
     return (on_base & standing).any(1), (env.ever_placed & ~placed).any(1)
 
@@ -50,7 +56,7 @@ def main(c: Failures) -> None:
         if getattr(c, name) < 1:
             raise SystemExit(f"--{name.replace('_', '-')} {getattr(c, name)}: must be >= 1")
     env = StackEnv(min(c.num_envs, c.episodes), c.num_objects, c.seed, episode_length=c.episode_length,
-                   order="permute")  # as `python stack_env.py demo`
+                   order="permute", shape=c.shapes)  # as `python stack_env.py demo`
 
     def label(env):  # one step before the episode may run out of time: 2 base blocked, 1 tower fell, 0 neither
         blocked, fell = blocked_and_fallen(env)
@@ -60,7 +66,7 @@ def main(c: Failures) -> None:
     kinds = {"success": 0, "base blocked": 0, "tower fell": 0, "unfinished": 0}
     for success, k in zip(r["episode_successes"], r["labels"]):
         kinds["success" if success else ("unfinished", "tower fell", "base blocked")[k]] += 1
-    print(f"scripted stacker, {c.num_objects} objects, {c.episode_length} steps, {c.episodes} episodes (seed {c.seed}):")
+    print(f"scripted stacker, {c.num_objects} {c.shapes}, {c.episode_length} steps, {c.episodes} episodes (seed {c.seed}):")
     for kind, k in kinds.items():
         print(f"  {kind:13s} {k:4d}  ({k / c.episodes:.2f})")
 
