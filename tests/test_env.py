@@ -908,6 +908,7 @@ POLICY = str(REPO / "checkpoints" / "cpu_permute_seed1.pt")
 
 @pytest.mark.parametrize("argv, message", [
     (["stack_env.py", "demo", "--episodes", "0"], "--episodes 0: must be >= 1"),
+    (["stack_env.py", "demo", "--active-objects", "4"], "--active-objects 4: must be from 1 to --num-objects (3)"),
     (["stack_env.py", "bench", "--steps", "0"], "--steps 0: must be >= 1"),
     (["stack_env.py", "demo", "--video", "/no/such/dir/a.mp4"], "--video /no/such/dir/a.mp4: must end in .mp4"),
     (["maze_toy.py", "train", "--horizon", "0"], "--horizon must be >= 1"),

@@ -2,7 +2,7 @@
 interface, the proof that the world of stack_env.py is solvable and that its success detection is right;
 and the environment's command line:
 
-    python stack_env.py demo --episodes 100 [--num-objects 3] [--episode-length 400] [--video stack.mp4]
+    python stack_env.py demo --episodes 100 [--num-objects 3] [--active-objects S] [--episode-length 400] [--video stack.mp4]
     python stack_env.py bench [--num-envs 64 256 1024]      # env steps/s against the bare physics rate
 
 (`python tools/stacker.py demo|bench` is the same.) The tests and the tools import ScriptedStacker and
@@ -319,6 +319,8 @@ class Demo:
     could any controller be here?")"""
     shapes: Literal["cubes", "tetrominoes"] = "cubes"
     """object shapes (the trainer's --shapes)"""
+    active_objects: int | None = None
+    """the stage S: how many of the objects are active (default: all); with 1, the goal may be in the air"""
     seed: int = 0
     video: str | None = None
     """write an mp4 (front camera, 60 fps, the control rate) of env 0's first episodes, up to 3, each to its last step"""
@@ -349,6 +351,9 @@ def _check_cli(args) -> None:
         values = value if isinstance(value, tuple) else (value,)
         if not values or min(values) < 1:
             raise ValueError(f"--{name.replace('_', '-')} {value}: must be >= 1")
+    active, objects = getattr(args, "active_objects", None), getattr(args, "num_objects", None)
+    if active is not None and not 1 <= active <= objects:
+        raise ValueError(f"--active-objects {active}: must be from 1 to --num-objects ({objects})")
     video = getattr(args, "video", None)
     if video is not None and (Path(video).suffix.lower() != ".mp4" or not Path(video).parent.resolve().is_dir()):
         raise ValueError(f"--video {video}: must end in .mp4, in a folder that exists")
@@ -359,6 +364,8 @@ def _check_cli(args) -> None:
 def demo(args: Demo) -> None:
     env = StackEnv(min(args.num_envs, args.episodes), args.num_objects, args.seed, shape=args.shapes,
                    episode_length=args.episode_length, order="permute")
+    if args.active_objects is not None:
+        env.set_active_objects(args.active_objects)  # from the first reset on
     r = run_stacker(env, args.episodes, video=args.video)
     if args.video:
         shown = min(3, -(-args.episodes // env.num_envs))  # env 0's quota, at most 3
