@@ -93,23 +93,23 @@ class ScriptedStacker:
         self.grasp_offset = TETROMINO_UNIT * torch.tensor([(u, v, 0.0) for u, v in grasp], device=dev)  # [K, 3]
         # Clearing the base: an object that is not the tower's first in the first slot's way (the release draws the
         # goal independently of the objects' cells) is first carried to a free cell of the reset grid.
-        self.fresh = torch.ones(env.num_envs, dtype=torch.bool, device=dev)  # an episode's first step is next
-        self.clearing = torch.zeros_like(self.fresh)
+        self.clearing = torch.zeros(env.num_envs, dtype=torch.bool, device=dev)
         self.blocker = torch.zeros_like(self.phase)
         self.park = torch.zeros(env.num_envs, 3, device=dev)
+        self.reset()  # the env's current episodes start now
 
     def reset(self, done: torch.Tensor | None = None) -> None:
+        """Start over in the envs whose episodes `done` marks (all by default): the env has reset them already."""
         mask = torch.ones_like(self.phase, dtype=torch.bool) if done is None else done
         for x in (self.phase, self.k, self.timer):
             x[mask] = 0
-        self.fresh |= mask
+        if mask.any():
+            self._plan_clearing(self.env._read_state(), mask)
 
     def act(self) -> torch.Tensor:
         env, N = self.env, self.env.num_envs
         rows = torch.arange(N, device=env.device)
         st = env._read_state()
-        if self.fresh.any():
-            self._plan_clearing(st, self.fresh)
         k = self.k.clamp(max=env.num_objects - 1)
         obj_id = torch.where(self.clearing, self.blocker, env.order[rows, k])
         obj = st["obj_pos"][rows, obj_id]
@@ -199,21 +199,16 @@ class ScriptedStacker:
         return self.joint_action(env, st["q"], jac, target - grip, 0.5 * rot_err, finger_goal)
 
     def _plan_clearing(self, st: dict, fresh: torch.Tensor) -> None:
-        """At an episode's first step (two or more active): whether another object is in the first slot's way (a
-        cube on its footprint or within CLEAR_BASE of it, a tetromino's centroid within CLEAR_TETROMINO of the goal),
-        and if so the free cell of the reset grid nearest to it (away from the goal and every object) where it is
-        set down."""
+        """At the first step of the `fresh` envs' episodes (two or more active): whether another object is in the
+        first slot's way (in_base_way, with CLEAR_BASE), and if so the free cell of the reset grid nearest to it
+        (away from the goal and every object) where it is set down."""
         env, N, K = self.env, self.env.num_envs, self.env.num_objects
-        fresh = fresh.clone()  # may be self.fresh, cleared here
         self.clearing &= ~fresh
-        self.fresh &= ~fresh
         if K < 2:
             return
         rows = torch.arange(N, device=env.device)
         others = st["obj_pos"].gather(1, env.order[:, 1:, None].expand(N, K - 1, 3))  # [N, K-1, 3]
-        off_goal = others[..., :2] - env.goal[:, None, :2]
-        on_base = ((off_goal.abs() < 2 * env._h + self.CLEAR_BASE).all(-1) if env.shape == "cubes"
-                   else off_goal.norm(dim=-1) < self.CLEAR_TETROMINO)
+        on_base = in_base_way(env, others[..., :2], self.CLEAR_BASE)
         blocked = on_base.any(1) & fresh & (env.active_objects > 1)
         blocker = env.order[rows, 1 + on_base.float().argmax(1)]
         cells = env._cells  # [25, 2]
@@ -236,6 +231,15 @@ class ScriptedStacker:
         dq = damped_least_squares(jac, cls.GAIN * torch.cat((err, rot_error), 1))
         q_goal = torch.cat((q[:, :7] + dq, finger_goal), 1)
         return ((q_goal - env.targets) / (env._speed * CONTROL_DT * ACTION_SCALE)).clamp(-1.0, 1.0)
+
+
+def in_base_way(env: StackEnv, xy: torch.Tensor, cube_margin: float) -> torch.Tensor:
+    """Objects at `xy` [N, M, 2] in the way of the first slot: a cube on its footprint or within `cube_margin` of it
+    (per axis), a tetromino with its centroid within ScriptedStacker.CLEAR_TETROMINO of the goal. [N, M] bool."""
+    off_goal = xy - env.goal[:, None, :2]
+    if env.shape == "cubes":
+        return (off_goal.abs() < 2 * env._h + cube_margin).all(-1)
+    return off_goal.norm(dim=-1) < ScriptedStacker.CLEAR_TETROMINO
 
 
 def _yaw(quat: torch.Tensor) -> torch.Tensor:

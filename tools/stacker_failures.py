@@ -23,7 +23,7 @@ import tyro
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the environment beside this folder
 from stack_env import StackEnv  # noqa: E402
-from stacker import ScriptedStacker, run_stacker  # noqa: E402
+from stacker import in_base_way, run_stacker  # noqa: E402
 
 
 @dataclasses.dataclass
@@ -44,9 +44,7 @@ def blocked_and_fallen(env: StackEnv) -> tuple[torch.Tensor, torch.Tensor]:
     ordered = st["obj_pos"].gather(1, env.order[..., None].expand(n, K, 3))
     slots = env._slots()
     placed = env._in_slot((ordered - slots).abs(), slots[..., 2], ordered[..., 2])  # the success check
-    off_goal = ordered[:, 1:, :2] - env.goal[:, None, :2]
-    on_base = ((off_goal.abs() < 2 * env._h).all(-1) if env.shape == "cubes"
-               else off_goal.norm(dim=-1) < ScriptedStacker.CLEAR_TETROMINO)
+    on_base = in_base_way(env, ordered[:, 1:, :2], cube_margin=0.0)  # a cube on the footprint itself
     standing = ordered[:, 1:, 2] < slots[:, :1, 2] + env._h  # on the table, not on the tower
     return (on_base & standing).any(1), (env.ever_placed & ~placed).any(1)
 
