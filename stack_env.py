@@ -171,9 +171,11 @@ class CpuPhysics:
         self._refresh()
 
     def _refresh(self):
-        # One float32 copy of the state per step; the float64 rows stay MuJoCo's.
+        # One float32 copy of the state per step; the float64 rows stay MuJoCo's. The sims' warning counters, which
+        # a step compares against, are read here too.
         self.qpos = torch.from_numpy(self._qpos.astype(np.float32))
         self.qvel = torch.from_numpy(self._qvel.astype(np.float32))
+        self._warnings = self.batch.warning[..., 1].sum(1)
 
     def reset(self, env_ids: torch.Tensor, qpos: torch.Tensor, qvel: torch.Tensor, ctrl: torch.Tensor) -> None:
         ids = env_ids.cpu().numpy()
@@ -188,20 +190,24 @@ class CpuPhysics:
         # MuJoCo 4.1 segfaults stepping a state that holds NaN or inf. A state written from outside is checked
         # here (one that holds one is parked at the rest pose and flagged); within the call, rollout stops a sim
         # as soon as its warning counters rise (a diverging step warns; normal steps do not), flagged too.
-        failed = ~(np.isfinite(self._qpos).all(1) & np.isfinite(self._qvel).all(1))
+        # A row's sum is NaN or inf when any of its entries is: one pass over each row.
+        failed = ~np.isfinite(self._qpos.sum(1) + self._qvel.sum(1))
         if failed.any():
             self.batch.reset(np.flatnonzero(failed), stage=mujoco.mjtStage.mjSTAGE_NONE)
-        warnings = self.batch.warning[..., 1].sum(1)
+            self._warnings = self.batch.warning[..., 1].sum(1)
         try:
             self.batch.rollout(self.substeps, record=())  # bare steps: the environment computes poses from qpos
         except mujoco.batch.SimulationError as e:  # those sims kept their state; flag them
             failed[np.asarray(e.ids)] = True
-        failed |= self.batch.warning[..., 1].sum(1) != warnings
-        self._refresh()
-        # The scene disables MuJoCo's own auto-reset, so a diverged env keeps its state and shows here.
-        # One comparison catches NaN (compares false), inf and absurd speeds alike.
-        ok = (self.qvel.abs().amax(1) <= MAX_QVEL) & (self.qpos.abs().amax(1) < math.inf)
-        return ~ok | torch.from_numpy(failed)
+        warnings = self.batch.warning[..., 1].sum(1)
+        failed |= warnings != self._warnings
+        self._warnings = warnings
+        qpos, qvel = self._qpos.astype(np.float32), self._qvel.astype(np.float32)
+        # The scene disables MuJoCo's own auto-reset, so a diverged env keeps its state and shows here. One
+        # comparison catches NaN (compares false) and absurd speeds alike; a position row's sum, NaN and inf.
+        failed |= ~((np.abs(qvel).max(1) <= MAX_QVEL) & np.isfinite(qpos.sum(1)))
+        self.qpos, self.qvel = torch.from_numpy(qpos), torch.from_numpy(qvel)
+        return torch.from_numpy(failed)
 
     def raw_step(self, nstep: int, ctrl: torch.Tensor | None = None) -> None:
         """Bare physics stepping (holding `ctrl`), nothing else: the benchmark's reference rate."""
@@ -275,6 +281,12 @@ def mat_to_quat(R: torch.Tensor) -> torch.Tensor:
     return q * torch.where(q[..., :1] < 0, -1.0, 1.0)
 
 
+def _matmul(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """a @ b for a small constant b; compiled, as products and sums that fuse with the ops around them (a matmul
+    would be a library call of its own, 10 us each at 256 envs)."""
+    return (a[..., :, :, None] * b).sum(-2) if torch.compiler.is_compiling() else a @ b
+
+
 class PandaKinematics:
     """Forward kinematics of the Panda in torch, from the MjModel's body frames: hand (link7) pose, finger
     midpoint, grip point (the pads' centre) and its Jacobian. Reading poses from qpos with this lets the physics
@@ -303,16 +315,16 @@ class PandaKinematics:
         M, frames = self.first.expand(q.shape[0], 3, 4), []
         for k in range(7):
             if k:
-                M = T @ self.links[k - 1]  # the body frame, then its joint
+                M = _matmul(T, self.links[k - 1])  # the body frame, then its joint
             x, y = M[..., 0], M[..., 1]
             T = torch.stack((c[:, k] * x + s[:, k] * y, c[:, k] * y - s[:, k] * x, M[..., 2], M[..., 3]), -1)
             frames.append(T)  # joint k's axis is this frame's z, through its origin
         out = {"link7_pos": T[..., 3], "link7_rot": T[..., :3]}
-        hand = T @ self.hand
+        hand = _matmul(T, self.hand)
         # Fingers slide along the hand's y, the right one mirrored (rotated 180 degrees about z).
         mid = self.finger_base + torch.stack((0 * q[:, 7], 0.5 * (q[:, 7] - q[:, 8]), 0 * q[:, 7]), -1)
         out["finger_mid"] = hand[..., 3] + (hand[..., :3] * mid[:, None, :]).sum(-1)
-        out["grip"] = (hand @ self.grip_offset)[..., 0]
+        out["grip"] = _matmul(hand, self.grip_offset)[..., 0]
         if jacobian:
             F = torch.stack(frames, 1)  # [N, 7, 3, 4]
             z, o = F[..., 2].transpose(1, 2), F[..., 3].transpose(1, 2)  # [N, 3, 7]
@@ -511,11 +523,19 @@ class StackEnv:
     def _observe_now(self) -> torch.Tensor:
         return self._observe(self._read_state())
 
+    def _act(self, a: torch.Tensor) -> tuple:
+        """The action, cleaned (a NaN action is zeroed, and counted in infos), moves the joint targets."""
+        bad_actions = ~torch.isfinite(a).all(1)
+        a = torch.nan_to_num(a, nan=0.0, posinf=1.0, neginf=-1.0).clamp(-1.0, 1.0)
+        targets = torch.minimum(torch.maximum(self.targets + self._speed * CONTROL_DT * ACTION_SCALE * a, self.q_low),
+                                self.q_high)
+        return a, targets, bad_actions.sum()
+
     def _measure(self, action: torch.Tensor, unstable: torch.Tensor) -> tuple:
-        """After a physics step: the reward terms, success and observation, and what the episode statistics read
-        (the hand's distance to the current object and its lift); sub-goals and episode sums are booked. A diverged
-        simulation's step is dropped (zero reward, the last good observation): the env restarts, and the step
-        counts as a truncation so the trainer bootstraps rather than learns a crash."""
+        """After a physics step: the reward terms, success and observation, the step's end of episode and what the
+        episode statistics read (the hand's distance to the current object and its lift); sub-goals and episode
+        sums are booked. A diverged simulation's step is dropped (zero reward, the last good observation): the env
+        restarts, and the step counts as a truncation so the trainer bootstraps rather than learns a crash."""
         st = self._read_state()
         term_matrix, new_sub_goals, success = self.compute_reward(st, action)
         obs = self._observe(st)
@@ -527,9 +547,14 @@ class StackEnv:
         self.ever_placed |= new_sub_goals & ok[:, None]
         self._episode_return += reward
         self._episode_terms += term_matrix
+        self.t += 1
+        terminated = success & ok
+        truncated = ~terminated & ((self.t >= self.episode_length) | unstable)
         current = self._current_object(st)
-        return (obs, reward, term_matrix, success & ok, unstable, (st["ee"] - current).norm(dim=-1),
-                current[:, 2] - (TABLE_TOP + self._h))
+        episode = {"r": self._episode_return.clone(), "l": self.t.float(), "success": terminated.float(),
+                   "stage": self.active_objects.float(), "ee_to_object": (st["ee"] - current).norm(dim=-1),
+                   "object_lift": current[:, 2] - (TABLE_TOP + self._h)}
+        return obs, reward, term_matrix, terminated, truncated, unstable.sum(), episode, self._episode_terms.clone()
 
     # -- the reward: every term of the paper's Table "Reward function set", named, gated or absolute ----
     def compute_reward(self, st: dict, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -645,22 +670,14 @@ class StackEnv:
         a = torch.as_tensor(actions, dtype=torch.float32, device=self.device)
         if a.shape != (self.num_envs, 9):
             raise ValueError(f"actions have shape {tuple(a.shape)}; expected ({self.num_envs}, 9)")
-        bad_actions = ~torch.isfinite(a).all(1)  # a NaN action is zeroed, and counted in infos
-        a = torch.nan_to_num(a, nan=0.0, posinf=1.0, neginf=-1.0).clamp(-1.0, 1.0)
-        self.targets = torch.minimum(torch.maximum(self.targets + self._speed * CONTROL_DT * ACTION_SCALE * a,
-                                                   self.q_low), self.q_high)
+        a, self.targets, bad_actions = self._act(a)
         unstable = self.physics.step(self.targets)
-        self.t += 1
-        obs, reward, term_matrix, success, unstable, ee_to_object, object_lift = self._measure(a, unstable)
-        terminated = success
-        truncated = ~terminated & ((self.t >= self.episode_length) | unstable)
+        obs, reward, term_matrix, terminated, truncated, sim_resets, episode, terms = self._measure(a, unstable)
+        episode.update(zip((f"reward/{k}" for k in self.reward_scales), terms.unbind(1)))
         done = terminated | truncated
-        episode = {"r": self._episode_return.clone(), "l": self.t.float(), "success": success.float(),
-                   "stage": self.active_objects.float(), "ee_to_object": ee_to_object, "object_lift": object_lift}
-        episode.update(zip((f"reward/{k}" for k in self.reward_scales), self._episode_terms.clone().unbind(1)))
-        infos = {"_final_obs": done, "episode": episode, "_episode": done, "sim_resets": int(unstable.sum()),
-                 "reward_terms": dict(zip(self.reward_scales, term_matrix.unbind(1)))}
-        infos.update(final_obs=obs, nan_actions=int(bad_actions.sum()))
+        infos = {"_final_obs": done, "episode": episode, "_episode": done, "sim_resets": int(sim_resets),
+                 "reward_terms": dict(zip(self.reward_scales, term_matrix.unbind(1))), "final_obs": obs,
+                 "nan_actions": int(bad_actions)}
         done_ids = done.nonzero().squeeze(1)
         if len(done_ids):
             self._reset_envs(done_ids)
