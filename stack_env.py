@@ -524,7 +524,7 @@ class StackEnv:
         return self._observe(self._read_state())
 
     def _act(self, a: torch.Tensor) -> tuple:
-        """The action, cleaned (a NaN action is zeroed, and counted in infos), moves the joint targets."""
+        """The action, cleaned (a NaN action is zeroed, and counted in infos), and the joint targets it moves to."""
         bad_actions = ~torch.isfinite(a).all(1)
         a = torch.nan_to_num(a, nan=0.0, posinf=1.0, neginf=-1.0).clamp(-1.0, 1.0)
         targets = torch.minimum(torch.maximum(self.targets + self._speed * CONTROL_DT * ACTION_SCALE * a, self.q_low),
