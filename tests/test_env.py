@@ -594,6 +594,9 @@ def test_set_active_objects_takes_effect_at_the_next_reset():
 def _inject(env, how, i):
     if how == "qvel":
         env.physics._qvel[i, 3] = np.nan
+    elif how == "inf":  # infinities of both signs in one row: its sum is NaN, each part's inf
+        env.physics._qpos[i, obj_adr(env.model, 0)] = np.inf
+        env.physics._qvel[i, 0], env.physics._qvel[i, 5] = -np.inf, np.inf
     elif how == "diverge":  # finite but absurd speeds: the state turns NaN within the control step's substeps
         env.physics._qvel[i] = 1e8 * np.linspace(-0.5, 0.5, env.model.nv)
     else:  # NaN position of an object, written through the physics seam
@@ -624,6 +627,10 @@ def _check_recovery(how, steps_before):
 
 def test_nan_mid_episode_resets_only_that_env():
     _check_recovery("qvel", steps_before=3)
+
+
+def test_an_infinite_state_is_flagged_and_restarted():
+    _check_recovery("inf", steps_before=3)
 
 
 @pytest.mark.parametrize("how", ["qvel", "qpos"])
