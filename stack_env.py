@@ -187,10 +187,10 @@ class CpuPhysics:
 
     def step(self, ctrl: torch.Tensor) -> torch.Tensor:
         self._ctrl[:] = ctrl.cpu().numpy()
-        # MuJoCo 4.1 segfaults stepping a state that holds NaN or inf. A state written from outside is checked
-        # here (one that holds one is parked at the rest pose and flagged); within the call, rollout stops a sim
-        # as soon as its warning counters rise (a diverging step warns; normal steps do not), flagged too.
-        # A row's sum is NaN or inf when any of its entries is: one pass over each row.
+        # MuJoCo 4.1 can crash stepping a state that holds NaN or inf (Batch.step does). A state written from
+        # outside is checked here (one that holds one is parked at the rest pose and flagged); within the call,
+        # rollout stops a sim as soon as its warning counters rise (a diverging step warns; normal steps do not),
+        # flagged too. A row's sum is NaN or inf when any of its entries is: one pass over each row.
         failed = ~np.isfinite(self._qpos.sum(1) + self._qvel.sum(1))
         if failed.any():
             self.batch.reset(np.flatnonzero(failed), stage=mujoco.mjtStage.mjSTAGE_NONE)
