@@ -171,8 +171,8 @@ class CpuPhysics:
         self._refresh()
 
     def _refresh(self):
-        # One float32 copy of the state per step; the float64 rows stay MuJoCo's. The sims' warning counters, which
-        # a step compares against, are read here too.
+        # One float32 copy of the state per step; the float64 rows stay MuJoCo's. The sims' warning counters are the
+        # baseline the next step compares against.
         self.qpos = torch.from_numpy(self._qpos.astype(np.float32))
         self.qvel = torch.from_numpy(self._qvel.astype(np.float32))
         self._warnings = self.batch.warning[..., 1].sum(1)
@@ -194,19 +194,17 @@ class CpuPhysics:
         failed = ~np.isfinite(self._qpos.sum(1) + self._qvel.sum(1))
         if failed.any():
             self.batch.reset(np.flatnonzero(failed), stage=mujoco.mjtStage.mjSTAGE_NONE)
-            self._warnings = self.batch.warning[..., 1].sum(1)
+            self._refresh()
+        warnings = self._warnings
         try:
             self.batch.rollout(self.substeps, record=())  # bare steps: the environment computes poses from qpos
         except mujoco.batch.SimulationError as e:  # those sims kept their state; flag them
             failed[np.asarray(e.ids)] = True
-        warnings = self.batch.warning[..., 1].sum(1)
-        failed |= warnings != self._warnings
-        self._warnings = warnings
-        qpos, qvel = self._qpos.astype(np.float32), self._qvel.astype(np.float32)
+        self._refresh()
+        failed |= self._warnings != warnings
         # The scene disables MuJoCo's own auto-reset, so a diverged env keeps its state and shows here. One
         # comparison catches NaN (compares false) and absurd speeds alike; a position row's sum, NaN and inf.
-        failed |= ~((np.abs(qvel).max(1) <= MAX_QVEL) & np.isfinite(qpos.sum(1)))
-        self.qpos, self.qvel = torch.from_numpy(qpos), torch.from_numpy(qvel)
+        failed |= ~((np.abs(self.qvel.numpy()).max(1) <= MAX_QVEL) & np.isfinite(self.qpos.numpy().sum(1)))
         return torch.from_numpy(failed)
 
     def raw_step(self, nstep: int, ctrl: torch.Tensor | None = None) -> None:
