@@ -1092,6 +1092,29 @@ def test_pace_floor_inverse_kinematics_and_push_table():
     assert np.allclose(got, [0.0, 2.0, 4.0, 5.5]), got
 
 
+def test_pace_floor_clears_a_cube_standing_on_the_first_slot():
+    """tools/pace_floor.py with the base cleared: a cube whose footprint overlaps the first slot's is picked and
+    slid by the shortest one-axis move that ends the overlap; where none overlaps the floor is unchanged."""
+    import pace_floor as tool  # tools/ is on the path (conftest.py)
+    env = StackEnv(3, 3, seed=0, active_objects=3)
+    env.reset()
+    pos = env._read_state()["obj_pos"]
+    second = pos[0, env.order[0, 1]]  # env 0: the tower's second cube stands 2 cm / 1 cm off the goal
+    env.goal[0, :2] = second[:2] - torch.tensor([0.02, -0.01])
+    env.goal[1, :2] = pos[1, env.order[1, 0], :2]  # env 1: the goal under the tower's own first cube
+    env.goal[2, :2] = pos[2, env.order[2, 2], :2] + torch.tensor([0.0, 0.0605])  # env 2: just clear
+    blocked, (pick, place) = tool.clearing_points(env, 3)
+    assert blocked.tolist() == [True, False, False]
+    assert torch.allclose(pick[0, :2], second[:2]) and torch.isclose(pick[0, 2], second[2] + tool.GRASP_ABOVE)
+    slide = place[0] - pick[0]
+    assert torch.allclose(slide, torch.tensor([2 * env._h - 0.02, 0.0, 0.0]), atol=1e-6), slide  # x: farther out
+    first = tool.way_points(env, 3)[0]
+    assert torch.equal(pick[1:], first[1:]) and torch.equal(place[1:], first[1:])
+    plain, _ = tool.joint_floors(env, 3)
+    cleared, _ = tool.joint_floors(env, 3, clear_base=True)
+    assert cleared[0] >= plain[0] + tool.CLOSE_STEPS + tool.OPEN_STEPS + 1 and np.array_equal(cleared[1:], plain[1:])
+
+
 def test_the_compiled_environment_steps_as_the_eager_one():
     """StackEnv(compile=True) runs the same per-step torch code through torch.compile: driven by the scripted
     stacker's actions (reaches, pinches, lifts, successes, resets), the two give the same episodes."""

@@ -16,11 +16,15 @@ to the next object, ...), plus one step to close the fingers and one to open the
          then the same backwards until the grip stops; a move of D metres costs the fewest push + braking
          steps that cover it, with a cruise at the speed reached in between (medians over directions).
 Both leave out everything a real controller also needs (lifting clear of the other cubes, aligning the
-fingers, settling before a release), so they are floors, not a pace.
+fingers, settling before a release), so they are floors, not a pace. Where another cube's footprint overlaps
+the first slot's (the release draws the goal independently of the cubes' cells), the tower cannot start
+until that cube is moved: the floors with the base cleared add the cheapest such move first (grip to that
+cube, close, the shortest slide that ends the overlap, open), then go on as before.
 """
 
 from __future__ import annotations
 
+import math
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -117,15 +121,43 @@ def way_points(env: StackEnv, objects: int) -> list[torch.Tensor]:
     return points
 
 
-def joint_floors(env: StackEnv, objects: int) -> tuple[np.ndarray, float]:
-    """The joint floor of each environment's first episode, and the largest inverse-kinematics error (m)."""
+def clearing_points(env: StackEnv, objects: int) -> tuple[np.ndarray, list[torch.Tensor]]:
+    """Which environments have another cube on the first slot's footprint (the footprints overlap: both centres
+    within a cube's width on each axis), and the grip way points that move it off: [that cube, where the
+    shortest slide along one axis ends the overlap], each at GRASP_ABOVE over the centre (the nearest such cube
+    where there are two). Where none is in the way the points are the first object's, a move of zero."""
+    st = env._read_state()
+    N, K = env.num_envs, env.num_objects
+    others = st["obj_pos"].gather(1, env.order[:, 1:, None].expand(N, K - 1, 3))  # [N, K-1, 3]
+    off = others[..., :2] - env.goal[:, None, :2]
+    width = 2 * env._h
+    overlap = (off.abs() < width).all(-1) & (objects > 1)
+    j = torch.where(overlap, off.abs().amax(-1), math.inf).argmin(1)
+    rows = torch.arange(N)
+    blocker, o = others[rows, j], off[rows, j]
+    axis = o.abs().argmax(1)  # slide along the axis it is already farther out on
+    slide = torch.zeros(N, 3)
+    slide[rows, axis] = torch.where(o[rows, axis] < 0, -1.0, 1.0) * (width - o[rows, axis].abs())
+    blocked = overlap.any(1)
+    up = torch.tensor([0.0, 0.0, GRASP_ABOVE])
+    first = way_points(env, objects)[0]
+    pick = torch.where(blocked[:, None], blocker + up, first)
+    return blocked.numpy(), [pick, torch.where(blocked[:, None], pick + slide, first)]
+
+
+def joint_floors(env: StackEnv, objects: int, clear_base: bool = False) -> tuple[np.ndarray, float]:
+    """The joint floor of each environment's first episode, and the largest inverse-kinematics error (m);
+    with `clear_base`, a cube in the first slot's way is moved off first (clearing_points)."""
     table = drive_table()
     q_prev = env._read_state()["q"][:, :7]
     floor, worst = np.zeros(env.num_envs), 0.0
-    for i, point in enumerate(way_points(env, objects)):
+    blocked, extra = clearing_points(env, objects) if clear_base else (np.zeros(env.num_envs, bool), [])
+    for i, point in enumerate(extra + way_points(env, objects)):
         q, err = inverse_kinematics(env, point)
         worst = max(worst, float(err.max()))
-        floor += joint_move_steps((q - q_prev).numpy(), table) + finger_steps(i, objects)
+        fingers = blocked * CLOSE_STEPS if i == 0 and extra else blocked * OPEN_STEPS if i == 1 and extra else \
+            finger_steps(i - len(extra), objects)
+        floor += joint_move_steps((q - q_prev).numpy(), table) + fingers
         q_prev = q
     return floor, worst
 
@@ -188,12 +220,15 @@ def move_steps(distance: np.ndarray, table: dict[str, np.ndarray]) -> np.ndarray
     return np.where(d[:, 0] <= 0, 0.0, (steps + cruise).min(1))
 
 
-def push_floors(env: StackEnv, objects: int, table: dict[str, np.ndarray]) -> np.ndarray:
-    """The push floor of each environment's first episode (as reset)."""
+def push_floors(env: StackEnv, objects: int, table: dict[str, np.ndarray], clear_base: bool = False) -> np.ndarray:
+    """The push floor of each environment's first episode (as reset); `clear_base` as in joint_floors."""
     at = env.kinematics(env._read_state()["q"])["grip"]
     floor = np.zeros(env.num_envs)
-    for i, point in enumerate(way_points(env, objects)):
-        floor += move_steps((point - at).norm(dim=1).numpy(), table) + finger_steps(i, objects)
+    blocked, extra = clearing_points(env, objects) if clear_base else (np.zeros(env.num_envs, bool), [])
+    for i, point in enumerate(extra + way_points(env, objects)):
+        fingers = blocked * CLOSE_STEPS if i == 0 and extra else blocked * OPEN_STEPS if i == 1 and extra else \
+            finger_steps(i - len(extra), objects)
+        floor += move_steps((point - at).norm(dim=1).numpy(), table) + fingers
         at = point
     return floor
 
@@ -220,10 +255,19 @@ def main() -> None:
         env = StackEnv(args.episodes, 3, args.seed + 1, episode_length=length, active_objects=objects)
         env.reset()
         joint, ik_err = joint_floors(env, objects)
-        for name, f in (("joint", joint), ("push", push_floors(env, objects, table))):
+        floors = [("joint", joint), ("push", push_floors(env, objects, table))]
+        if objects > 1:
+            blocked = clearing_points(env, objects)[0]
+            print(f"{objects} objects: another cube's footprint overlaps the first slot's in {blocked.mean():.3f} "
+                  "of the episodes")
+            joint_clear, clear_err = joint_floors(env, objects, clear_base=True)
+            floors += [("joint, base cleared,", joint_clear),
+                       ("push, base cleared,", push_floors(env, objects, table, clear_base=True))]
+        for name, f in floors:
+            err = {"joint": ik_err, "joint, base cleared,": clear_err}.get(name)
             print(f"{objects} object(s), {length} steps, {name} floor: mean {f.mean():.1f}, 90th percentile "
                   f"{np.quantile(f, 0.9):.0f}; episodes whose floor fits: {(f <= length).mean():.2f}"
-                  + (f" (inverse kinematics within {ik_err * 1000:.1f} mm)" if name == "joint" else ""))
+                  + (f" (inverse kinematics within {err * 1000:.1f} mm)" if err is not None else ""))
 
 
 if __name__ == "__main__":
