@@ -1115,6 +1115,29 @@ def test_pace_floor_clears_a_cube_standing_on_the_first_slot():
     assert cleared[0] >= plain[0] + tool.CLOSE_STEPS + tool.OPEN_STEPS + 1 and np.array_equal(cleared[1:], plain[1:])
 
 
+def test_pace_floor_tetromino_way_points_meet_the_release_rule():
+    """tools/pace_floor.py's tetromino way points: the grip where the stacker's pads close on each piece, and the
+    last piece's point one at which the environment's own success rule counts the tower (and not twice as far)."""
+    import pace_floor as tool  # tools/ is on the path (conftest.py)
+    env = StackEnv(8, 3, seed=3, shape="tetrominoes", active_objects=3)
+    env.reset()
+    points = tool.way_points(env, 3)
+    st = env._read_state()
+    ordered = st["obj_pos"].gather(1, env.order[..., None].expand(-1, -1, 3))
+    offset = ScriptedStacker(env).grasp_offset[env.order]  # the pieces lie at yaw 0 as reset
+    up = torch.tensor([0.0, 0.0, tool.GRASP_ABOVE])
+    for k in range(3):
+        assert torch.allclose(points[2 * k], ordered[:, k] + offset[:, k] + up, atol=1e-6)
+    slots = env._slots()
+    last = points[5] - offset[:, 2] - up  # where the last piece's centroid is when it counts
+    tower = torch.stack((slots[:, 0], slots[:, 1], last), 1)
+    assert env._tetrominoes_in_place(tower).all()
+    farther = tower.clone()
+    farther[:, 2, :2] = slots[:, 2, :2] + 2 * (last[:, :2] - slots[:, 2, :2])
+    assert not env._tetrominoes_in_place(farther)[:, 2].any()
+    assert torch.allclose((last[:, :2] - env.goal[:, :2]).norm(dim=1), torch.full((8,), stack_env.SUCCESS_TOL))
+
+
 def test_the_compiled_environment_steps_as_the_eager_one():
     """StackEnv(compile=True) runs the same per-step torch code through torch.compile: driven by the scripted
     stacker's actions (reaches, pinches, lifts, successes, resets), the two give the same episodes."""

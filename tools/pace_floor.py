@@ -19,7 +19,8 @@ Both leave out everything a real controller also needs (lifting clear of the oth
 fingers, settling before a release), so they are floors, not a pace. Where another cube's footprint overlaps
 the first slot's (the release draws the goal independently of the cubes' cells), the tower cannot start
 until that cube is moved: the floors with the base cleared add the cheapest such move first (grip to that
-cube, close, the shortest slide that ends the overlap, open), then go on as before.
+cube, close, the shortest slide that ends the overlap, open), then go on as before. The L, T, I tower's floors
+use the stacker's grasp points on the pieces and the release's tetromino rule for the last piece (way_points).
 """
 
 from __future__ import annotations
@@ -33,7 +34,8 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the environment beside this folder
-from stack_env import ACTION_SCALE, CONTROL_DT, SUCCESS_TOL, StackEnv, build_model  # noqa: E402
+from stack_env import (ACTION_SCALE, CONTROL_DT, SUCCESS_TOL, TETROMINO_STEP, StackEnv, build_model,  # noqa: E402
+                       quat_rotate)
 from stacker import ScriptedStacker, damped_least_squares, hand_down, rotation_error  # noqa: E402
 
 CLOSE_STEPS, OPEN_STEPS = 1, 1  # the finger targets move 1.25 cm per step: one step closes on a cube
@@ -106,15 +108,28 @@ def inverse_kinematics(env: StackEnv, grip: torch.Tensor, iters: int = 300) -> t
 def way_points(env: StackEnv, objects: int) -> list[torch.Tensor]:
     """Each environment's grip way points as reset: [object 0, slot 0, object 1, slot 1, ...], the grip at
     GRASP_ABOVE over the centres, the last slot's point moved SUCCESS_TOL towards its object (success
-    counts from there)."""
+    counts from there). Tetrominoes: the grip where the stacker's pads close on each piece (off its centroid),
+    carried to the slot with the piece's yaw; the last piece counts once its centroid is within SUCCESS_TOL of the
+    goal across and TETROMINO_STEP above the piece below (the release's rule), held at the height it was picked
+    at where that is above."""
     st = env._read_state()
     ordered = st["obj_pos"].gather(1, env.order[..., None].expand(-1, -1, 3))
     slots = env._slots()
     up = torch.tensor([0.0, 0.0, GRASP_ABOVE])
+    grasp = torch.zeros_like(ordered)
+    if env.shape == "tetrominoes":
+        quat = st["obj_quat"].gather(1, env.order[..., None].expand(-1, -1, 4))
+        grasp = quat_rotate(quat, ScriptedStacker(env).grasp_offset[env.order])
     points = []
     for k in range(objects):
-        pick, place = ordered[:, k] + up, slots[:, k] + up
-        if k == objects - 1:
+        pick, place = ordered[:, k] + grasp[:, k] + up, slots[:, k] + grasp[:, k] + up
+        if k == objects - 1 and env.shape == "tetrominoes":
+            d = pick[:, :2] - place[:, :2]
+            xy = place[:, :2] + d * (SUCCESS_TOL / d.norm(dim=1, keepdim=True).clamp(min=SUCCESS_TOL))
+            above = slots[:, k - 1, 2] + TETROMINO_STEP + 0.001 + up[2] if k else place[:, 2]  # 1 mm: strictly higher
+            z = torch.maximum(pick[:, 2], above) if k else above
+            place = torch.cat((xy, z[:, None]), 1)
+        elif k == objects - 1:
             d = pick - place
             place = place + d * (SUCCESS_TOL / d.norm(dim=1, keepdim=True).clamp(min=SUCCESS_TOL))
         points += [pick, place]
@@ -251,11 +266,18 @@ def main() -> None:
               f"{table['brake_distance'][n - 1]:.3f}")
     print("push: rest-to-rest moves of " + ", ".join(
         f"{d} m in {move_steps(np.array([d]), table)[0]:.0f} steps" for d in (0.1, 0.2, 0.3, 0.5)))
-    for objects, length in ((3, 150), (2, 100), (1, 150)):
-        env = StackEnv(args.episodes, 3, args.seed + 1, episode_length=length, active_objects=objects)
+    for objects, length, shape in ((3, 150, "cubes"), (2, 100, "cubes"), (1, 150, "cubes"), (3, 150, "tetrominoes")):
+        env = StackEnv(args.episodes, 3, args.seed + 1, shape=shape, episode_length=length, active_objects=objects)
         env.reset()
         joint, ik_err = joint_floors(env, objects)
         floors = [("joint", joint), ("push", push_floors(env, objects, table))]
+        if shape == "tetrominoes":
+            for name, f in floors:
+                print(f"L, T, I tower, {length} steps, {name} floor: mean {f.mean():.1f}, 80th / 90th percentile "
+                      f"{np.quantile(f, 0.8):.0f} / {np.quantile(f, 0.9):.0f}; episodes whose floor fits: "
+                      f"{(f <= length).mean():.2f}" + (f" (inverse kinematics within {ik_err * 1000:.1f} mm)"
+                                                       if name == "joint" else ""))
+            continue
         if objects > 1:
             blocked = clearing_points(env, objects)[0]
             print(f"{objects} objects: another cube's footprint overlaps the first slot's in {blocked.mean():.3f} "
