@@ -733,7 +733,7 @@ def train(args: Args, env_fn: EnvFn = make_env) -> dict:
                 if rank == 0:
                     print(f"[ppo] success window {run.best_score[1]:.3f} at stage {run.best_score[0]}: --switch "
                           + " ".join(f"{k} {v:g}" for k, v in args.switch.items()), flush=True)
-            roll = collect_rollout(run.agent, run.env, run.obs, horizon, args, timer)
+            roll = collect_rollout(run.agent, run.env, run.obs, horizon, live, timer)  # live: its bootstrap's gamma
             run.obs = roll["next_obs"]
             with timer("update"):
                 stats = learn(run, roll, horizon, live)

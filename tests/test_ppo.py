@@ -442,9 +442,11 @@ def test_switch_at_a_success_level_changes_the_loss_and_the_reward_from_the_next
                   switch={"ent_coef": 0.0, "goal_achieved_scale": 1000.0, "gamma": 0.9}, total_timesteps=4 * 8 * 8)
     envs = []
     env_fn = lambda *a, **kw: envs.append(fake_env_fn({1: 0.5, 2: 0.0, 3: 0.0})(*a, **kw)) or envs[-1]  # noqa: E731
-    seen = []  # the gamma each update's GAE used
-    real_gae = ppo_stack.compute_gae
-    with unittest.mock.patch.object(ppo_stack, "compute_gae", lambda *a: seen.append(a[4]) or real_gae(*a)):
+    seen, bootstrap = [], []  # the gamma each update's GAE used, and the one its rollout's truncations used
+    real_gae, real_rollout = ppo_stack.compute_gae, ppo_stack.collect_rollout
+    with unittest.mock.patch.object(ppo_stack, "compute_gae", lambda *a: seen.append(a[4]) or real_gae(*a)), \
+            unittest.mock.patch.object(ppo_stack, "collect_rollout",
+                                       lambda *a: bootstrap.append(a[4].gamma) or real_rollout(*a)):
         out = train(tiny_args(tmp_path, run_name="on", **common), env_fn=env_fn)
     best, expected = (-1, -1.0), []
     for r in out["history"]:  # oracle: switched from the update after a full window first reached 0.4
@@ -453,7 +455,7 @@ def test_switch_at_a_success_level_changes_the_loss_and_the_reward_from_the_next
             best = max(best, (r["stage"], r["success_window"]))
     assert [bool(r["switched"]) for r in out["history"]] == expected and expected[0] is False and expected[-1]
     assert [r["ent_coef"] for r in out["history"]] == [0.0 if e else 0.01 for e in expected]
-    assert seen == [0.9 if e else Args.gamma for e in expected]
+    assert seen == bootstrap == [0.9 if e else Args.gamma for e in expected]
     first = expected.index(True)  # the env's reward changed once, before that update's rollout
     lambdas = ppo_stack.reward_overrides(dataclasses.replace(tiny_args(tmp_path), goal_achieved_scale=1000.0))
     assert envs[0].scale_changes == [(first * 8, lambdas)]
