@@ -910,6 +910,24 @@ def test_nan_actions_are_zeroed_and_counted():
     assert torch.equal(env.targets, before)  # the NaN moved nothing, like a zero action
 
 
+def test_the_bench_times_steps_without_resets(monkeypatch, capsys):
+    """`stack_env.py bench` times whole steps of running episodes: no episode ends inside a timed run."""
+    import stacker  # tools/ is on the path (conftest.py)
+
+    ended = []
+
+    class Counting(StackEnv):
+        def step(self, actions):
+            out = super().step(actions)
+            ended.append(int((out[2] | out[3]).sum()))
+            return out
+
+    monkeypatch.setattr(stacker, "StackEnv", Counting)
+    stacker.bench(stacker.Bench(num_envs=(3,), steps=4, repeats=2))
+    assert len(ended) == 1 + 2 * 4 and sum(ended) == 0, ended  # the warm-up, then two timed runs of 4 steps
+    assert "env/raw physics ratio at 3 envs" in capsys.readouterr().out
+
+
 POLICY = str(REPO / "checkpoints" / "cpu_permute_seed1.pt")
 
 

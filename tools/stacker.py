@@ -384,7 +384,7 @@ def bench(args: Bench) -> None:
     ratios = {}
     for n in args.num_envs:
         env = StackEnv(n, 3, seed=0, backend=args.backend, device=args.device, nthread=args.nthread,
-                       episode_length=args.steps + 1, compile=args.compile)
+                       episode_length=args.steps + 2, compile=args.compile)  # the warm-up step, then steps
         env.reset()
         actions = 2 * torch.rand(args.steps, n, 9, device=env.device) - 1
         env.step(actions[0])  # warm-up (and Warp's kernel compilation)
