@@ -400,10 +400,8 @@ class StackEnv:
         self.ever_placed = zeros(N, K, dtype=torch.bool)  # sub-goal bonus collected, by tower position
         self.q_initial = zeros(N, 9)
         self.t = zeros(N, dtype=torch.long)
-        self.active_objects = torch.full((N,), K if active_objects is None else active_objects,
-                                         dtype=torch.long, device=dev)
-        self._pending_active = self.active_objects.clone()
-        self.set_active_objects(self.active_objects)
+        self.set_active_objects(K if active_objects is None else active_objects)  # checks it: 1.5 is refused
+        self.active_objects = self._pending_active.clone()
         self._episode_return = zeros(N)
         self._episode_terms = zeros(N, len(self.reward_scales))  # per-term sums, columns as reward_scales
         self._obs = zeros(N, self.obs_dim)

@@ -840,6 +840,7 @@ def test_bug_grasp_indicator_is_on_while_the_stacker_carries_the_object():
     ({"nthread": -1}, "nthread", "-1", "0"),
     ({"reward_scales": {"grasp_bonus": 1.0}}, "reward_scales", "grasp_bonus", "touching_table"),
     ({"reward_scales": {"ee_to_box": float("nan")}}, "reward_scales", "nan", "0"),
+    ({"active_objects": 1.5}, "active_objects", "1.5", "from 1 to 3"),  # was truncated to 1
 ])
 def test_bad_constructor_arguments_raise(kwargs, name, bad, allowed):
     args = {"num_envs": 2, "num_objects": 3, "seed": 0}
