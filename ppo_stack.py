@@ -683,7 +683,8 @@ def episode_stats(run: Run, roll: dict) -> dict:
         cur.record(ep["stage"], ep["success"])
         stage = ep["stage"].round().long()
         out.update({f"success_stage_{s}": float(ep["success"][stage == s].mean()) for s in stage.unique().tolist()})
-    out.update({k: float(v.mean()) for k, v in ep.items() if len(v) and not k.startswith("_") and k != "stage"})
+    # nanmean: a diverged simulation's episode reads NaN distances (unknown); it still counts for the rest
+    out.update({k: float(v.nanmean()) for k, v in ep.items() if len(v) and not k.startswith("_") and k != "stage"})
     out["sim_resets"] = int(run_io.all_reduce_(torch.tensor([roll["sim_resets"]], device=rows.device))[0])
     return {**out, "stage": cur.stage, "success_window": cur.success_rate, "window_episodes": len(cur.successes),
             "window_full": cur.full}

@@ -547,9 +547,10 @@ class StackEnv:
         terminated = success & ok
         truncated = ~terminated & ((self.t >= self.episode_length) | unstable)
         current = self._current_object(st)
+        unknown = lambda x: x.masked_fill(unstable, math.nan)  # noqa: E731  (a diverged state's distances)
         episode = {"r": self._episode_return.clone(), "l": self.t.float(), "success": terminated.float(),
-                   "stage": self.active_objects.float(), "ee_to_object": (st["ee"] - current).norm(dim=-1),
-                   "object_lift": current[:, 2] - (TABLE_TOP + self._h)}
+                   "stage": self.active_objects.float(), "ee_to_object": unknown((st["ee"] - current).norm(dim=-1)),
+                   "object_lift": unknown(current[:, 2] - (TABLE_TOP + self._h))}
         return obs, reward, term_matrix, terminated, truncated, unstable.sum(), episode, self._episode_terms.clone()
 
     # -- the reward: every term of the paper's Table "Reward function set", named, gated or absolute ----

@@ -621,6 +621,9 @@ def _check_recovery(how, steps_before):
         assert torch.isfinite(x).all()
     assert env.t[1].item() == 0  # restarted
     assert torch.equal(obs[[0, 2]], obs_c[[0, 2]]) and torch.equal(reward[[0, 2]], reward_c[[0, 2]])
+    ep = infos["episode"]  # the diverged episode's return is what it earned; its distances are unknown, not made up
+    assert torch.isfinite(ep["r"]).all() and ep["ee_to_object"][1].isnan() and ep["object_lift"][1].isnan()
+    assert torch.isfinite(ep["ee_to_object"][[0, 2]]).all() and torch.isfinite(ep["object_lift"][[0, 2]]).all()
     obs, reward, *_ = env.step(actions[steps_before + 1])
     assert torch.isfinite(obs).all() and torch.isfinite(reward).all()
 

@@ -16,6 +16,7 @@ import signal
 import socket
 import subprocess
 import sys
+import types
 import unittest.mock
 from pathlib import Path
 
@@ -435,6 +436,17 @@ def test_plot_of_a_run_whose_window_was_empty_after_an_advance(tmp_path):
 
 def flat_state(agent) -> torch.Tensor:
     return torch.cat([v.reshape(-1).double() for v in agent.state_dict().values()])
+
+
+def test_episode_means_skip_the_unknown_distances_of_a_diverged_episode():
+    """A diverged simulation's episode reads NaN distances (stack_env: unknown); the logged means are those of the
+    other episodes, and that episode still counts for success and the stage window."""
+    run = types.SimpleNamespace(curriculum=ppo_stack.StageCurriculum(1, 3, window=4, threshold=0.9))
+    keys = ["_t", "r", "l", "success", "stage", "ee_to_object"]
+    rows = torch.tensor([[0, 5.0, 10, 1, 1, 0.1], [1, 3.0, 20, 0, 1, math.nan], [2, 1.0, 30, 0, 1, 0.3]])
+    out = ppo_stack.episode_stats(run, {"episodes": rows, "episode_keys": keys, "sim_resets": 1})
+    assert out["ee_to_object"] == pytest.approx(0.2) and out["r"] == pytest.approx(3.0)
+    assert out["success_stage_1"] == pytest.approx(1 / 3) and out["window_episodes"] == 3 and out["sim_resets"] == 1
 
 
 def test_switch_at_a_success_level_changes_the_loss_and_the_reward_from_the_next_update(tmp_path):

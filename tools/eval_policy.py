@@ -46,7 +46,7 @@ def evaluate(args: Args, env_fn: EnvFn = P.make_env) -> dict[int, tuple[int, int
     for stage in stages:
         r = run_episodes(agent, env, args, stage, frames, render)
         results[stage] = s, n, length, ee_dist = (int(r["success"].sum()), env.num_envs, float(r["length"].mean()),
-                                                  float(r["ee_to_object"].mean()))
+                                                  float(r["ee_to_object"].nanmean()))
         print(f"{stage:>8}  {s / n:>6.2f} ({s:>3}/{n:<3})  {length:>11.1f}  {ee_dist:>10.3f} m")
     if args.video is not None:
         import imageio
