@@ -218,6 +218,9 @@ def parse_args(argv: Optional[list[str]] = None) -> Args:
     else:
         defaults = PRESETS[known.preset or "cpu"]
     args = tyro.cli(Args, default=defaults, args=argv, description=P.__doc__.split("\n\n")[0])
+    given_start = any(a == "--start-stage" or a.startswith("--start-stage=") for a in argv)
+    if known.init_from and args.curriculum not in STAGED_CURRICULA and not given_start:
+        args = dataclasses.replace(args, start_stage=None)  # the checkpoint's stage means nothing to this curriculum
     if checkpoint is not None:
         changeable = {"--resume": RESUME_MAY_CHANGE, "--eval": EVAL_MAY_CHANGE}.get(flag)
         for f in dataclasses.fields(Args):
