@@ -878,7 +878,7 @@ def test_minibatch_follows_the_rollout_unless_set():
 
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="checks the message a machine without a GPU gives")
-@pytest.mark.parametrize("argv", [["--preset", "paper"], ["--device", "cuda"]])
+@pytest.mark.parametrize("argv", [["--preset", "paper"], ["--backend", "warp", "--device", "cuda"]])
 def test_gpu_settings_on_a_cpu_machine_get_one_line(argv, tmp_path):
     with pytest.raises(SystemExit, match="no CUDA GPU is visible to torch"):
         ppo_stack.main(argv + ["--runs-dir", str(tmp_path)])

@@ -123,6 +123,16 @@ def validate(args: Args) -> None:
         if name in args.reward_scales:
             raise ValueError(f"--reward-scales {name} {args.reward_scales[name]}: set this lambda with "
                              f"--{field.replace('_', '-')}")
+    from stack_env import REWARD_SCALES  # noqa: PLC0415  (the environment's terms, checked before it is built)
+    for name, value in args.reward_scales.items():
+        if name not in REWARD_SCALES:
+            raise ValueError(f"--reward-scales {name} {value}: {name} is not a reward term; use one of "
+                             f"{', '.join(t for t in REWARD_SCALES if t not in LAMBDA_FLAGS)}")
+        if not (math.isfinite(value) and value >= 0):
+            raise ValueError(f"--reward-scales {name} {value}: must be finite and >= 0")
+    if args.backend == "cpu" and args.device not in ("auto", "cpu"):
+        raise ValueError(f"--device {args.device} with --backend cpu: C MuJoCo's environment lives on the CPU; use "
+                         "--device cpu (or auto), or --backend warp for a GPU")
     if args.fixed_episode_length and args.horizon_curriculum == 0:
         raise ValueError("--fixed-episode-length needs --horizon-curriculum > 0")
     for stage in range(first_stage(args), last_stage(args) + 1):
