@@ -190,7 +190,8 @@ class Args:
     kl_threshold: float = 0.016
     """KL target of the adaptive schedule; CPU preset 0.016 (the release's rl_games file: 0.008, paper Table A2)"""
     num_minibatches: int = 12
-    """minibatches per epoch: the rollout of H * num_envs samples is cut into this many (256 x 150 / 12 = 3200)"""
+    """minibatches per epoch: the rollout of H * num_envs samples is cut into near-equal minibatches of
+    ceil(H * num_envs / this) samples, this many where it divides the rollout (256 x 150 / 12 = 3200)"""
     minibatch_size: Optional[int] = None
     """samples per gradient step over all ranks, instead of --num-minibatches (near-equal minibatches)"""
     update_epochs: int = 4

@@ -948,6 +948,8 @@ POLICY = str(REPO / "checkpoints" / "cpu_permute_seed1.pt")
     (["ppo_stack.py", "--reward-scales", "ee_to_box", "-1"], "--reward-scales ee_to_box -1.0: must be finite and >= 0"),
     (["ppo_stack.py", "--device", "cuda:0"], "--device cuda:0 with --backend cpu: C MuJoCo's environment lives on"),
     (["ppo_stack.py", "--num-envs", "16", "--minibatch-size", "100000"], "--minibatch-size 100000: must be from 1"),
+    (["ppo_stack.py", "--num-envs", "4", "--horizon", "8", "--num-minibatches", "33"],
+     "--num-minibatches 33: must be from 1 to the rollout of H * num_envs = 8 * 4 = 32 samples"),
     (["ppo_stack.py", "--eval", "/"], "--eval /: is a directory"),
     (["ppo_stack.py", "--eval", __file__], "not a readable checkpoint"),
     (["ppo_stack.py", "--eval", POLICY, "--num-objects", "2"], "--num-objects 2: --eval"),

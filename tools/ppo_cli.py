@@ -145,6 +145,9 @@ def validate(args: Args) -> None:
         if args.minibatch_size is not None and not 1 <= args.minibatch_size <= h * args.num_envs:
             raise ValueError(f"--minibatch-size {args.minibatch_size}: must be from 1 to the rollout of H * num_envs = "
                              f"{h} * {args.num_envs} = {h * args.num_envs} samples (stage {stage})")
+        if args.minibatch_size is None and args.num_minibatches > h * args.num_envs:
+            raise ValueError(f"--num-minibatches {args.num_minibatches}: must be from 1 to the rollout of H * num_envs "
+                             f"= {h} * {args.num_envs} = {h * args.num_envs} samples (stage {stage})")
     checkpoint_flag(args)
     if args.eval_stages is not None:
         allowed = range(1, args.num_objects + 1) if args.curriculum in STAGED_CURRICULA else [args.num_objects]
