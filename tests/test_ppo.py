@@ -524,6 +524,25 @@ def test_resume_matches_uninterrupted_run(tmp_path):
     assert [r["global_step"] for r in resumed["history"]] == [r["global_step"] for r in full["history"][3:]]
 
 
+def test_resuming_a_checkpoint_older_than_its_runs_newest_is_refused(tmp_path):
+    """--resume of an older checkpoint in a run directory (best.pt, say) would overwrite the newer last.pt and
+    final.pt: refused in one line, before any work; the same checkpoint in a directory of its own resumes."""
+    env_fn = fake_env_fn()
+    long = train(tiny_args(tmp_path, run_name="long", total_timesteps=4 * 8 * 4), env_fn=env_fn)
+    short = train(tiny_args(tmp_path, run_name="short", total_timesteps=2 * 8 * 4), env_fn=env_fn)
+    early = long["run_dir"] / "early.pt"
+    shutil.copy(short["run_dir"] / "final.pt", early)
+    before = {p.name: p.read_bytes() for p in long["run_dir"].glob("*.pt")}
+    with pytest.raises(SystemExit, match=r"--resume .*early.pt: .*last.pt is newer \(step 128 against 64\)"):
+        ppo_stack.main(["--resume", str(early), "--total-timesteps", "256"])
+    assert {p.name: p.read_bytes() for p in long["run_dir"].glob("*.pt")} == before  # nothing written
+    alone = tmp_path / "alone"
+    alone.mkdir()
+    shutil.copy(early, alone / "early.pt")
+    more = train(ppo_cli.parse_args(["--resume", str(alone / "early.pt"), "--total-timesteps", "128"]), env_fn=env_fn)
+    assert [r["global_step"] for r in more["history"]] == [96, 128]
+
+
 def test_resume_keeps_an_adapted_learning_rate_and_may_set_a_new_one(tmp_path):
     env_fn = fake_env_fn()
     common = dict(lr_schedule="adaptive", kl_threshold=0.01, total_timesteps=4 * 8 * 4)  # KL below: the rate rises

@@ -193,8 +193,20 @@ def run_dir_for(args) -> Path:
 
 
 def check_run_dir(args) -> None:
-    """A run directory belongs to one run: refuse to start a new run in one that holds a run already."""
+    """A run directory belongs to one run: refuse to start a new run in one that holds a run already, and to resume
+    a checkpoint older than the directory's newest (resuming rewrites last.pt and final.pt and drops the
+    TensorBoard events after its step)."""
     if args.resume:
+        resumed = Path(args.resume)
+        step = load_checkpoint(args.resume, "--resume")["global_step"]
+        for newer in (resumed.parent / name for name in ("last.pt", "final.pt")):
+            if newer.is_file() and newer.resolve() != resumed.resolve():
+                newer_step = load_checkpoint(str(newer), "--resume")["global_step"]
+                if newer_step > step:
+                    raise ValueError(f"--resume {args.resume}: {newer} is newer (step {newer_step:,} against {step:,}) "
+                                     f"and resuming would overwrite it; resume {newer}, or copy {resumed.name} to a "
+                                     f"directory of its own and resume it there, or start a new run from it with "
+                                     f"--init-from")
         return
     runs = Path(args.runs_dir)
     existing = next((p for p in [runs, *runs.parents] if p.exists()), Path("."))
