@@ -667,11 +667,13 @@ def ppo_config(args: Args, horizon: int, world: int) -> PPOConfig:
 SWITCHABLE = ("ent_coef", "gamma", *LAMBDA_FLAGS.values())
 
 
-def switched(args: Args, best_score: tuple) -> bool:
+def switched(args: Args, best_score: tuple, stage: int) -> bool:
     """Whether the run's best full window (stage, success), which checkpoints keep, has reached (first stage,
-    --switch-at). A use: the entropy bonus and the paper's success lambda while the hand learns to pinch and lift, then
-    no bonus and a larger lambda once it lifts (README, Learning on a CPU: "Levers once the hand lifts")."""
-    return args.switch_at is not None and tuple(best_score) >= (first_stage(args), args.switch_at)
+    --switch-at), or the curriculum has moved past the first stage (a --switch-at above --stage-threshold). A use: the
+    entropy bonus and the paper's success lambda while the hand learns to pinch and lift, then no bonus and a larger
+    lambda once it lifts (README, Learning on a CPU: "Levers once the hand lifts")."""
+    first = first_stage(args)
+    return args.switch_at is not None and (tuple(best_score) >= (first, args.switch_at) or stage > first)
 
 
 def episode_stats(run: Run, roll: dict) -> dict:
@@ -729,7 +731,7 @@ def train(args: Args, env_fn: EnvFn = make_env) -> dict:
     try:
         while run.global_step < total:
             horizon = horizon_for(args, run.curriculum.stage)
-            if live is args and switched(args, run.best_score):  # from this rollout on (a resumed run: its first)
+            if live is args and switched(args, run.best_score, run.curriculum.stage):  # from this rollout on (a resumed run: its first)
                 live = dataclasses.replace(args, **args.switch)
                 run.env.set_reward_scales(reward_overrides(live))
                 if rank == 0:

@@ -438,6 +438,17 @@ def flat_state(agent) -> torch.Tensor:
     return torch.cat([v.reshape(-1).double() for v in agent.state_dict().values()])
 
 
+def test_switch_at_above_the_stage_threshold_switches_once_the_curriculum_moves_on():
+    """--switch-at 0.95 with the stage threshold at 0.9: the advance at a window of 0.92 switches at once, not when
+    the next stage's window is full."""
+    args = Args(switch_at=0.95, switch={"ent_coef": 0.0})
+    assert not ppo_stack.switched(args, (1, 0.92), 1) and ppo_stack.switched(args, (1, 0.92), 2)
+    assert ppo_stack.switched(args, (1, 0.95), 1) and not ppo_stack.switched(args, (-1, -1.0), 1)
+    assert not ppo_stack.switched(Args(), (2, 1.0), 2)  # no --switch-at: never
+    assert ppo_stack.switched(dataclasses.replace(args, start_stage=2), (2, 0.95), 2)
+    assert not ppo_stack.switched(dataclasses.replace(args, start_stage=2), (2, 0.5), 2)
+
+
 def test_episode_means_skip_the_unknown_distances_of_a_diverged_episode():
     """A diverged simulation's episode reads NaN distances (stack_env: unknown); the logged means are those of the
     other episodes, and that episode still counts for success and the stage window."""
