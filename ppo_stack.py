@@ -528,7 +528,8 @@ def make_env(args: Args, num_envs: int, seed: int, device: str, nthread: int):
 
 
 def set_stage(env, args: Args, stage: int) -> None:
-    """Stage S: S active objects and the stage's episode length, from each env's next reset (docs/interface.md)."""
+    """Stage S: S active objects from each env's next reset, and the stage's episode length from the next step, the
+    running episodes' too (docs/interface.md)."""
     env.set_active_objects(stage)
     env.episode_length = episode_length_for(args, stage)
 
