@@ -604,6 +604,11 @@ class Run:
 
 def make_run(args: Args, env_fn: EnvFn, rank: int, world: int, local_rank: int) -> Run:
     """Seeded env, agent, optimiser and curriculum; restored from args.resume if given."""
+    ckpt = run_io.load_checkpoint(args.resume, "--resume") if args.resume else None  # read first: a bad file stops
+    source = run_io.load_checkpoint(args.init_from, "--init-from") if args.init_from else None  # nothing built yet
+    if ckpt is not None and ckpt.get("policy_only"):
+        raise ValueError(f"--resume {args.resume}: a policy-only export (no optimiser or environment state) can be "
+                         "evaluated with --eval, or trained on with --init-from, not resumed")
     random.seed(args.seed + rank)
     np.random.seed(args.seed + rank)
     torch.manual_seed(args.seed)  # the same initial network on every rank
@@ -622,7 +627,6 @@ def make_run(args: Args, env_fn: EnvFn, rank: int, world: int, local_rank: int) 
     model = DDP(agent, broadcast_buffers=False) if run_io.dist_on() else agent
     run = Run(args, env, agent, model, optimizer, curriculum, obs=torch.zeros(0, device=device), rank=rank,
               world=world)
-    ckpt = torch.load(args.resume, map_location="cpu", weights_only=False) if args.resume else None
     if ckpt is not None:
         agent.load_state_dict(ckpt["agent"])
         optimizer.load_state_dict(ckpt["optimizer"])  # with the rate it had reached (the adaptive schedule's)
@@ -633,8 +637,7 @@ def make_run(args: Args, env_fn: EnvFn, rank: int, world: int, local_rank: int) 
         curriculum.load_state_dict(ckpt["curriculum"])
         run.global_step, run.update, run.elapsed = ckpt["global_step"], ckpt["update"], ckpt["elapsed"]
         run.best_score = tuple(ckpt["best_score"])
-    if args.init_from:  # weights and normalisers only (tools/ppo_cli.py set the stage and kept the network's shape)
-        source = torch.load(args.init_from, map_location="cpu", weights_only=False)
+    if source is not None:  # weights and normalisers only (tools/ppo_cli.py set the stage and kept the network's shape)
         agent.load_state_dict(source["agent"])
         if agent.continuous and args.init_logstd != source["args"].get("init_logstd", Args.init_logstd):
             with torch.no_grad():  # a start noise asked for on the command line replaces the policy's learned one
