@@ -743,6 +743,8 @@ def test_policy_export_is_small_evaluates_and_cannot_be_resumed(tmp_path, capsys
     with pytest.raises(ValueError, match="policy-only"):
         ppo_cli.parse_args(["--resume", str(policy)])
     exported = ppo_cli.export_policy(str(out["run_dir"] / "final.pt"), str(tmp_path / "final_policy.pt"))
+    with pytest.raises(ValueError, match="final_policy.pt: exists; give a new file name"):
+        ppo_cli.export_policy(str(out["run_dir"] / "final.pt"), str(exported))
     saved = torch.load(exported, weights_only=False)
     assert saved["policy_only"] and saved["curriculum"]["stage"] == 2 and saved["global_step"] == 2 * 8 * 8
     assert all(torch.equal(v, out["agent"].state_dict()[k]) for k, v in saved["agent"].items())

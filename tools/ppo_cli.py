@@ -264,7 +264,10 @@ def check_machine(args: Args) -> None:
 
 
 def export_policy(checkpoint: str, out: str) -> Path:
-    """A policy-only copy of any checkpoint of this trainer (e.g. runs/<run>/last.pt -> checkpoints/<name>.pt)."""
+    """A policy-only copy of any checkpoint of this trainer (e.g. runs/<run>/last.pt -> checkpoints/<name>.pt), to a
+    new file."""
+    if Path(out).exists():
+        raise ValueError(f"export to {out}: exists; give a new file name (an export does not overwrite files)")
     ckpt = run_io.load_checkpoint(checkpoint, "export")
     cur = ckpt["curriculum"]
     window = sum(cur["successes"]) / len(cur["successes"]) if cur.get("successes") else float("nan")
