@@ -308,6 +308,10 @@ def validate(args: TrainArgs) -> None:
             raise ValueError(f"--{name.replace('_', '-')} must be in [0, 1], got {getattr(args, name)}")
     if not args.learning_rate > 0:
         raise ValueError(f"--learning-rate must be > 0, got {args.learning_rate}")
+    if not 0.0 < args.solve_threshold <= 1.0:
+        raise ValueError(f"--solve-threshold must be in (0, 1], got {args.solve_threshold}")
+    if not args.ent_coef >= 0:
+        raise ValueError(f"--ent-coef must be >= 0, got {args.ent_coef}")
     if not args.hidden or min(args.hidden) < 1:
         raise ValueError(f"--hidden must be one or more positive layer widths, got {args.hidden}")
 
@@ -445,7 +449,8 @@ class SweepArgs:
     maze_seed: int = 0
     loop_fraction: float = 0.3
     resume: bool = True
-    """keep the runs already in OUT/sweep.csv and run only the missing ones"""
+    """keep the runs already in OUT/sweep.csv and run only the missing ones (--no-resume: only into a folder
+    without a sweep.csv; a sweep does not erase another's runs)"""
 
 
 CSV_FIELDS = ["horizon", "seed", "solved", "steps_to_solve", "shortest_path", "steps_run", "final_success",
@@ -493,13 +498,13 @@ def _load_rows(csv_path: Path, config: dict) -> list[dict]:
         missing = set(CSV_FIELDS) - set(reader.fieldnames or ())
         if missing:
             raise ValueError(f"{csv_path} lacks columns {sorted(missing)} (written by another version?); "
-                             "use another --out, delete the file, or pass --no-resume")
+                             "use another --out, or move the file away")
         rows = [_parse_row(r) for r in reader]
     for row in rows:
         theirs = {k: row[k] for k in CONFIG_FIELDS}
         if theirs != config:
             raise ValueError(f"{csv_path} holds runs made with {theirs}, not {config}; "
-                             "use another --out, delete the file, or pass --no-resume")
+                             "use another --out, or move the file away")
     return rows
 
 
@@ -511,18 +516,25 @@ def validate_sweep(args: SweepArgs) -> None:
     for name in ("seeds", "budget", "num_envs", "workers"):
         if getattr(args, name) < 1:
             raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {args.out}: exists and is not a folder")
+    if not args.resume and (out / "sweep.csv").exists():
+        raise ValueError(f"--no-resume with --out {args.out}: {out / 'sweep.csv'} holds another sweep's runs; "
+                         "use another --out, or move the file away")
 
 
 def run_sweep(args: SweepArgs) -> tuple[list[dict], int]:
     """Train every (H, seed) not yet in OUT/sweep.csv, appending each run as it finishes.
     Returns the rows of the requested (H, seed) pairs and how many of them were trained now."""
     validate_sweep(args)
+    base = TrainArgs(maze_seed=args.maze_seed, loop_fraction=args.loop_fraction, num_envs=args.num_envs,
+                     budget=args.budget, track=False, progress=False)
+    for h in args.horizons:  # every run's settings, before anything is written or trained
+        validate(replace(base, horizon=h))
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     csv_path = out / "sweep.csv"
-    base = TrainArgs(maze_seed=args.maze_seed, loop_fraction=args.loop_fraction, num_envs=args.num_envs,
-                     budget=args.budget, track=False, progress=False)
-    validate(replace(base, horizon=max(args.horizons)))
     config = {k: getattr(base, k) for k in CONFIG_FIELDS}
     rows = _load_rows(csv_path, config) if args.resume else []
     done = {(r["horizon"], r["seed"]) for r in rows}

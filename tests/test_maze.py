@@ -1,6 +1,7 @@
 """Tests for maze_toy.py: the maze, its environment, the success window, training and the sweep files."""
 
 import csv
+import dataclasses
 
 import numpy as np
 import pytest
@@ -120,7 +121,7 @@ def test_following_bfs_distances_reaches_goal_in_L_steps():
     assert terminated.item() and reward.item() == 1.0 and not truncated.item()
 
 
-def test_bad_inputs_raise_value_error():
+def test_bad_inputs_raise_value_error(tmp_path):
     maze = generate_maze(seed=0)
     with pytest.raises(ValueError, match="loop_fraction"):
         generate_maze(loop_fraction=1.5)
@@ -136,6 +137,17 @@ def test_bad_inputs_raise_value_error():
         main_sweep(SweepArgs(horizons=()))
     with pytest.raises(ValueError, match="--num-envs"):
         train_run(TrainArgs(num_envs=0))
+    with pytest.raises(ValueError, match="--solve-threshold must be in"):
+        train_run(TrainArgs(solve_threshold=1.5))
+    with pytest.raises(ValueError, match="--ent-coef must be >= 0"):
+        train_run(TrainArgs(ent_coef=-0.1))
+    with pytest.raises(ValueError, match="--num-minibatches 4 exceeds the batch size horizon"):  # the short H, at once
+        main_sweep(SweepArgs(horizons=(100, 2), num_envs=1, out=str(tmp_path / "never")))
+    assert not (tmp_path / "never").exists()  # refused before anything was written
+    afile = tmp_path / "a_file"
+    afile.write_text("")
+    with pytest.raises(ValueError, match="exists and is not a folder"):
+        main_sweep(SweepArgs(horizons=(10,), out=str(afile)))
 
 
 def test_success_window_finds_first_step_with_full_window_at_threshold():
@@ -193,3 +205,7 @@ def test_tiny_sweep_writes_csv_and_png(tmp_path, capsys):
     assert len(rows) == 4
     with pytest.raises(ValueError, match="budget"):  # resuming with another budget would mix configurations
         main_sweep(SweepArgs(horizons=(10,), seeds=1, budget=20_000, num_envs=64, out=str(tmp_path), workers=1))
+    before = (tmp_path / "sweep.csv").read_bytes()
+    with pytest.raises(ValueError, match="--no-resume with --out .*sweep.csv holds another sweep's runs"):
+        main_sweep(dataclasses.replace(args, resume=False))
+    assert (tmp_path / "sweep.csv").read_bytes() == before  # not erased
