@@ -4,8 +4,9 @@ Rolls a checkpoint out at stage 1 (deterministic actions). In each environment, 
 been closed on the current object for --pinch-steps control steps in a row (the finger gap within 4 mm of the
 object's width, the pads' centre within --radius-max of the object's centre), the policy's actions are replaced
 by a scripted lift: the scripted stacker's Cartesian controller takes the pads' centre --lift m straight up
-with the fingers closing. A pinch held if the object rose more than half of that. The pinches are then
-split by where the pads were on the object and by yaw, with the fraction that held in each group.
+with the fingers closing. A pinch held if the object rose more than half of that; one whose episode ended
+within LIFT_STEPS of its start, the object not yet that high, is left out (the lift had no time to show). The
+pinches are then split by where the pads were on the object and by yaw, with the fraction that held in each group.
 
     python tools/grasp_probe.py checkpoints/cpu_grip5_seed1.pt --envs 256
 """
@@ -26,6 +27,8 @@ import ppo_stack as P  # noqa: E402
 import ppo_cli  # noqa: E402  (beside this file)
 from stack_env import GRIP_TOL  # noqa: E402
 from stacker import ScriptedStacker, _yaw  # noqa: E402
+
+LIFT_STEPS = 15  # control steps a lift is given to show (a cube that holds rises 5 cm in 7-9 under this controller)
 
 
 @dataclasses.dataclass
@@ -62,8 +65,19 @@ def pinch_features(env, st: dict, kin: dict, obj: torch.Tensor, quat: torch.Tens
             "object's up axis, z": 1 - 2 * (x * x + y * y)}
 
 
+def check(p: Probe) -> None:
+    for name, value, ok, allowed in (("envs", p.envs, p.envs >= 1, ">= 1"),
+                                     ("pinch-steps", p.pinch_steps, p.pinch_steps >= 1, ">= 1"),
+                                     ("radius-max", p.radius_max, math.isfinite(p.radius_max) and p.radius_max > 0, "> 0"),
+                                     ("lift", p.lift, math.isfinite(p.lift) and p.lift > 0, "> 0")):
+        if not ok:
+            raise ValueError(f"--{name} {value}: must be {allowed}")
+
+
 @torch.no_grad()
 def main(p: Probe) -> None:
+    check(p)
+    torch.set_num_threads(1)
     args = ppo_cli.parse_args(["--eval", p.checkpoint, "--torch-threads", "1"])
     ckpt = P.run_io.load_checkpoint(p.checkpoint, "--eval")
     env = P.make_env(args, num_envs=p.envs, seed=p.seed, device="cpu", nthread=P.run_io.cpu_share(0))
@@ -76,6 +90,7 @@ def main(p: Probe) -> None:
     alive = torch.ones(n, dtype=torch.bool)  # still in its first episode
     probed, lifting = torch.zeros(n, dtype=torch.bool), torch.zeros(n, dtype=torch.bool)
     run, z0, rise = torch.zeros(n), torch.zeros(n), torch.full((n,), math.nan)
+    lifted_for = torch.zeros(n)  # control steps of lift within the episode
     goal = torch.zeros(n, 3)
     feats: dict[str, torch.Tensor] = {}
     for _ in range(env.episode_length):
@@ -89,6 +104,7 @@ def main(p: Probe) -> None:
         kin = env.kinematics(st["q"], jacobian=True)
         obj, quat = st["obj_pos"][rows, obj_id], st["obj_quat"][rows, obj_id]
         rise = torch.where(lifting & alive, obj[:, 2] - z0, rise)
+        lifted_for += (lifting & alive).float()
         lifting &= alive
         gap_ok = (st["q"][:, 7] + st["q"][:, 8] - 2 * env._h).abs() <= GRIP_TOL
         pinched = gap_ok & ((kin["grip"] - obj).norm(dim=1) <= p.radius_max)
@@ -100,10 +116,15 @@ def main(p: Probe) -> None:
         z0 = torch.where(start, obj[:, 2], z0)
         probed |= start
         lifting |= start
-    measured = probed & ~torch.isnan(rise)
-    held = (rise[measured] > p.lift / 2).numpy()
+    rose = rise > p.lift / 2  # NaN (never measured) compares false
+    measured = probed & ~torch.isnan(rise) & ((lifted_for >= LIFT_STEPS) | rose)
+    held = rose[measured].numpy()
+    late = int((probed & ~measured).sum())
     print(f"{p.checkpoint}: {int(probed.sum())} of {n} envs pinched the object for {p.pinch_steps} steps; "
-          f"{held.mean() if len(held) else math.nan:.2f} of {len(held)} pinches held a {p.lift:.2f} m lift")
+          f"{held.mean() if len(held) else math.nan:.2f} of {len(held)} pinches held a {p.lift:.2f} m lift "
+          f"({late} left out: the episode ended within {LIFT_STEPS} steps of the lift's start)")
+    if not len(held):
+        return
     for name, v in feats.items():
         v = v[measured].numpy()
         edges = np.quantile(v, [0, 0.25, 0.5, 0.75, 1.0])
@@ -119,4 +140,7 @@ def main(p: Probe) -> None:
 
 
 if __name__ == "__main__":
-    main(tyro.cli(Probe))
+    try:
+        main(tyro.cli(Probe))
+    except ValueError as e:
+        raise SystemExit(f"grasp_probe.py: error: {e}")
