@@ -152,4 +152,7 @@ def plot_run(run_dir: str, out: Optional[str] = None) -> Path:
 if __name__ == "__main__":
     if len(sys.argv) != 2 or not Path(sys.argv[1]).is_dir():
         raise SystemExit(f"usage: python tools/plot.py RUN_DIR (a directory of TensorBoard events); got {sys.argv[1:]}")
-    print(f"wrote {plot_run(sys.argv[1])}")
+    try:
+        print(f"wrote {plot_run(sys.argv[1])}")
+    except ValueError as e:
+        raise SystemExit(f"plot.py: error: {e}")

@@ -70,4 +70,7 @@ def main(c: Failures) -> None:
 
 
 if __name__ == "__main__":
-    main(tyro.cli(Failures))
+    try:
+        main(tyro.cli(Failures))
+    except ValueError as e:
+        raise SystemExit(f"stacker_failures.py: error: {e}")

@@ -135,4 +135,7 @@ def main(split: Split) -> dict:
 
 
 if __name__ == "__main__":
-    main(tyro.cli(Split))
+    try:
+        main(tyro.cli(Split))
+    except ValueError as e:
+        raise SystemExit(f"success_by_height.py: error: {e}")
