@@ -273,36 +273,41 @@ def run_stacker(env: StackEnv, episodes: int, video: str | None = None, progress
     n = env.num_envs
     quota = episodes // n + (torch.arange(n, device=env.device) < episodes % n).long()
     taken = torch.zeros(n, dtype=torch.long, device=env.device)
-    successes, lengths, labels, frames = [], [], [], []
+    successes, lengths, labels = [], [], []
     renderer = mujoco.Renderer(env.model, 480, 480) if video else None
     scratch, filmed = (mujoco.MjData(env.model) if video else None), 0
-    while (taken < quota).any():
-        before = label(env) if label is not None else None
-        obs, reward, terminated, truncated, infos = env.step(stacker.act())
-        done = terminated | truncated
-        if done.any():
-            take = done & (taken < quota)
-            ep = infos["episode"]
-            successes += ep["success"][take].tolist()
-            lengths += ep["l"][take].tolist()
-            if before is not None:
-                labels += before[take].tolist()
-            taken += take.long()
-            stacker.reset(done)
-            if progress:
-                print(f"episodes {len(successes)}/{episodes}  success {np.mean(successes):.2f}", end="\r")
-        if renderer is not None and filmed < min(int(quota[0]), 3):  # env 0's first episodes, each to its last step
-            last = done[0] and not env.pad_inactive  # (padded objects are not in the observation)
-            frames.append(_frame_of(env, infos["final_obs"][0], renderer, scratch) if last
-                          else env.render(0, "front", renderer=renderer))
-            filmed += int(done[0])
+    writer = None
+    if video:  # frames go to the file as they are made (three 400-step episodes would hold 0.8 GB in memory)
+        import imageio.v2 as imageio  # noqa: PLC0415
+
+        writer = imageio.get_writer(video, fps=int(round(1 / CONTROL_DT)))
+    try:
+        while (taken < quota).any():
+            before = label(env) if label is not None else None
+            obs, reward, terminated, truncated, infos = env.step(stacker.act())
+            done = terminated | truncated
+            if done.any():
+                take = done & (taken < quota)
+                ep = infos["episode"]
+                successes += ep["success"][take].tolist()
+                lengths += ep["l"][take].tolist()
+                if before is not None:
+                    labels += before[take].tolist()
+                taken += take.long()
+                stacker.reset(done)
+                if progress:
+                    print(f"episodes {len(successes)}/{episodes}  success {np.mean(successes):.2f}", end="\r")
+            if writer is not None and filmed < min(int(quota[0]), 3):  # env 0's first episodes, each to its end
+                last = done[0] and not env.pad_inactive  # (padded objects are not in the observation)
+                writer.append_data(_frame_of(env, infos["final_obs"][0], renderer, scratch) if last
+                                   else env.render(0, "front", renderer=renderer))
+                filmed += int(done[0])
+    finally:
+        if writer is not None:
+            writer.close()
     if progress:
         print()
     assert len(successes) == episodes
-    if video:
-        import imageio.v2 as imageio  # noqa: PLC0415
-
-        imageio.mimsave(video, frames, fps=int(round(1 / CONTROL_DT)))
     return {"success_rate": float(np.mean(successes)), "successes": int(np.sum(successes)),
             "episodes": episodes, "mean_length": float(np.mean(lengths)), "lengths": lengths, "labels": labels,
             "episode_successes": successes}
