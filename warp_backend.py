@@ -197,7 +197,7 @@ class WarpPhysics:
         if value.shape != (rows, cols):
             raise ValueError(f"{name} has shape {tuple(value.shape)}; expected ({rows}, {cols})")
         if not (value.is_floating_point() or value.dtype in (torch.int32, torch.int64)):
-            raise ValueError(f"{name} has dtype {value.dtype}; expected a floating-point tensor")
+            raise ValueError(f"{name} has dtype {value.dtype}; expected a floating-point (or integer) tensor")
         return value.to(self.device, torch.float32)
 
     def reset(self, env_ids, qpos, qvel, ctrl) -> None:
@@ -229,8 +229,10 @@ class WarpPhysics:
 
     def raw_step(self, nstep: int, ctrl: torch.Tensor | None = None) -> None:
         """Bare physics stepping (`nstep` mjw.step calls holding `ctrl`, or the last ctrl), for the benchmark."""
+        if not isinstance(nstep, int) or nstep < 1:
+            raise ValueError(f"nstep={nstep!r} is not allowed; use a whole number >= 1")
         if ctrl is not None:
-            self._ctrl.copy_(ctrl)
+            self._ctrl.copy_(self._as_rows("ctrl", ctrl, *self._ctrl.shape))
         if nstep not in self._raw_graphs:
             self._raw_graphs[nstep] = self._capture(lambda: [mjw.step(self.m, self.d) for _ in range(nstep)])
         self._launch(self._raw_graphs[nstep])
