@@ -227,7 +227,8 @@ class TrainArgs:
     num_envs: int = 256
     """parallel environments; also the moving-average window (in finished episodes), as for the curriculum"""
     budget: int = 1_500_000
-    """environment steps per run; a run that has not solved by then is reported as unsolved"""
+    """environment steps per run; a run that has not solved by then is reported as unsolved (it steps in whole
+    rollouts of H * num_envs, so its steps_run may pass the budget; a solve after the budget does not count)"""
     solve_threshold: float = 0.9
     """moving-average success rate that counts as solved (the curriculum's stage threshold)"""
     learning_rate: float = 5e-3
@@ -440,7 +441,7 @@ class SweepArgs:
     seeds: int = 3
     """runs per H, seeds 0..seeds-1"""
     budget: int = 1_500_000
-    """environment steps per run"""
+    """environment steps per run (as train's --budget)"""
     num_envs: int = 256
     out: str = "runs/maze_sweep"
     """folder for sweep.csv and sweep.png"""
