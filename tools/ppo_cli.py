@@ -147,7 +147,8 @@ def validate(args: Args) -> None:
                              f"{h} * {args.num_envs} = {h * args.num_envs} samples (stage {stage})")
         if args.minibatch_size is None and args.num_minibatches > h * args.num_envs:
             raise ValueError(f"--num-minibatches {args.num_minibatches}: must be from 1 to the rollout of H * num_envs "
-                             f"= {h} * {args.num_envs} = {h * args.num_envs} samples (stage {stage})")
+                             f"= {h} * {args.num_envs} = {h * args.num_envs} samples (stage {stage}); pass a smaller "
+                             "--num-minibatches or a --minibatch-size")
     checkpoint_flag(args)
     if args.eval_stages is not None:
         allowed = range(1, args.num_objects + 1) if args.curriculum in STAGED_CURRICULA else [args.num_objects]
