@@ -735,7 +735,8 @@ def train(args: Args, env_fn: EnvFn = make_env) -> dict:
     try:
         while run.global_step < total:
             horizon = horizon_for(args, run.curriculum.stage)
-            if live is args and switched(args, run.best_score, run.curriculum.stage):  # from this rollout on (a resumed run: its first)
+            # from this rollout on (a resumed run: its first)
+            if live is args and switched(args, run.best_score, run.curriculum.stage):
                 live = dataclasses.replace(args, **args.switch)
                 run.env.set_reward_scales(reward_overrides(live))
                 if rank == 0:

@@ -66,10 +66,11 @@ def pinch_features(env, st: dict, kin: dict, obj: torch.Tensor, quat: torch.Tens
 
 
 def check(p: Probe) -> None:
+    positive = lambda v: math.isfinite(v) and v > 0  # noqa: E731
     for name, value, ok, allowed in (("envs", p.envs, p.envs >= 1, ">= 1"),
                                      ("pinch-steps", p.pinch_steps, p.pinch_steps >= 1, ">= 1"),
-                                     ("radius-max", p.radius_max, math.isfinite(p.radius_max) and p.radius_max > 0, "> 0"),
-                                     ("lift", p.lift, math.isfinite(p.lift) and p.lift > 0, "> 0")):
+                                     ("radius-max", p.radius_max, positive(p.radius_max), "> 0"),
+                                     ("lift", p.lift, positive(p.lift), "> 0")):
         if not ok:
             raise ValueError(f"--{name} {value}: must be {allowed}")
 
