@@ -138,6 +138,11 @@ class Args:
     """distance in the dense terms: l1 (the release) or l2sq (the paper's text)"""
     start_noise: Literal["release", "paper"] = "release"
     """robot start noise: the release's +-0.125 rad, or the paper's 8 % of the joint range"""
+    joint_penalty: Literal["midrange", "initial"] = "midrange"
+    """the action penalty's joint term: distance from each joint range's midpoint (the release), or from the
+    episode's start pose (the paper's text)"""
+    air_goal_single: bool = True
+    """with one active object its goal may be in the air (the release); --no-air-goal-single: on the table"""
     heights: Literal["release", "resting"] = "release"
     """goal and spawn heights: the release's z = 0.193, or centred on a resting object (stack_env.StackEnv)"""
     current_object: Literal["release", "first_pending"] = "release"
@@ -522,6 +527,7 @@ def make_env(args: Args, num_envs: int, seed: int, device: str, nthread: int):
     return StackEnv(num_envs, num_objects=args.num_objects, seed=seed, shape=args.shapes,
                     random_orientation=args.random_orientation, episode_length=episode_length_for(args, 1),
                     reward_scales=reward_overrides(args), distance=args.distance, start_noise=args.start_noise,
+                    joint_penalty=args.joint_penalty, air_goal_single=args.air_goal_single,
                     heights=args.heights, current_object=args.current_object, obs_clip=args.clip_observations,
                     backend=args.backend, device=device, nthread=nthread, compile=args.compile_env,
                     **CURRICULA[args.curriculum])

@@ -875,6 +875,18 @@ def test_reward_lambdas_reach_the_environment():
     assert paper.reward_scales == stack_env.REWARD_SCALES  # the paper's lambdas, grasp 0 for cubes, no grip
 
 
+def test_the_papers_text_variants_reach_the_environment_from_the_command_line():
+    """Each reading of the paper's text that differs from the release is a flag, and the environment gets it."""
+    argv = ["--distance", "l2sq", "--start-noise", "paper", "--joint-penalty", "initial", "--no-air-goal-single",
+            "--heights", "resting", "--current-object", "first_pending"]
+    env = ppo_stack.make_env(ppo_cli.parse_args(argv), num_envs=1, seed=0, device="cpu", nthread=1)
+    assert (env.distance, env.start_noise, env.joint_penalty, env.air_goal_single, env.heights, env.current_object) == (
+        "l2sq", "paper", "initial", False, "resting", "first_pending")
+    release = ppo_stack.make_env(Args(), num_envs=1, seed=0, device="cpu", nthread=1)
+    assert (release.distance, release.start_noise, release.joint_penalty, release.air_goal_single, release.heights,
+            release.current_object) == ("l1", "release", "midrange", True, "release", "release")
+
+
 def test_default_minibatches_in_a_training_run(tmp_path):
     out = train(tiny_args(tmp_path, minibatch_size=None, num_minibatches=4), env_fn=fake_env_fn())
     assert {r["num_minibatches"] for r in out["history"]} == {4}
