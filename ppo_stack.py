@@ -143,6 +143,12 @@ class Args:
     episode's start pose (the paper's text)"""
     air_goal_single: bool = True
     """with one active object its goal may be in the air (the release); --no-air-goal-single: on the table"""
+    table_threshold: Literal["release", "paper"] = "release"
+    """the touching-table term pays when the finger midpoint is within 0.08 m of the table top (the release), or at
+    the table's height (the paper's text)"""
+    orientation_ref: Literal["down", "initial"] = "down"
+    """the orientation term: the hand against pointing down (the release), or against its orientation at the
+    episode's start pose (the paper's text)"""
     heights: Literal["release", "resting"] = "release"
     """goal and spawn heights: the release's z = 0.193, or centred on a resting object (stack_env.StackEnv)"""
     current_object: Literal["release", "first_pending"] = "release"
@@ -528,6 +534,7 @@ def make_env(args: Args, num_envs: int, seed: int, device: str, nthread: int):
                     random_orientation=args.random_orientation, episode_length=episode_length_for(args, 1),
                     reward_scales=reward_overrides(args), distance=args.distance, start_noise=args.start_noise,
                     joint_penalty=args.joint_penalty, air_goal_single=args.air_goal_single,
+                    table_threshold=args.table_threshold, orientation_ref=args.orientation_ref,
                     heights=args.heights, current_object=args.current_object, obs_clip=args.clip_observations,
                     backend=args.backend, device=device, nthread=nthread, compile=args.compile_env,
                     **CURRICULA[args.curriculum])

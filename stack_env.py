@@ -354,7 +354,8 @@ class StackEnv:
                  order: Literal["permute", "fixed"] = "permute", grasp_scale: float | None = None,
                  distance: Literal["l1", "l2sq"] = "l1", start_noise: Literal["release", "paper"] = "release",
                  joint_penalty: Literal["midrange", "initial"] = "midrange", air_goal_single: bool = True,
-                 substeps: int = 4, backend: Literal["cpu", "warp"] = "cpu", device: str = "cpu",
+                 table_threshold: Literal["release", "paper"] = "release",
+                 orientation_ref: Literal["down", "initial"] = "down", substeps: int = 4, backend: Literal["cpu", "warp"] = "cpu", device: str = "cpu",
                  nthread: int = 0, active_objects: int | None = None, reward_scales: dict | None = None,
                  heights: Literal["release", "resting"] = "release",
                  current_object: Literal["release", "first_pending"] = "release", obs_clip: float | None = 5.0,
@@ -378,6 +379,7 @@ class StackEnv:
         self.reward_mode, self.stop_on, self.pad_inactive, self.order_mode = reward_mode, stop_on, pad_inactive, order
         self.distance, self.start_noise, self.joint_penalty = distance, start_noise, joint_penalty
         self.air_goal_single, self.heights, self.current_object = air_goal_single, heights, current_object
+        self.table_threshold, self.orientation_ref = table_threshold, orientation_ref
         self.physics = make_physics(backend, self.model, self.num_envs, substeps, nthread, device)
         self.device = dev = self.physics.device
         self._scales = torch.zeros(len(REWARD_SCALES), device=dev)  # columns of compute_reward
@@ -498,6 +500,18 @@ class StackEnv:
         pending = active & ~self.ever_placed
         return torch.where(pending.any(1), pending.float().argmax(1), last_active)
 
+    def _touch_margin(self) -> float:
+        """The touching-table term's height over the table top: the release's 0.08 m, or the paper's text: 0."""
+        return TOUCH_TABLE_MARGIN if self.table_threshold == "release" else 0.0
+
+    def _orientation_error(self, R: torch.Tensor) -> torch.Tensor:
+        """L1 of the vector part of q_ref * conj(q), q the hand's orientation: q_ref pointing down (the release), or
+        the hand's orientation at the episode's start pose (orientation_ref="initial", the paper's text)."""
+        if self.orientation_ref == "down":
+            return pointing_down_error(R)
+        R0 = self.kinematics(self.q_initial)["link7_rot"]
+        return mat_to_quat(R0 @ R.transpose(-1, -2))[..., 1:].abs().sum(-1)
+
     def _observe(self, st: dict) -> torch.Tensor:
         """docs/reference.md "Observation": 64 values for 3 objects, 13 per extra object."""
         q_scaled = 2.0 * (st["q"] - self.q_low) / (self.q_high - self.q_low) - 1.0
@@ -593,8 +607,8 @@ class StackEnv:
             "box_to_goal": -box_to_goal,
             "ee_to_box": -ee_to_box,
             "action_penalty": -((action ** 2).sum(1) + ((q - q_ref) ** 2).sum(1)),
-            "touching_table": -(st["ee"][:, 2] <= TABLE_TOP + TOUCH_TABLE_MARGIN).float(),
-            "orientation": -pointing_down_error(st["hand_rot"]),
+            "touching_table": -(st["ee"][:, 2] <= TABLE_TOP + self._touch_margin()).float(),
+            "orientation": -self._orientation_error(st["hand_rot"]),
             "grasp": near_current.float(),
             "grip": (pads_on & ((q[:, 7] + q[:, 8] - 2 * self._h).abs() <= GRIP_TOL)).float(),
         }

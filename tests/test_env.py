@@ -332,8 +332,10 @@ def test_success_tolerance_is_three_centimetres_per_axis(axis):
 # ---------------------------------------------------------------------------------------------------
 # every reward term against a value computed by hand from the MuJoCo state
 # ---------------------------------------------------------------------------------------------------
-def expected_terms(env, actions, ever, distance, grasp_scale, q_ref=None, grip_scale=GRIP_SCALE):
-    """docs/reference.md's reward table, gated, from each env's MjData. `ever`: sub-goals achieved before."""
+def expected_terms(env, actions, ever, distance, grasp_scale, q_ref=None, grip_scale=GRIP_SCALE, table_margin=0.08,
+                   q_start=None):
+    """docs/reference.md's reward table, gated, from each env's MjData. `ever`: sub-goals achieved before. With
+    `q_start` [N, 9], the orientation term is against the hand's orientation at that pose (the paper's text)."""
     m = env.model
     N, K = env.num_envs, env.num_objects
     lo, hi = joint_range(m)
@@ -354,13 +356,18 @@ def expected_terms(env, actions, ever, distance, grasp_scale, q_ref=None, grip_s
         ee = 0.5 * (d.site("left_finger").xpos + d.site("right_finger").xpos)
         q = d.qpos[robot_adr(m)]
         ref = 0.5 * (lo + hi) if q_ref is None else q_ref[i]
-        conj, err = np.zeros(4), np.zeros(4)
+        conj, err, ref_quat = np.zeros(4), np.zeros(4), DOWN
+        if q_start is not None:  # MuJoCo's own kinematics at the start pose
+            d0 = mujoco.MjData(m)
+            d0.qpos[robot_adr(m)] = q_start[i]
+            mujoco.mj_kinematics(m, d0)
+            ref_quat = d0.body("link7").xquat.copy()
         mujoco.mju_negQuat(conj, d.body("link7").xquat)
-        mujoco.mju_mulQuat(err, DOWN, conj)
+        mujoco.mju_mulQuat(err, ref_quat, conj)
         raw = {"goal_achieved": float(placed[active].all()), "sub_goal_bonus": float((placed & ~ever[i]).sum()),
                "objects_on_target": float(placed.sum()), "box_to_goal": -dist(pos[c] - slots[c]),
                "ee_to_box": -dist(ee - pos[c]), "action_penalty": -((a[i] ** 2).sum() + ((q - ref) ** 2).sum()),
-               "touching_table": -float(ee[2] <= TABLE_TOP + 0.08), "orientation": -np.abs(err[1:]).sum(),
+               "touching_table": -float(ee[2] <= TABLE_TOP + table_margin), "orientation": -np.abs(err[1:]).sum(),
                # release (Tetris task): the grasp test point is the finger midpoint lowered by 4 cm
                "grasp": float((np.abs(ee - (0, 0, 0.04) - pos[c]) <= 0.03).all())}
         gap = d.qpos[m.joint("finger_joint1").qposadr[0]] + d.qpos[m.joint("finger_joint2").qposadr[0]]
@@ -398,10 +405,14 @@ def _prepare_reward_cases(env):
                  robot_q=PINCH_ARM)
 
 
-@pytest.mark.parametrize("distance,joint_penalty", [("l1", "midrange"), ("l2sq", "midrange"), ("l1", "initial")])
-def test_reward_terms_match_a_hand_computation(distance, joint_penalty):
+@pytest.mark.parametrize("distance,joint_penalty,paper_text", [("l1", "midrange", False), ("l2sq", "midrange", False),
+                                                                ("l1", "initial", False), ("l1", "midrange", True)])
+def test_reward_terms_match_a_hand_computation(distance, joint_penalty, paper_text):
+    """paper_text: the touching-table threshold at the table's height and the orientation term against the start
+    pose's (the paper's text) instead of the release's 8 cm and downward hand."""
     env = StackEnv(5, 3, seed=6, distance=distance, joint_penalty=joint_penalty, grasp_scale=2.0,
-                   reward_scales={"grip": GRIP_SCALE})
+                   reward_scales={"grip": GRIP_SCALE}, **(dict(table_threshold="paper", orientation_ref="initial")
+                                                          if paper_text else {}))
     env.reset()
     q_initial = env.physics._qpos[:, robot_adr(env.model)].copy()
     _prepare_reward_cases(env)
@@ -413,14 +424,19 @@ def test_reward_terms_match_a_hand_computation(distance, joint_penalty):
         actions[[1, 3, 4]] = 0.0  # hold the prepared arms where they are, the pads on the cube
         _, reward, _, _, infos = env.step(actions)
         expected, ever = expected_terms(env, actions, ever, distance, 2.0,
-                                        None if joint_penalty == "midrange" else q_initial)
+                                        None if joint_penalty == "midrange" else q_initial,
+                                        table_margin=0.0 if paper_text else 0.08,
+                                        q_start=q_initial if paper_text else None)
         for k, v in expected.items():
             np.testing.assert_allclose(infos["reward_terms"][k].numpy(), v, rtol=1e-4, atol=1e-6, err_msg=k)
             seen[k].append(v)
         np.testing.assert_allclose(reward.numpy(), sum(expected.values()), rtol=1e-4, atol=1e-4)
     seen = {k: np.array(v) for k, v in seen.items()}  # [step, env]
     # the prepared cases exercised both values of the indicator terms
-    assert seen["touching_table"][:, 1].tolist() == [-5.0, -5.0] and seen["touching_table"][:, 0].tolist() == [0, 0]
+    low = [0.0, 0.0] if paper_text else [-5.0, -5.0]  # the low hand is above the table itself, within 8 cm of it
+    assert seen["touching_table"][:, 1].tolist() == low and seen["touching_table"][:, 0].tolist() == [0, 0]
+    if paper_text:  # the arms moved away from their start poses turned the hand; env 0 is still near its start pose
+        assert (seen["orientation"][:, [1, 3, 4]] < -1e-2).all() and seen["orientation"][0, 0] > -1e-3
     assert seen["grasp"][0, 3] == 2.0 and seen["grasp"][0, 0] == 0.0
     assert seen["grip"][0, 3] == GRIP_SCALE and seen["grip"][0, 0] == 0.0
     assert seen["grasp"][0, 4] == 2.0 and seen["grip"][0, 4] == 0.0  # closed on the edge: no grip, although

@@ -878,13 +878,16 @@ def test_reward_lambdas_reach_the_environment():
 def test_the_papers_text_variants_reach_the_environment_from_the_command_line():
     """Each reading of the paper's text that differs from the release is a flag, and the environment gets it."""
     argv = ["--distance", "l2sq", "--start-noise", "paper", "--joint-penalty", "initial", "--no-air-goal-single",
-            "--heights", "resting", "--current-object", "first_pending"]
+            "--table-threshold", "paper", "--orientation-ref", "initial", "--heights", "resting",
+            "--current-object", "first_pending"]
+    fields = ("distance", "start_noise", "joint_penalty", "air_goal_single", "table_threshold", "orientation_ref",
+              "heights", "current_object")
     env = ppo_stack.make_env(ppo_cli.parse_args(argv), num_envs=1, seed=0, device="cpu", nthread=1)
-    assert (env.distance, env.start_noise, env.joint_penalty, env.air_goal_single, env.heights, env.current_object) == (
-        "l2sq", "paper", "initial", False, "resting", "first_pending")
+    assert tuple(getattr(env, f) for f in fields) == ("l2sq", "paper", "initial", False, "paper", "initial",
+                                                      "resting", "first_pending")
     release = ppo_stack.make_env(Args(), num_envs=1, seed=0, device="cpu", nthread=1)
-    assert (release.distance, release.start_noise, release.joint_penalty, release.air_goal_single, release.heights,
-            release.current_object) == ("l1", "release", "midrange", True, "release", "release")
+    assert tuple(getattr(release, f) for f in fields) == ("l1", "release", "midrange", True, "release", "down",
+                                                          "release", "release")
 
 
 def test_default_minibatches_in_a_training_run(tmp_path):
