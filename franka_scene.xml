@@ -16,8 +16,9 @@
 
   Physics choices (checked by tests/test_scene.py and `python stack_env.py demo`):
   - timestep 1/240 s, 4 substeps per 1/60 s control step. One physics step costs the same whatever
-    the timestep (54-76 us single-threaded in stacker episodes, docs/physics.md), so the step count sets the price; at 1/120 s the grasp pads chatter and a
-    lifted cube slides, at 1/240 s a grasped cube holds and a 3-cube tower stands still for 10 s.
+    the timestep (54-76 us single-threaded in stacker episodes, docs/physics.md), so the step count
+    sets the price; at 1/120 s the grasp pads chatter and a lifted cube slides, at 1/240 s a grasped
+    cube holds and a 3-cube tower stands still for 10 s.
   - implicitfast integrator: the position actuators' damping (kv) is integrated implicitly, so the
     release's drive gains (stiffness 400, damping 80) are stable at this timestep.
   - pyramidal friction cones (MuJoCo's default): with elliptic cones and impratio 10 a pinched cube

@@ -145,7 +145,7 @@ class Args:
     """with one active object its goal may be in the air (the release); --no-air-goal-single: on the table"""
     table_threshold: Literal["release", "paper"] = "release"
     """the touching-table term pays when the finger midpoint is within 0.08 m of the table top (the release), or at
-    the table's height (the paper's text)"""
+    the table's height (the paper's text: the midpoint, 5.5 cm above the pads' lower edge, never gets there)"""
     orientation_ref: Literal["down", "initial"] = "down"
     """the orientation term: the hand against pointing down (the release), or against its orientation at the
     episode's start pose (the paper's text)"""

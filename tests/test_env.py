@@ -433,7 +433,9 @@ def test_reward_terms_match_a_hand_computation(distance, joint_penalty, paper_te
         np.testing.assert_allclose(reward.numpy(), sum(expected.values()), rtol=1e-4, atol=1e-4)
     seen = {k: np.array(v) for k, v in seen.items()}  # [step, env]
     # the prepared cases exercised both values of the indicator terms
-    low = [0.0, 0.0] if paper_text else [-5.0, -5.0]  # the low hand is above the table itself, within 8 cm of it
+    # the low hand's finger midpoint is within 8 cm of the table, and (5.5 cm above the pads' lower edge, which are a few
+    # mm over the table) above the table itself: the paper's threshold never pays
+    low = [0.0, 0.0] if paper_text else [-5.0, -5.0]
     assert seen["touching_table"][:, 1].tolist() == low and seen["touching_table"][:, 0].tolist() == [0, 0]
     if paper_text:  # the arms moved away from their start poses turned the hand; env 0 is still near its start pose
         assert (seen["orientation"][:, [1, 3, 4]] < -1e-2).all() and seen["orientation"][0, 0] > -1e-3

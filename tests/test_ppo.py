@@ -778,8 +778,9 @@ def test_init_from_starts_a_new_run_from_a_policys_weights_at_its_stage(tmp_path
     # another curriculum from the same policy: the policy's stage is no start stage there (none was given)
     assert ppo_cli.parse_args(argv + ["--curriculum", "absolute"]).start_stage is None
     assert ppo_cli.parse_args(argv + ["--curriculum", "fixed"]).start_stage == 2
-    with pytest.raises(ValueError, match="--start-stage 2 with --curriculum absolute"):
-        ppo_cli.parse_args(argv + ["--curriculum", "absolute", "--start-stage", "2"])
+    for given in (["--start-stage", "2"], ["--start_stage", "2"], ["--start-stage=2"]):
+        with pytest.raises(ValueError, match="--start-stage 2 with --curriculum absolute"):
+            ppo_cli.parse_args(argv + ["--curriculum", "absolute", *given])
     train(more, env_fn=env_fn)
     from plot import setting_changes
     assert setting_changes(str(fine["run_dir"])) == []  # where the run began is not a change of its settings

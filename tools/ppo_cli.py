@@ -232,7 +232,7 @@ def parse_args(argv: Optional[list[str]] = None) -> Args:
     else:
         defaults = PRESETS[known.preset or "cpu"]
     args = tyro.cli(Args, default=defaults, args=argv, description=P.__doc__.split("\n\n")[0])
-    given_start = any(a == "--start-stage" or a.startswith("--start-stage=") for a in argv)
+    given_start = any(a.split("=")[0] in ("--start-stage", "--start_stage") for a in argv)
     if known.init_from and args.curriculum not in STAGED_CURRICULA and not given_start:
         args = dataclasses.replace(args, start_stage=None)  # the checkpoint's stage means nothing to this curriculum
     if checkpoint is not None:
