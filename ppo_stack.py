@@ -619,9 +619,6 @@ def make_run(args: Args, env_fn: EnvFn, rank: int, world: int, local_rank: int) 
     """Seeded env, agent, optimiser and curriculum; restored from args.resume if given."""
     ckpt = run_io.load_checkpoint(args.resume, "--resume") if args.resume else None  # read first: a bad file stops
     source = run_io.load_checkpoint(args.init_from, "--init-from") if args.init_from else None  # nothing built yet
-    if ckpt is not None and ckpt.get("policy_only"):
-        raise ValueError(f"--resume {args.resume}: a policy-only export (no optimiser or environment state) can be "
-                         "evaluated with --eval, or trained on with --init-from, not resumed")
     random.seed(args.seed + rank)
     np.random.seed(args.seed + rank)
     torch.manual_seed(args.seed)  # the same initial network on every rank

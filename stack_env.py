@@ -90,6 +90,15 @@ def _check_choice(name, value, allowed):
         raise ValueError(f"{name}={value!r} is not allowed; choose one of {list(allowed)}")
 
 
+def reward_scale_problem(name: str, value: float) -> str | None:
+    """Why a lambda set by term name is not allowed, or None (StackEnv and the trainer's --reward-scales)."""
+    if name not in REWARD_SCALES:
+        return f"{name} is not a reward term; use one of {', '.join(REWARD_SCALES)}"
+    if not (math.isfinite(value) and value >= 0):
+        return "must be finite and >= 0"
+    return None
+
+
 # === 2. The model ===================================================================================================
 def tetromino_of(i: int) -> str:
     """The tetromino that object i is (the scene's pieces repeat L, T, I)."""
@@ -457,10 +466,8 @@ class StackEnv:
         change them mid-run (ppo_stack's --switch); the episode sums then mix the old and the new."""
         scales = dict(REWARD_SCALES, grasp=self._grasp_scale)
         for name, value in reward_scales.items():
-            if name not in REWARD_SCALES:
-                raise ValueError(f"reward_scales: {name!r} is not a reward term; use one of {', '.join(REWARD_SCALES)}")
-            if not math.isfinite(value) or value < 0:
-                raise ValueError(f"reward_scales[{name!r}]={value!r} is not allowed; use a finite value >= 0")
+            if (problem := reward_scale_problem(name, value)) is not None:
+                raise ValueError(f"reward_scales[{name!r}]={value!r} is not allowed: {problem}")
             scales[name] = float(value)
         self.reward_scales = types.MappingProxyType(scales)  # read-only: change them through this method
         self._scales.copy_(torch.tensor(list(scales.values())))  # in place: the compiled step reads this tensor
@@ -500,10 +507,6 @@ class StackEnv:
             return achieved.clamp(max=self.num_objects - 1) if for_observation else torch.minimum(achieved, last_active)
         pending = active & ~self.ever_placed
         return torch.where(pending.any(1), pending.float().argmax(1), last_active)
-
-    def _touch_margin(self) -> float:
-        """The touching-table term's height over the table top: the release's 0.08 m, or the paper's text: 0."""
-        return TOUCH_TABLE_MARGIN if self.table_threshold == "release" else 0.0
 
     def _orientation_error(self, R: torch.Tensor) -> torch.Tensor:
         """L1 of the vector part of q_ref * conj(q), q the hand's orientation: q_ref pointing down (the release), or
@@ -601,6 +604,7 @@ class StackEnv:
             success = (placed | ~active).all(1)
         q = st["q"]
         q_ref = 0.5 * (self.q_low + self.q_high) if self.joint_penalty == "midrange" else self.q_initial
+        touch_z = TABLE_TOP + (TOUCH_TABLE_MARGIN if self.table_threshold == "release" else 0.0)  # paper's text: 0
         raw = {
             "goal_achieved": success.float(),
             "sub_goal_bonus": new_sub_goals.sum(1).float(),
@@ -608,7 +612,7 @@ class StackEnv:
             "box_to_goal": -box_to_goal,
             "ee_to_box": -ee_to_box,
             "action_penalty": -((action ** 2).sum(1) + ((q - q_ref) ** 2).sum(1)),
-            "touching_table": -(st["ee"][:, 2] <= TABLE_TOP + self._touch_margin()).float(),
+            "touching_table": -(st["ee"][:, 2] <= touch_z).float(),
             "orientation": -self._orientation_error(st["hand_rot"]),
             "grasp": near_current.float(),
             "grip": (pads_on & ((q[:, 7] + q[:, 8] - 2 * self._h).abs() <= GRIP_TOL)).float(),

@@ -36,7 +36,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the environment beside this folder
 from stack_env import (ACTION_SCALE, CONTROL_DT, SUCCESS_TOL, TETROMINO_STEP, StackEnv, build_model,  # noqa: E402
                        quat_rotate)
-from stacker import ScriptedStacker, damped_least_squares, hand_down, rotation_error  # noqa: E402
+from stacker import ScriptedStacker, damped_least_squares, hand_down, in_base_way, rotation_error  # noqa: E402
 
 CLOSE_STEPS, OPEN_STEPS = 1, 1  # the finger targets move 1.25 cm per step: one step closes on a cube
 TARGET_RATE = ACTION_SCALE  # rad/s: an arm joint's target moves at most 7.5 * dt per step (speed scale 1)
@@ -146,7 +146,7 @@ def clearing_points(env: StackEnv, objects: int) -> tuple[np.ndarray, list[torch
     others = st["obj_pos"].gather(1, env.order[:, 1:, None].expand(N, K - 1, 3))  # [N, K-1, 3]
     off = others[..., :2] - env.goal[:, None, :2]
     width = 2 * env._h
-    overlap = (off.abs() < width).all(-1) & (objects > 1)
+    overlap = in_base_way(env, others[..., :2], cube_margin=0.0) & (objects > 1)
     j = torch.where(overlap, off.abs().amax(-1), math.inf).argmin(1)
     rows = torch.arange(N)
     blocker, o = others[rows, j], off[rows, j]
@@ -160,18 +160,26 @@ def clearing_points(env: StackEnv, objects: int) -> tuple[np.ndarray, list[torch
     return blocked.numpy(), [pick, torch.where(blocked[:, None], pick + slide, first)]
 
 
+def route(env: StackEnv, objects: int, clear_base: bool = False) -> list[tuple[torch.Tensor, np.ndarray]]:
+    """Each way point [N, 3] with the finger steps [N] after it; with `clear_base`, a cube in the first slot's way
+    is moved off first (clearing_points: close on it, open after the slide; nothing where none is in the way)."""
+    points = way_points(env, objects)
+    legs = [(p, np.full(env.num_envs, finger_steps(i, objects))) for i, p in enumerate(points)]
+    if not clear_base:
+        return legs
+    blocked, (pick, slid) = clearing_points(env, objects)
+    return [(pick, blocked * CLOSE_STEPS), (slid, blocked * OPEN_STEPS), *legs]
+
+
 def joint_floors(env: StackEnv, objects: int, clear_base: bool = False) -> tuple[np.ndarray, float]:
     """The joint floor of each environment's first episode, and the largest inverse-kinematics error (m);
-    with `clear_base`, a cube in the first slot's way is moved off first (clearing_points)."""
+    `clear_base` as in route."""
     table = drive_table()
     q_prev = env._read_state()["q"][:, :7]
     floor, worst = np.zeros(env.num_envs), 0.0
-    blocked, extra = clearing_points(env, objects) if clear_base else (np.zeros(env.num_envs, bool), [])
-    for i, point in enumerate(extra + way_points(env, objects)):
+    for point, fingers in route(env, objects, clear_base):
         q, err = inverse_kinematics(env, point)
         worst = max(worst, float(err.max()))
-        fingers = blocked * CLOSE_STEPS if i == 0 and extra else blocked * OPEN_STEPS if i == 1 and extra else \
-            finger_steps(i - len(extra), objects)
         floor += joint_move_steps((q - q_prev).numpy(), table) + fingers
         q_prev = q
     return floor, worst
@@ -236,13 +244,10 @@ def move_steps(distance: np.ndarray, table: dict[str, np.ndarray]) -> np.ndarray
 
 
 def push_floors(env: StackEnv, objects: int, table: dict[str, np.ndarray], clear_base: bool = False) -> np.ndarray:
-    """The push floor of each environment's first episode (as reset); `clear_base` as in joint_floors."""
+    """The push floor of each environment's first episode (as reset); `clear_base` as in route."""
     at = env.kinematics(env._read_state()["q"])["grip"]
     floor = np.zeros(env.num_envs)
-    blocked, extra = clearing_points(env, objects) if clear_base else (np.zeros(env.num_envs, bool), [])
-    for i, point in enumerate(extra + way_points(env, objects)):
-        fingers = blocked * CLOSE_STEPS if i == 0 and extra else blocked * OPEN_STEPS if i == 1 and extra else \
-            finger_steps(i - len(extra), objects)
+    for point, fingers in route(env, objects, clear_base):
         floor += move_steps((point - at).norm(dim=1).numpy(), table) + fingers
         at = point
     return floor
@@ -269,27 +274,21 @@ def main() -> None:
     for objects, length, shape in ((3, 150, "cubes"), (2, 100, "cubes"), (1, 150, "cubes"), (3, 150, "tetrominoes")):
         env = StackEnv(args.episodes, 3, args.seed + 1, shape=shape, episode_length=length, active_objects=objects)
         env.reset()
+        task, cubes = ("L, T, I tower" if shape == "tetrominoes" else f"{objects} object(s)"), shape == "cubes"
         joint, ik_err = joint_floors(env, objects)
-        floors = [("joint", joint), ("push", push_floors(env, objects, table))]
-        if shape == "tetrominoes":
-            for name, f in floors:
-                print(f"L, T, I tower, {length} steps, {name} floor: mean {f.mean():.1f}, 80th / 90th percentile "
-                      f"{np.quantile(f, 0.8):.0f} / {np.quantile(f, 0.9):.0f}; episodes whose floor fits: "
-                      f"{(f <= length).mean():.2f}" + (f" (inverse kinematics within {ik_err * 1000:.1f} mm)"
-                                                       if name == "joint" else ""))
-            continue
-        if objects > 1:
+        floors = [("joint", joint, ik_err), ("push", push_floors(env, objects, table), None)]
+        if cubes and objects > 1:
             blocked = clearing_points(env, objects)[0]
             print(f"{objects} objects: another cube's footprint overlaps the first slot's in {blocked.mean():.3f} "
                   "of the episodes")
-            joint_clear, clear_err = joint_floors(env, objects, clear_base=True)
-            floors += [("joint, base cleared,", joint_clear),
-                       ("push, base cleared,", push_floors(env, objects, table, clear_base=True))]
-        for name, f in floors:
-            err = {"joint": ik_err, "joint, base cleared,": clear_err}.get(name)
-            print(f"{objects} object(s), {length} steps, {name} floor: mean {f.mean():.1f}, 90th percentile "
-                  f"{np.quantile(f, 0.9):.0f}; episodes whose floor fits: {(f <= length).mean():.2f}"
-                  + (f" (inverse kinematics within {err * 1000:.1f} mm)" if err is not None else ""))
+            floors += [("joint, base cleared,", *joint_floors(env, objects, clear_base=True)),
+                       ("push, base cleared,", push_floors(env, objects, table, clear_base=True), None)]
+        for name, f, err in floors:
+            quantiles = (f"90th percentile {np.quantile(f, 0.9):.0f}" if cubes else
+                         f"80th / 90th percentile {np.quantile(f, 0.8):.0f} / {np.quantile(f, 0.9):.0f}")
+            ik = f" (inverse kinematics within {err * 1000:.1f} mm)" if err is not None else ""
+            print(f"{task}, {length} steps, {name} floor: mean {f.mean():.1f}, {quantiles}; episodes whose floor fits: "
+                  f"{(f <= length).mean():.2f}{ik}")
 
 
 if __name__ == "__main__":

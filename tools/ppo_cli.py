@@ -123,13 +123,10 @@ def validate(args: Args) -> None:
         if name in args.reward_scales:
             raise ValueError(f"--reward-scales {name} {args.reward_scales[name]}: set this lambda with "
                              f"--{field.replace('_', '-')}")
-    from stack_env import REWARD_SCALES  # noqa: PLC0415  (the environment's terms, checked before it is built)
+    from stack_env import reward_scale_problem  # noqa: PLC0415  (the environment's check, before it is built)
     for name, value in args.reward_scales.items():
-        if name not in REWARD_SCALES:
-            raise ValueError(f"--reward-scales {name} {value}: {name} is not a reward term; use one of "
-                             f"{', '.join(t for t in REWARD_SCALES if t not in LAMBDA_FLAGS)}")
-        if not (math.isfinite(value) and value >= 0):
-            raise ValueError(f"--reward-scales {name} {value}: must be finite and >= 0")
+        if (problem := reward_scale_problem(name, value)) is not None:
+            raise ValueError(f"--reward-scales {name} {value}: {problem}")
     if args.backend == "cpu" and args.device not in ("auto", "cpu"):
         raise ValueError(f"--device {args.device} with --backend cpu: C MuJoCo's environment lives on the CPU; use "
                          "--device cpu (or auto), or --backend warp for a GPU")
@@ -205,10 +202,7 @@ def parse_args(argv: Optional[list[str]] = None) -> Args:
     if checkpoint is not None and known.preset is not None:
         raise ValueError(f"--preset cannot be combined with {flag}: the checkpoint's settings are the defaults")
     if checkpoint is not None:
-        ckpt = run_io.load_checkpoint(checkpoint, flag)
-        if known.resume and ckpt.get("policy_only"):
-            raise ValueError(f"--resume {checkpoint}: a policy-only export (no optimiser or environment state) "
-                             f"can be evaluated with --eval, or trained on with --init-from, not resumed")
+        ckpt = run_io.load_checkpoint(checkpoint, flag)  # --resume refuses a policy-only export there
         saved = ckpt["args"]
         saved = {k: v for k, v in saved.items() if k in {f.name for f in dataclasses.fields(Args)}}
         # a checkpoint from before a field existed trained with the value that field now names

@@ -100,6 +100,9 @@ def load_checkpoint(path: str, flag: str) -> dict:
         raise ValueError(f"{flag} {path}: not a readable checkpoint ({type(e).__name__}: {str(e)[:80]})") from None
     if not isinstance(ckpt, dict) or not {"args", "agent", "curriculum"} <= set(ckpt):
         raise ValueError(f"{flag} {path}: not a checkpoint of ppo_stack.py (no args/agent/curriculum)")
+    if flag == "--resume" and ckpt.get("policy_only"):
+        raise ValueError(f"--resume {path}: a policy-only export (no optimiser or environment state) can be "
+                         "evaluated with --eval, or trained on with --init-from, not resumed")
     return ckpt
 
 

@@ -2,7 +2,8 @@
 interface, the proof that the world of stack_env.py is solvable and that its success detection is right;
 and the environment's command line:
 
-    python stack_env.py demo --episodes 100 [--num-objects 3] [--active-objects S] [--episode-length 400] [--video stack.mp4]
+    python stack_env.py demo --episodes 100 [--num-objects 3] [--active-objects S] [--episode-length 400]
+                             [--video stack.mp4]
     python stack_env.py bench [--num-envs 64 256 1024]      # env steps/s against the bare physics rate
 
 (`python tools/stacker.py demo|bench` is the same.) The tests and the tools import ScriptedStacker and
@@ -332,7 +333,8 @@ class Demo:
     """the stage S: how many of the objects are active (default: all); with 1, the goal may be in the air"""
     seed: int = 0
     video: str | None = None
-    """write an mp4 (front camera, 60 fps, the control rate) of env 0's first episodes, up to 3, each to its last step"""
+    """write an mp4 (front camera, 60 fps, the control rate) of env 0's first episodes, up to 3, each to its last
+    step"""
 
 
 @dataclass

@@ -15,7 +15,6 @@ from __future__ import annotations
 import dataclasses
 import sys
 from pathlib import Path
-
 from typing import Literal
 
 import torch
