@@ -14,6 +14,8 @@ from __future__ import annotations
 
 import csv
 import math
+import os
+import sys
 import time
 from collections import deque
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -297,6 +299,17 @@ class SuccessWindow:
         return int(steps[hit.nonzero()[0, 0]]) if bool(hit.any()) else None
 
 
+SEED_MAX = 2**32 - 1  # the seeds numpy and torch both take
+
+
+def validate_maze(maze_seed: int, loop_fraction: float) -> None:
+    """The maze's flags (train's and sweep's), before the maze is drawn."""
+    if not 0 <= maze_seed <= SEED_MAX:
+        raise ValueError(f"--maze-seed must be from 0 to 2**32 - 1, got {maze_seed}")
+    if not (math.isfinite(loop_fraction) and 0.0 <= loop_fraction <= 1.0):
+        raise ValueError(f"--loop-fraction must be in [0, 1], got {loop_fraction}")
+
+
 def validate(args: TrainArgs) -> None:
     for name in ("horizon", "num_envs", "budget", "update_epochs", "num_minibatches", "torch_threads"):
         if getattr(args, name) < 1:
@@ -307,12 +320,23 @@ def validate(args: TrainArgs) -> None:
     for name in ("gamma", "gae_lambda"):
         if not 0.0 <= getattr(args, name) <= 1.0:
             raise ValueError(f"--{name.replace('_', '-')} must be in [0, 1], got {getattr(args, name)}")
-    if not args.learning_rate > 0:
-        raise ValueError(f"--learning-rate must be > 0, got {args.learning_rate}")
+    if not (math.isfinite(args.learning_rate) and args.learning_rate > 0):
+        raise ValueError(f"--learning-rate must be finite and > 0, got {args.learning_rate}")
     if not 0.0 < args.solve_threshold <= 1.0:
         raise ValueError(f"--solve-threshold must be in (0, 1], got {args.solve_threshold}")
-    if not args.ent_coef >= 0:
-        raise ValueError(f"--ent-coef must be >= 0, got {args.ent_coef}")
+    if not (math.isfinite(args.ent_coef) and args.ent_coef >= 0):
+        raise ValueError(f"--ent-coef must be >= 0 and finite, got {args.ent_coef}")
+    if not 0 <= args.seed <= SEED_MAX:
+        raise ValueError(f"--seed must be from 0 to 2**32 - 1, got {args.seed}")
+    need = args.horizon * args.num_envs * (100 + 8) * 4  # the rollout's one-hot observations (10 x 10 cells) and the rest
+    try:
+        total = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (ValueError, OSError, AttributeError):
+        total = math.inf
+    if need > total:
+        raise ValueError(f"--horizon {args.horizon} with --num-envs {args.num_envs:,}: the rollout needs about "
+                         f"{need / 2**30:,.0f} GiB of memory; this machine has {total / 2**30:,.0f} GiB")
+    validate_maze(args.maze_seed, args.loop_fraction)
     if not args.hidden or min(args.hidden) < 1:
         raise ValueError(f"--hidden must be one or more positive layer widths, got {args.hidden}")
 
@@ -500,7 +524,13 @@ def _load_rows(csv_path: Path, config: dict) -> list[dict]:
         if missing:
             raise ValueError(f"{csv_path} lacks columns {sorted(missing)} (written by another version?); "
                              "use another --out, or move the file away")
-        rows = [_parse_row(r) for r in reader]
+        rows = []
+        for raw in reader:
+            try:
+                rows.append(_parse_row(raw))
+            except (ValueError, TypeError, AttributeError) as e:  # a cut or hand-edited line
+                raise ValueError(f"{csv_path} line {reader.line_num}: not a run's row ({type(e).__name__}: "
+                                 f"{str(e)[:80]}); fix or delete that line, or use another --out") from None
     for row in rows:
         theirs = {k: row[k] for k in CONFIG_FIELDS}
         if theirs != config:
@@ -517,22 +547,28 @@ def validate_sweep(args: SweepArgs) -> None:
     for name in ("seeds", "budget", "num_envs", "workers"):
         if getattr(args, name) < 1:
             raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+    validate_maze(args.maze_seed, args.loop_fraction)
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise ValueError(f"--out {args.out}: exists and is not a folder")
     if not args.resume and (out / "sweep.csv").exists():
         raise ValueError(f"--no-resume with --out {args.out}: {out / 'sweep.csv'} holds another sweep's runs; "
                          "use another --out, or move the file away")
+    for h in args.horizons:  # every run's settings, before anything is written or trained
+        validate(replace(_sweep_base(args), horizon=h))
+
+
+def _sweep_base(args: SweepArgs) -> TrainArgs:
+    """The settings every run of a sweep shares (its H and seed set per run)."""
+    return TrainArgs(maze_seed=args.maze_seed, loop_fraction=args.loop_fraction, num_envs=args.num_envs,
+                     budget=args.budget, track=False, progress=False)
 
 
 def run_sweep(args: SweepArgs) -> tuple[list[dict], int]:
     """Train every (H, seed) not yet in OUT/sweep.csv, appending each run as it finishes.
     Returns the rows of the requested (H, seed) pairs and how many of them were trained now."""
-    validate_sweep(args)
-    base = TrainArgs(maze_seed=args.maze_seed, loop_fraction=args.loop_fraction, num_envs=args.num_envs,
-                     budget=args.budget, track=False, progress=False)
-    for h in args.horizons:  # every run's settings, before anything is written or trained
-        validate(replace(base, horizon=h))
+    validate_sweep(args)  # every run's settings too
+    base = _sweep_base(args)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     csv_path = out / "sweep.csv"
@@ -681,6 +717,7 @@ def plot_sweep(rows: list[dict], maze: Maze, png_path: Path) -> None:
 # CLI
 # ----------------------------------------------------------------------------------------------
 def main_train(args: TrainArgs) -> RunResult:
+    validate(args)  # before anything is printed
     maze = generate_maze(seed=args.maze_seed, loop_fraction=args.loop_fraction)
     print(maze.render())
     print(f"shortest path L = {maze.shortest_path_length()} (BFS); horizon H = {args.horizon}")
@@ -701,6 +738,7 @@ def main_train(args: TrainArgs) -> RunResult:
 
 
 def main_sweep(args: SweepArgs) -> list[dict]:
+    validate_sweep(args)  # before anything is printed (run_sweep checks every run's settings too)
     maze = generate_maze(seed=args.maze_seed, loop_fraction=args.loop_fraction)
     L = maze.shortest_path_length()
     print(maze.render())
@@ -716,11 +754,16 @@ def main_sweep(args: SweepArgs) -> list[dict]:
     return rows
 
 
-if __name__ == "__main__":
-    args = tyro.extras.subcommand_cli_from_dict({"train": TrainArgs, "sweep": SweepArgs})
+if __name__ == "__main__":  # exit status: 0 done, 1 refused (one line), 2 a flag that cannot be parsed, 130 interrupted
+    from ppo_stack import run_io  # tyro's parse errors in one line
+
+    args = run_io.one_line_cli("maze_toy.py", lambda: tyro.extras.subcommand_cli_from_dict(
+        {"train": TrainArgs, "sweep": SweepArgs}))
     try:
         main_train(args) if isinstance(args, TrainArgs) else main_sweep(args)
     except ValueError as e:
         raise SystemExit(f"maze_toy.py: error: {e}")
     except KeyboardInterrupt:
-        raise SystemExit("maze_toy.py: interrupted")
+        print("maze_toy.py: interrupted (a sweep keeps the runs it finished in its sweep.csv)", file=sys.stderr,
+              flush=True)
+        raise SystemExit(130)

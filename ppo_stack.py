@@ -183,6 +183,14 @@ class Args:
     switch: dict[str, float] = dataclasses.field(default_factory=dict)
     """the settings from --switch-at on, by field name: ent_coef, gamma and the lambda flags' fields, e.g.
     --switch ent_coef 0 goal_achieved_scale 1000"""
+    start_snapshots: float = 0.0
+    """beyond the paper: at stage >= 2, this fraction of the episodes starts from a state an earlier episode reached on
+    the step it achieved a sub-goal (its bonus counted as collected); the stage window and the logged success count
+    only the episodes that began normally (0: every episode begins normally, the paper's)"""
+    start_placed: float = 0.0
+    """beyond the paper: at stage S >= 2, this fraction of the episodes begins with the first 1 to S - 1 objects of the
+    order resting in their tower slots (their bonus counted as collected), the hand at its start pose, the other objects
+    on cells at least 9 cm from the goal; counted apart as --start-snapshots' are"""
     horizon: int = 150
     """horizon length H: rollout steps per env per update (paper Table A2: 150)"""
     episode_length: int = 150
@@ -537,7 +545,7 @@ def make_env(args: Args, num_envs: int, seed: int, device: str, nthread: int):
                     table_threshold=args.table_threshold, orientation_ref=args.orientation_ref,
                     heights=args.heights, current_object=args.current_object, obs_clip=args.clip_observations,
                     backend=args.backend, device=device, nthread=nthread, compile=args.compile_env,
-                    **CURRICULA[args.curriculum])
+                    start_snapshots=args.start_snapshots, start_placed=args.start_placed, **CURRICULA[args.curriculum])
 
 
 def set_stage(env, args: Args, stage: int) -> None:
@@ -696,6 +704,12 @@ def episode_stats(run: Run, roll: dict) -> dict:
     rows = run_io.all_gather_rows(roll["episodes"])
     ep = dict(zip(roll["episode_keys"], rows[torch.sort(rows[:, 0], stable=True).indices].T))
     cur, out = run.curriculum, {"episodes": float(rows.shape[0])}
+    if "normal_start" in ep:  # --start-snapshots, --start-placed: the episodes begun that way count apart
+        restarted = ep.pop("normal_start") < 0.5
+        out["restarted"] = float(restarted.float().mean()) if len(restarted) else 0.0
+        if "success" in ep and bool(restarted.any()):
+            out["success_restarted"] = float(ep["success"][restarted].mean())
+        ep = {k: v[~restarted] for k, v in ep.items()}
     if "stage" in ep and "success" in ep:
         cur.record(ep["stage"], ep["success"])
         stage = ep["stage"].round().long()
@@ -756,6 +770,8 @@ def train(args: Args, env_fn: EnvFn = make_env) -> dict:
             run.obs = roll["next_obs"]
             with timer("update"):
                 stats = learn(run, roll, horizon, live)
+            # a non-finite loss or weight stops the run before anything of this update is saved
+            run_io.check_finite(run.agent, stats, run.update + 1, run.global_step + horizon * args.num_envs)
             run.global_step += horizon * args.num_envs
             run.update += 1
             run.elapsed = elapsed0 + time.time() - start

@@ -54,6 +54,7 @@ TOUCH_TABLE_MARGIN = 0.08  # release: penalty when finger midpoint z <= table to
 GRASP_TOL = 0.03  # grasp indicator: hand within 0.03 per axis of the current object
 GRIP_TOL = 0.004  # grip term: finger gap within 4 mm of the object's width ...
 GRIP_RADIUS = 0.02  # ... and the pads' centre within 2 cm of the object's centre (README: pinches that hold)
+PLACED_CLEARANCE = 0.09  # start_placed: objects left on the table sit at least this far (m, xy) from the goal
 GRASP_DROP = 0.04  # release (Tetris task): the grasp test uses the finger midpoint lowered by 4 cm
 TETROMINO_UNIT = CUBE_SIZE / 4 ** (1 / 3)  # 4 unit cubes with the volume of one 6 cm cube
 TETROMINO_STEP = 0.01  # tetromino success: each piece higher than the one before by > 0.01 m
@@ -74,6 +75,7 @@ REWARD_SCALES = {
     "orientation": 0.1,
     "grasp": 0.0,
     "grip": 0.0,
+    "released": 0.0,  # the release's achieved_and_released (written there, not used): placed and let go
 }
 
 ARM_JOINTS = tuple(f"joint{i}" for i in range(1, 8))
@@ -369,11 +371,17 @@ class StackEnv:
                  nthread: int = 0, active_objects: int | None = None, reward_scales: dict | None = None,
                  heights: Literal["release", "resting"] = "release",
                  current_object: Literal["release", "first_pending"] = "release", obs_clip: float | None = 5.0,
-                 compile: bool = False):
+                 compile: bool = False, start_snapshots: float = 0.0, start_placed: float = 0.0):
         for name, value, least in (("num_envs", num_envs, 1), ("episode_length", episode_length, 1),
                                    ("substeps", substeps, 1), ("nthread", nthread, 0)):  # nthread 0: all cores
             if not isinstance(value, (int, np.integer)) or value < least:
                 raise ValueError(f"{name}={value!r} is not allowed; use an integer >= {least}")
+        for name, value in (("start_snapshots", start_snapshots), ("start_placed", start_placed)):
+            if not (isinstance(value, (int, float)) and 0.0 <= value < 1.0):
+                raise ValueError(f"{name}={value!r} is not allowed; use a fraction >= 0 and < 1")
+        if start_snapshots + start_placed >= 1.0:
+            raise ValueError(f"start_snapshots={start_snapshots!r} and start_placed={start_placed!r} are not allowed "
+                             "together; their sum must stay below 1 (the rest start normally)")
         if obs_clip is not None and not (math.isfinite(obs_clip) and obs_clip > 0):
             raise ValueError(f"obs_clip={obs_clip!r} is not allowed; use a finite value > 0, or None (no clip)")
         for name, kind in typing.get_type_hints(StackEnv.__init__).items():  # the choices, from the Literal types
@@ -417,6 +425,19 @@ class StackEnv:
         self._episode_return = zeros(N)
         self._episode_terms = zeros(N, len(self.reward_scales))  # per-term sums, columns as reward_scales
         self._obs = zeros(N, self.obs_dim)
+        # Start states (options beyond the paper), at stage S >= 2: a fraction start_snapshots of the resets restarts a
+        # state an earlier episode reached on the step it achieved a sub-goal (a ring of the last `cap` such states), a
+        # fraction start_placed begins with the first 1 to S - 1 objects of the order resting in their tower slots.
+        self.start_snapshots, self.start_placed = float(start_snapshots), float(start_placed)
+        # this episode began from a snapshot or with objects placed for it, not normally
+        self.from_snapshot = zeros(N, dtype=torch.bool)
+        cap = max(N, 64)
+        m = self.model
+        self._snap = {"qpos": zeros(cap, m.nq), "qvel": zeros(cap, m.nv), "targets": zeros(cap, 9),
+                      "goal": zeros(cap, 3), "order": zeros(cap, K, dtype=torch.long),
+                      "ever_placed": zeros(cap, K, dtype=torch.bool), "q_initial": zeros(cap, 9),
+                      "t": zeros(cap, dtype=torch.long), "active_objects": zeros(cap, dtype=torch.long)}
+        self._snap_meta = zeros(2, dtype=torch.long)  # [how many are stored, where the next goes]
         # The torch work after each physics step (state read-out, reward, observation) is a few hundred small ops;
         # torch.compile fuses them into a few C++ loops (README, Speed), after a first call of ~20-40 s.
         if compile:
@@ -587,6 +608,9 @@ class StackEnv:
             box_to_goal = self._dist(st["obj_pos"] - self.goal[:, None]).mean(1)
             ee_to_box = self._dist(st["obj_pos"] - st["ee"][:, None]).mean(1)
             near_current = pads_on = torch.zeros(N, dtype=torch.bool, device=self.device)
+            grasp_point = st["ee"] - st["ee"].new_tensor([0.0, 0.0, GRASP_DROP])
+            let_go = ((grasp_point[:, None] - st["obj_pos"]).abs() > GRASP_TOL).all(-1)  # [N, object]
+            released = (self._in_slot(err, slots[:, :, None, 2], st["obj_pos"][:, None, :, 2]).any(1) & let_go).sum(1)
         else:
             in_place = (self._in_slot((ordered - slots).abs(), slots[..., 2], ordered[..., 2])
                         if self.shape == "cubes" else self._tetrominoes_in_place(ordered))
@@ -597,6 +621,9 @@ class StackEnv:
             grasp_point = st["ee"] - st["ee"].new_tensor([0.0, 0.0, GRASP_DROP])
             near_current = ((grasp_point - ordered[rows, c]).abs() <= GRASP_TOL).all(-1)
             pads_on = (st["grip"] - ordered[rows, c]).norm(dim=-1) <= GRIP_RADIUS
+            # the release's achieved_and_released: a placed object with the grasp point more than GRASP_TOL from it
+            # on every axis (the hand has let it go)
+            released = (placed & ((grasp_point[:, None] - ordered).abs() > GRASP_TOL).all(-1)).sum(1)
         new_sub_goals = placed & ~self.ever_placed
         if self.stop_on == "all":
             success = in_place.all(1)
@@ -616,6 +643,7 @@ class StackEnv:
             "orientation": -self._orientation_error(st["hand_rot"]),
             "grasp": near_current.float(),
             "grip": (pads_on & ((q[:, 7] + q[:, 8] - 2 * self._h).abs() <= GRIP_TOL)).float(),
+            "released": released.float(),
         }
         return torch.stack(tuple(raw.values()), 1) * self._scales, new_sub_goals, success
 
@@ -664,15 +692,82 @@ class StackEnv:
         if self.air_goal_single and self.reward_mode == "gated":
             z_air = self._goal_z + (SINGLE_OBJECT_GOAL_ZMAX - self._goal_z) * self._rand(n)
             goal[:, 2] = torch.where(self.active_objects[ids] == 1, z_air, goal[:, 2])
-        self.order[ids] = (self._rand(n, K).argsort(1) if self.order_mode == "permute"
-                           else torch.arange(K, device=self.device).expand(n, K))
+        order = (self._rand(n, K).argsort(1) if self.order_mode == "permute"
+                 else torch.arange(K, device=self.device).expand(n, K))
+        placed = self._place_tower_start(ids, order, obj_xy, obj_z, goal) if self.start_placed else None
         qpos = torch.zeros(n, self.model.nq, device=self.device)
         qpos[:, self._q_adr] = q
         qpos[:, self._obj_q_adr] = torch.cat((obj_xy, obj_z, obj_quat), -1)
-        self.physics.reset(ids, qpos, torch.zeros(n, self.model.nv, device=self.device),
-                           torch.cat((q, torch.zeros(n, self.model.nu - 9, device=self.device)), 1))
-        self.targets[ids], self.q_initial[ids], self.goal[ids] = q, q, goal
-        self.ever_placed[ids], self.t[ids], self._episode_return[ids], self._episode_terms[ids] = False, 0, 0, 0
+        qvel = torch.zeros(n, self.model.nv, device=self.device)
+        ever_placed, t = torch.zeros(n, K, dtype=torch.bool, device=self.device), torch.zeros_like(ids)
+        if placed is not None:  # their sub-goal bonus counted as collected
+            ever_placed = placed
+        targets = q_initial = q
+        use, rows = self._pick_snapshots(ids)
+        if use.any():  # these episodes go on from a stored state, their sub-goals so far counted as collected
+            snap = {k: v[rows] for k, v in self._snap.items()}
+            pick = lambda normal, name: torch.where(use.view(-1, *[1] * (normal.ndim - 1)), snap[name], normal)  # noqa: E731
+            qpos, qvel, targets, goal = pick(qpos, "qpos"), pick(qvel, "qvel"), pick(targets, "targets"), pick(goal, "goal")
+            order, ever_placed, q_initial, t = (pick(order, "order"), pick(ever_placed, "ever_placed"),
+                                                pick(q_initial, "q_initial"), pick(t, "t"))
+        self.order[ids] = order
+        self.physics.reset(ids, qpos, qvel, torch.cat((targets, torch.zeros(n, self.model.nu - 9, device=self.device)), 1))
+        self.targets[ids], self.q_initial[ids], self.goal[ids] = targets, q_initial, goal
+        self.ever_placed[ids], self.t[ids], self._episode_return[ids], self._episode_terms[ids] = ever_placed, t, 0, 0
+        self.from_snapshot[ids] = use | (placed.any(1) if placed is not None else False)
+
+    # -- start states: snapshots of the states the policy reached at its sub-goals ----------------------
+    def _store_snapshots(self, ids: torch.Tensor) -> None:
+        """Copy these envs' states (the physics' positions and velocities, the joint targets and the episode's
+        goal, order, sub-goals, start pose and step) into the ring of start states."""
+        cap = len(self._snap["t"])
+        ids = ids[-cap:]
+        k = len(ids)
+        if not k:
+            return
+        count, nxt = self._snap_meta.tolist()
+        rows = (nxt + torch.arange(k, device=self.device)) % cap
+        values = {"qpos": self.physics.qpos[ids], "qvel": self.physics.qvel[ids], "targets": self.targets[ids],
+                  "goal": self.goal[ids], "order": self.order[ids], "ever_placed": self.ever_placed[ids],
+                  "q_initial": self.q_initial[ids], "t": self.t[ids], "active_objects": self.active_objects[ids]}
+        for name, v in values.items():
+            self._snap[name][rows] = v.to(self.device)
+        self._snap_meta[0], self._snap_meta[1] = min(count + k, cap), (nxt + k) % cap
+
+    def _place_tower_start(self, ids, order, obj_xy, obj_z, goal) -> torch.Tensor:
+        """For the envs being reset at stage S >= 2, with probability start_placed: the first j (1 to S - 1, uniform)
+        objects of the order rest in their tower slots (each on the one below), and any other object whose cell lies
+        within 9 cm of the goal moves to a free cell farther away. Writes obj_xy and obj_z in place; returns the
+        placed tower positions [n, K] (their sub-goals counted as achieved)."""
+        n, K = order.shape
+        stage = self.active_objects[ids]
+        pre = (self._rand(n) < self.start_placed) & (stage >= 2)
+        j = 1 + (self._rand(n) * (stage - 1).clamp(min=1)).long().clamp(max=K - 1)
+        placed = pre[:, None] & (self._positions[None] < j[:, None])  # by tower position
+        # the objects left on the table: free cells at least 9 cm from the goal (the 5 x 5 grid has at most 4 nearer)
+        near = (self._cells[None] - goal[:, None, :2]).norm(dim=-1) < PLACED_CLEARANCE  # [n, 25]
+        cells = (self._rand(n, 25) + 2.0 * near).argsort(1)[:, :K]
+        by_object = torch.zeros_like(placed).scatter(1, order, placed)  # [n, object]
+        free_xy = self._cells[cells]
+        rest = TABLE_TOP + self._h + (torch.zeros_like(order).scatter(1, order, self._positions.expand(n, K))
+                                      * self._slot_height)  # [n, object]: its tower slot's resting height
+        move = pre[:, None] & ~by_object
+        obj_xy[:] = torch.where(by_object[..., None], goal[:, None, :2], torch.where(move[..., None], free_xy, obj_xy))
+        obj_z[:] = torch.where(by_object[..., None], rest[..., None], obj_z)
+        return placed
+
+    def _pick_snapshots(self, ids: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """For the envs being reset: which start from a stored state (stage >= 2, with probability start_snapshots,
+        a state of the same stage drawn at random), and the row of each."""
+        n, count = len(ids), int(self._snap_meta[0])
+        use = torch.zeros(n, dtype=torch.bool, device=self.device)
+        rows = torch.zeros(n, dtype=torch.long, device=self.device)
+        if not self.start_snapshots or not count:
+            return use, rows
+        rows = (self._rand(n) * count).long().clamp(max=count - 1)
+        stage = self.active_objects[ids]
+        use = (self._rand(n) < self.start_snapshots) & (stage >= 2) & (self._snap["active_objects"][rows] == stage)
+        return use, rows
 
     def reset(self, seed: int | None = None, options: dict | None = None):
         if seed is not None:
@@ -688,9 +783,13 @@ class StackEnv:
             raise ValueError(f"actions have shape {tuple(a.shape)}; expected ({self.num_envs}, 9)")
         a, self.targets, bad_actions = self._act(a)
         unstable = self.physics.step(self.targets)
+        placed_before = self.ever_placed.clone() if self.start_snapshots else None
         obs, reward, term_matrix, terminated, truncated, sim_resets, episode, terms = self._measure(a, unstable)
         episode.update(zip((f"reward/{k}" for k in self.reward_scales), terms.unbind(1)))
+        episode["normal_start"] = (~self.from_snapshot).float()
         done = terminated | truncated
+        if placed_before is not None:  # a sub-goal achieved on this step, the episode going on: a start state
+            self._store_snapshots(((self.ever_placed & ~placed_before).any(1) & ~done).nonzero().squeeze(1))
         infos = {"_final_obs": done, "episode": episode, "_episode": done, "sim_resets": int(sim_resets),
                  "reward_terms": dict(zip(self.reward_scales, term_matrix.unbind(1))), "final_obs": obs,
                  "nan_actions": int(bad_actions)}
@@ -726,7 +825,8 @@ class StackEnv:
     def state_dict(self) -> dict:
         return {"physics": self.physics.state_dict(), "rng": self._rng.get_state(),
                 "episode_length": self.episode_length,
-                "episode_terms": self._episode_terms.clone(),
+                "episode_terms": self._episode_terms.clone(), "from_snapshot": self.from_snapshot.clone(),
+                "start_state_ring": {k: v.clone() for k, v in self._snap.items()}, "start_state_meta": self._snap_meta.clone(),
                 **{k: getattr(self, k).clone() for k in self._STATE}}
 
     def load_state_dict(self, state: dict) -> None:
@@ -735,7 +835,13 @@ class StackEnv:
                 raise ValueError(f"state {k!r} has shape {tuple(state[k].shape)}; this env needs "
                                  f"{tuple(getattr(self, k).shape)} (num_envs and num_objects must match)")
             setattr(self, k, state[k].to(self.device).clone())
-        self._episode_terms = state["episode_terms"].to(self.device).clone()
+        terms = state["episode_terms"].to(self.device)  # a state saved before the last terms existed lacks them
+        self._episode_terms = torch.cat((terms, terms.new_zeros(len(terms), len(self.reward_scales) - terms.shape[1])), 1)
+        if "from_snapshot" in state:  # states saved before start states existed: every episode began normally
+            self.from_snapshot = state["from_snapshot"].to(self.device).clone()
+            if len(state["start_state_ring"]["t"]) == len(self._snap["t"]):
+                self._snap = {k: v.to(self.device).clone() for k, v in state["start_state_ring"].items()}
+                self._snap_meta = state["start_state_meta"].to(self.device).clone()
         self.episode_length = state["episode_length"]
         self._rng.set_state(state["rng"])
         self.physics.load_state_dict(state["physics"])

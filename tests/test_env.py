@@ -950,7 +950,7 @@ def test_the_bench_times_steps_without_resets(monkeypatch, capsys):
     assert "env/raw physics ratio at 3 envs" in capsys.readouterr().out
 
 
-POLICY = str(REPO / "checkpoints" / "cpu_permute_seed1.pt")
+POLICY = str(REPO / "checkpoints" / "stage1_seed1.pt")
 
 
 @pytest.mark.parametrize("argv, message", [
@@ -972,10 +972,19 @@ POLICY = str(REPO / "checkpoints" / "cpu_permute_seed1.pt")
     (["ppo_stack.py", "--eval", __file__], "not a readable checkpoint"),
     (["ppo_stack.py", "--eval", POLICY, "--num-objects", "2"], "--num-objects 2: --eval"),
     (["ppo_stack.py", "--eval", POLICY, "--video", "clip.avi"], "--video clip.avi: must end in .mp4 or .gif"),
-    (["ppo_stack.py", "--eval", POLICY, "--video", str(REPO / "docs" / "cpu_e4_s1_policy.gif")], "exists; give a new"),
+    (["ppo_stack.py", "--eval", POLICY, "--video", str(REPO / "docs" / "figures" / "cpu_e4_s1_policy.gif")], "exists; give a new"),
     (["ppo_stack.py", "--resume", POLICY], "policy-only export"),
     (["ppo_stack.py", "--plot", "/"], "--plot /: not a run directory"),
     (["ppo_stack.py", "--runs-dir", __file__], "is not a writable directory"),
+    (["ppo_stack.py", "--run-name", ".."], "--run-name '..': is not one plain folder name"),
+    (["ppo_stack.py", "--seed", "abc"], "ppo_stack.py: error: Error parsing --seed: invalid literal for int()"),
+    (["ppo_stack.py", "--num-envs", "2", "--horizon", "8", "--episode-length", "8", "--minibatch-size", "8",
+      "--hidden", "16", "16", "--torch-threads", "1", "--env-threads", "1", "--learning-rate", "1e30"],
+     "training diverged at update 1 (step 16): the policy_loss is nan; nothing of this update was saved"),
+    (["stack_env.py", "demo", "--seed", "-1"], "--seed -1: must be from 0 to 2**32 - 1"),
+    (["stack_env.py", "demo", "--episodes", "x"], "stack_env.py: error: Error parsing --episodes"),
+    (["maze_toy.py", "train", "--loop-fraction", "nan"], "--loop-fraction must be in [0, 1], got nan"),
+    (["maze_toy.py", "train", "--seed", "-1"], "--seed must be from 0 to 2**32 - 1, got -1"),
 ])
 def test_command_lines_give_one_line_errors(argv, message, tmp_path):
     r = subprocess.run([sys.executable, str(REPO / argv[0]), *argv[1:]], cwd=tmp_path,
@@ -983,7 +992,8 @@ def test_command_lines_give_one_line_errors(argv, message, tmp_path):
                                                                         "PYTHONPATH": str(REPO)})
     lines = r.stderr.strip().splitlines()
     assert r.returncode != 0 and "Traceback" not in r.stderr and len(lines) == 1 and message in lines[0], r.stderr
-    assert not any(tmp_path.iterdir())  # nothing written
+    assert not any(tmp_path.iterdir())  # nothing written (a diverged start leaves nothing)
+    assert argv[0] != "maze_toy.py" or not r.stdout  # refused before the maze is drawn
 
 
 def test_an_episode_s_last_frame_is_drawn_from_its_final_observation():

@@ -537,18 +537,20 @@ def test_resume_matches_uninterrupted_run(tmp_path):
 
 def test_resuming_a_checkpoint_older_than_its_runs_newest_is_refused(tmp_path):
     """--resume of an older checkpoint in a run directory (best.pt, say) would overwrite the newer last.pt and
-    final.pt: refused in one line, before any work; the same checkpoint in a directory of its own resumes."""
+    final.pt: refused in one line, before any work; the same checkpoint in a folder of its run's name elsewhere
+    resumes."""
     env_fn = fake_env_fn()
-    long = train(tiny_args(tmp_path, run_name="long", total_timesteps=4 * 8 * 4), env_fn=env_fn)
-    short = train(tiny_args(tmp_path, run_name="short", total_timesteps=2 * 8 * 4), env_fn=env_fn)
-    early = long["run_dir"] / "early.pt"
-    shutil.copy(short["run_dir"] / "final.pt", early)
-    before = {p.name: p.read_bytes() for p in long["run_dir"].glob("*.pt")}
+    short = train(tiny_args(tmp_path, run_name="long", total_timesteps=2 * 8 * 4), env_fn=env_fn)
+    early = short["run_dir"] / "early.pt"
+    shutil.copy(short["run_dir"] / "final.pt", early)  # the run at step 64, then on to 128
+    train(ppo_cli.parse_args(["--resume", str(short["run_dir"] / "final.pt"), "--total-timesteps", "128"]),
+          env_fn=env_fn)
+    before = {p.name: p.read_bytes() for p in short["run_dir"].glob("*.pt")}
     with pytest.raises(SystemExit, match=r"--resume .*early.pt: .*last.pt is newer \(step 128 against 64\)"):
         ppo_stack.main(["--resume", str(early), "--total-timesteps", "256"])
-    assert {p.name: p.read_bytes() for p in long["run_dir"].glob("*.pt")} == before  # nothing written
-    alone = tmp_path / "alone"
-    alone.mkdir()
+    assert {p.name: p.read_bytes() for p in short["run_dir"].glob("*.pt")} == before  # nothing written
+    alone = tmp_path / "elsewhere" / "long"
+    alone.mkdir(parents=True)
     shutil.copy(early, alone / "early.pt")
     more = train(ppo_cli.parse_args(["--resume", str(alone / "early.pt"), "--total-timesteps", "128"]), env_fn=env_fn)
     assert [r["global_step"] for r in more["history"]] == [96, 128]
@@ -560,7 +562,7 @@ def test_resume_keeps_an_adapted_learning_rate_and_may_set_a_new_one(tmp_path):
     full = train(tiny_args(tmp_path, run_name="full", **common), env_fn=env_fn)
     half = train(tiny_args(tmp_path, run_name="half", **dict(common, total_timesteps=2 * 8 * 4)), env_fn=env_fn)
     assert half["history"][-1]["learning_rate"] != Args().learning_rate  # the schedule moved the rate
-    copy = tmp_path / "copy"
+    copy = tmp_path / "copy" / "half"  # a copy of the run in a folder of its name
     shutil.copytree(half["run_dir"], copy)
     resumed = train(ppo_cli.parse_args(["--resume", str(half["run_dir"] / "final.pt"), "--total-timesteps", "128"]),
                     env_fn=env_fn)
@@ -596,6 +598,229 @@ def test_stop_request_saves_last_checkpoint(tmp_path, monkeypatch):
     assert ckpt["update"] == 2 and not (out["run_dir"] / "final.pt").exists()
 
 
+def _dead_pid() -> int:
+    """The id of a process that has ended (a child waited for)."""
+    child = subprocess.Popen([sys.executable, "-c", "pass"])
+    child.wait()
+    return child.pid
+
+
+def test_a_checkpoint_resumes_only_in_its_own_runs_folder(tmp_path, capsys):
+    """A checkpoint copied into another run's folder would, resumed there, overwrite that run's last.pt and
+    final.pt and mix the two runs' events: refused in one line, nothing written; a checkpoint that records no run
+    name (older code) is refused beside another run's checkpoints and resumes in a folder of its own."""
+    env_fn = fake_env_fn()
+    a = train(tiny_args(tmp_path, run_name="A", total_timesteps=8 * 8), env_fn=env_fn)["run_dir"]
+    b = train(tiny_args(tmp_path, run_name="B", total_timesteps=8 * 8), env_fn=env_fn)["run_dir"]
+    shutil.copy(a / "last.pt", b / "other.pt")
+    before = {p.name: p.read_bytes() for p in b.iterdir()}
+    with pytest.raises(SystemExit, match=r"--resume .*B/other.pt: this checkpoint is run A's, and .*B is not that "
+                                         r"run's folder .*--init-from"):
+        ppo_stack.main(["--resume", str(b / "other.pt"), "--total-timesteps", "128"])
+    assert {p.name: p.read_bytes() for p in b.iterdir()} == before  # nothing written
+    old = torch.load(a / "last.pt", weights_only=False)
+    old["args"].pop("run_name")  # a checkpoint of code that recorded no run name
+    torch.save(old, b / "other.pt")
+    with pytest.raises(SystemExit, match=r"B/last.pt beside it is run B's, not this checkpoint's run \(None\)"):
+        ppo_stack.main(["--resume", str(b / "other.pt"), "--total-timesteps", "128"])
+    alone = tmp_path / "alone"
+    alone.mkdir()
+    torch.save(old, alone / "old.pt")
+    more = train(ppo_cli.parse_args(["--resume", str(alone / "old.pt"), "--total-timesteps", "128"]), env_fn=env_fn)
+    assert [r["global_step"] for r in more["history"]] == [96, 128] and (alone / "final.pt").exists()
+
+
+def test_resuming_beside_a_broken_checkpoint_names_the_broken_one(tmp_path):
+    out = train(tiny_args(tmp_path, total_timesteps=8 * 8), env_fn=fake_env_fn())
+    last = out["run_dir"] / "last.pt"
+    last.write_bytes(last.read_bytes()[:100])
+    final = out["run_dir"] / "final.pt"
+    with pytest.raises(SystemExit) as e:
+        ppo_stack.main(["--resume", str(final), "--total-timesteps", "128"])
+    message = str(e.value)
+    assert f"--resume {final}: {last} beside it (not the file passed) is broken: not a readable checkpoint" in message
+    assert "move it out of" in message and len(message.splitlines()) == 1
+
+
+def test_a_start_that_fails_leaves_its_name_free(tmp_path, monkeypatch, capsys):
+    """Interrupted twice (KeyboardInterrupt) in its first update, before any checkpoint: one line, exit status 130,
+    and nothing of the start is left, so the same --run-name starts; a folder holding only the events of a start
+    whose process has ended is taken over, and one whose process is running is refused."""
+    runs = tmp_path / "runs"
+    argv = ["--num-envs", "2", "--horizon", "8", "--episode-length", "8", "--total-timesteps", "32",
+            "--minibatch-size", "8", "--hidden", "16", "16", "--torch-threads", "1", "--env-threads", "1",
+            "--runs-dir", str(runs), "--run-name", "crash"]
+
+    def ctrl_c_twice(*a, **k):
+        raise KeyboardInterrupt
+
+    with monkeypatch.context() as m:
+        m.setattr(ppo_stack, "ppo_update", ctrl_c_twice)
+        with pytest.raises(SystemExit) as e:
+            ppo_stack.main(argv)
+    err = capsys.readouterr().err.strip().splitlines()
+    assert e.value.code == 130 and len(err) == 1 and "interrupted; no checkpoint had been saved" in err[0], err
+    assert not runs.exists()  # nothing blocks the name
+    stale = runs / "crash" / f"events.out.tfevents.1700000000.{socket.gethostname()}.{_dead_pid()}.0"
+    stale.parent.mkdir(parents=True)
+    stale.write_bytes(b"")
+    ppo_stack.main(argv)  # takes the folder over
+    assert "took over the folder of a start that saved no checkpoint" in capsys.readouterr().out
+    assert not stale.exists() and (runs / "crash" / "final.pt").exists()
+    live = runs / "live" / f"events.out.tfevents.1700000000.{socket.gethostname()}.{os.getppid()}.0"
+    live.parent.mkdir()
+    live.write_bytes(b"")
+    with pytest.raises(SystemExit, match=f"live holds the events of a start with no checkpoint yet .*process "
+                                         f"{os.getppid()}, which is running"):
+        ppo_stack.main(argv[:-1] + ["live"])
+    assert [p.name for p in live.parent.iterdir()] == [live.name]
+
+
+def test_a_diverging_run_stops_and_keeps_its_last_good_checkpoint(tmp_path, monkeypatch, capsys):
+    """A non-finite update (here: the third, made so by hand) stops the run with one line naming the update and
+    the value, exit status 1, before anything of it is saved: last.pt stays the second update's, finite."""
+    orig = ppo_stack.ppo_update
+
+    def diverge_third(model, optimizer, batch, cfg):
+        stats = orig(model, optimizer, batch, cfg)
+        if optimizer.state[next(iter(model.parameters()))]["step"] >= 3 * cfg.update_epochs:
+            with torch.no_grad():
+                next(iter(model.parameters())).fill_(float("nan"))
+        return stats
+
+    monkeypatch.setattr(ppo_stack, "ppo_update", diverge_third)
+    args = tiny_args(tmp_path, total_timesteps=10 * 8 * 4, save_interval=1, minibatch_size=32)
+    with pytest.raises(ppo_stack.run_io.TrainingDiverged, match=r"training diverged at update 3 \(step 96\): the "
+                                                                r"network's actor_logstd is not finite"):
+        train(args, env_fn=fake_env_fn())
+    last = torch.load(tmp_path / "runs" / "tiny" / "last.pt", weights_only=False)
+    assert last["update"] == 2 and all(torch.isfinite(v).all() for v in last["agent"].values())
+    argv = ["--num-envs", "2", "--horizon", "8", "--episode-length", "8", "--total-timesteps", "80", "--save-interval",
+            "1", "--minibatch-size", "16", "--hidden", "16", "16", "--torch-threads", "1", "--env-threads", "1",
+            "--runs-dir", str(tmp_path / "cli"), "--run-name", "d"]
+    with pytest.raises(SystemExit) as e:  # the command line: one line, where the run stands
+        ppo_stack.main(argv)
+    message = str(e.value)
+    assert message.startswith("ppo_stack.py: error: training diverged at update 3 (step 48)") and "\n" not in message
+    assert f"{tmp_path / 'cli' / 'd' / 'last.pt'} (step 32), is kept: continue with --resume" in message
+    assert torch.load(tmp_path / "cli" / "d" / "last.pt", weights_only=False)["update"] == 2
+
+
+def test_a_stopped_run_exits_130_and_a_finished_one_0(tmp_path, monkeypatch):
+    """Ctrl-C during an update: the run saves last.pt and exits with status 130 (not finished); run to its end,
+    0."""
+    orig = ppo_stack.ppo_update
+
+    def ctrl_c_once(*a, **k):
+        monkeypatch.setattr(ppo_stack, "ppo_update", orig)
+        os.kill(os.getpid(), signal.SIGINT)
+        return orig(*a, **k)
+
+    monkeypatch.setattr(ppo_stack, "ppo_update", ctrl_c_once)
+    argv = ["--num-envs", "2", "--horizon", "8", "--episode-length", "8", "--total-timesteps", "64",
+            "--minibatch-size", "8", "--hidden", "16", "16", "--torch-threads", "1", "--env-threads", "1",
+            "--runs-dir", str(tmp_path), "--run-name", "stop"]
+    with pytest.raises(SystemExit) as e:
+        ppo_stack.main(argv)
+    assert e.value.code == 130 and (tmp_path / "stop" / "last.pt").exists()
+    assert not (tmp_path / "stop" / "final.pt").exists()
+    ppo_stack.main(["--resume", str(tmp_path / "stop" / "last.pt")])  # on to the end: returns (exit status 0)
+    assert (tmp_path / "stop" / "final.pt").exists()
+
+
+def test_checkpoint_contents_are_checked_where_they_are_read(tmp_path):
+    """A file with a checkpoint's keys but the wrong contents: one line naming the file and what is wrong, from
+    the loader (every flag and tool) and from the network check."""
+    out = train(tiny_args(tmp_path, total_timesteps=8 * 8), env_fn=fake_env_fn())
+    good = torch.load(out["run_dir"] / "last.pt", weights_only=False)
+    cases = {"args": (dict(good, args="x"), "its args are not a dict of settings"),
+             "nan": (dict(good, agent={k: v * float("nan") if v.is_floating_point() else v
+                                       for k, v in good["agent"].items()}), "its network holds non-finite values"),
+             "stage": (dict(good, curriculum={"stage": 0, "successes": []}), "its curriculum is damaged"),
+             "steps": ({k: v for k, v in good.items() if k != "global_step"}, "its global_step is missing"),
+             "opt": (dict(good, optimizer={"state": {}}), "its optimizer state is damaged")}
+    for name, (ckpt, message) in cases.items():
+        torch.save(ckpt, tmp_path / f"{name}.pt")
+        with pytest.raises(ValueError, match=f"--resume {tmp_path / name}.pt: .*{message}"):
+            ppo_stack.run_io.load_checkpoint(str(tmp_path / f"{name}.pt"), "--resume")
+    agent = ppo_stack.make_agent(Args(hidden=(32, 32)), FakeStackEnv(1))
+    assert ppo_stack.run_io.fit_problem(agent, good["agent"]) is None
+    assert ppo_stack.run_io.optimizer_problem(agent, good["optimizer"]) is None
+    other = ppo_stack.make_agent(Args(hidden=(32, 16)), FakeStackEnv(1))
+    assert "trunk.2.weight is [32, 32]; these settings' network has [16, 32]" in ppo_stack.run_io.fit_problem(
+        other, good["agent"])
+    assert "does not fit its network" in ppo_stack.run_io.optimizer_problem(other, good["optimizer"])
+
+
+
+@pytest.fixture(scope="module")
+def damaged(tmp_path_factory):
+    """Files a hostile round feeds the command lines: two real (tiny) runs A and B with A's checkpoint copied into B's
+    folder, a run D whose last.pt is cut short, checkpoint-shaped files with the wrong contents (in a folder of run
+    A's name, so that a resume reaches them), a folder whose events hold no update, a sweep.csv with a corrupt row."""
+    root = tmp_path_factory.mktemp("damaged")
+    small = dict(num_envs=2, minibatch_size=8, total_timesteps=16, hidden=(16, 16))
+    runs = {name: train(tiny_args(root, run_name=name, **small))["run_dir"] for name in ("A", "B", "D")}
+    shutil.copy(runs["A"] / "last.pt", runs["B"] / "other.pt")
+    last = runs["D"] / "last.pt"
+    last.write_bytes(last.read_bytes()[:1000])
+    good = torch.load(runs["A"] / "final.pt", weights_only=False)
+    home = root / "home" / "A"
+    home.mkdir(parents=True)
+    for name, ckpt in {"argsstr": dict(good, args="x"),
+                       "nan": dict(good, agent={k: v * float("nan") if v.is_floating_point() else v
+                                                for k, v in good["agent"].items()}),
+                       "badshape": dict(good, agent={**good["agent"], "trunk.0.weight": torch.zeros(3, 3)}),
+                       "nostep": {k: v for k, v in good.items() if k != "global_step"}}.items():
+        torch.save(ckpt, home / f"{name}.pt")
+    from torch.utils.tensorboard import SummaryWriter
+    writer = SummaryWriter(str(root / "runs" / "E"))  # a start that logged its settings and no update
+    writer.add_text("hyperparameters", "|param|value|\n|-|-|\n|seed|1|")
+    writer.close()
+    (root / "sweep").mkdir()
+    row = "0,False,,18,4096,0.0,False,0 1,,1.0,4096,16,0,0.3"
+    (root / "sweep" / "sweep.csv").write_text(",".join(maze_toy_fields()) + f"\n12,{row}\nxx,{row}\n")
+    return root
+
+
+def maze_toy_fields() -> list[str]:
+    sys.path.insert(0, str(REPO))
+    import maze_toy  # noqa: PLC0415
+    return maze_toy.CSV_FIELDS
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["ppo_stack.py", "--resume", "{F}/runs/B/other.pt"], "this checkpoint is run A's, and {F}/runs/B is not"),
+    (["ppo_stack.py", "--resume", "{F}/runs/D/final.pt"], "{F}/runs/D/last.pt beside it (not the file passed) is"),
+    (["ppo_stack.py", "--eval", "{F}/home/A/argsstr.pt"], "argsstr.pt: not a checkpoint of ppo_stack.py (its args"),
+    (["ppo_stack.py", "--eval", "{F}/home/A/badshape.pt"], "badshape.pt: its network does not fit its settings"),
+    (["ppo_stack.py", "--resume", "{F}/home/A/badshape.pt"], "badshape.pt: its network does not fit its settings"),
+    (["ppo_stack.py", "--resume", "{F}/home/A/nostep.pt"], "nostep.pt: cannot be resumed: its global_step is"),
+    (["ppo_stack.py", "--init-from", "{F}/home/A/nan.pt", "--runs-dir", "{F}/runs"], "its network holds non-finite"),
+    (["ppo_stack.py", "--plot", "{F}/runs/E"], "--plot {F}/runs/E: its events hold no training update"),
+    (["tools/plot.py", "{F}/runs/E"], "plot.py: error: {F}/runs/E: its events hold no training update"),
+    (["tools/success_by_height.py", "{F}/home/A/badshape.pt"], "CHECKPOINT {F}/home/A/badshape.pt: its network does"),
+    (["tools/grasp_probe.py", "{F}/missing.pt"], "CHECKPOINT {F}/missing.pt: checkpoint does not exist"),
+    (["tools/bench.py", "--resume", "{F}/home/A/badshape.pt"], "bench.py: error: --resume {F}/home/A/badshape.pt: its"),
+    (["maze_toy.py", "sweep", "--out", "{F}/sweep", "--horizons", "12", "--seeds", "1", "--budget", "4096",
+      "--num-envs", "16"], "{F}/sweep/sweep.csv line 3: not a run's row"),
+])
+def test_damaged_files_get_one_line_errors(damaged, tmp_path, argv, message):
+    """Through the real entry points: a non-zero exit, one line naming the file and what is wrong, no traceback, and
+    nothing written (the files as they were, nothing in the working folder)."""
+    def files():
+        return {p: (p.stat().st_size, p.stat().st_mtime_ns) for p in damaged.rglob("*")}
+
+    before = files()
+    r = subprocess.run([sys.executable, str(REPO / argv[0]), *(a.format(F=damaged) for a in argv[1:])], cwd=tmp_path,
+                       capture_output=True, text=True, timeout=120)
+    lines = r.stderr.strip().splitlines()
+    assert r.returncode != 0 and "Traceback" not in r.stderr and len(lines) == 1, r.stderr
+    assert message.format(F=damaged) in lines[0], lines[0]
+    assert files() == before and not any(tmp_path.iterdir())
+
+
+
 # ----------------------------------------------------------------------------------------------
 # Arguments
 # ----------------------------------------------------------------------------------------------
@@ -627,6 +852,21 @@ def test_stop_request_saves_last_checkpoint(tmp_path, monkeypatch):
     (["--clip-observations", "0"], "--clip-observations 0.0: must be finite and > 0"),
     (["--grasp-scale", "-1"], "--grasp-scale -1.0: must be finite and >= 0"),
     (["--reward-scales", "grasp", "2"], "set this lambda with --grasp-scale"),
+    (["--run-name", ".."], "--run-name '..': is not one plain folder name"),
+    (["--run-name", "/tmp/elsewhere"], "--run-name '/tmp/elsewhere': is not one plain folder name"),
+    (["--run-name", "a/b"], "--run-name 'a/b': is not one plain folder name"),
+    (["--run-name", ""], "--run-name '': is empty"),
+    (["--exp-name", "../x"], "--exp-name '../x': is not one plain folder name"),
+    (["--runs-dir", ""], "--runs-dir '': must name a folder"),
+    (["--init-logstd", "nan"], "--init-logstd nan: must be finite, from -10.0 to 5.0"),
+    (["--init-logstd", "inf"], "--init-logstd inf: must be finite"),
+    (["--init-logstd", "1000"], "--init-logstd 1000.0: must be finite, from -10.0 to 5.0"),
+    (["--seed", str(2**32)], "--seed 4294967296: must be >= 0 and <= 4,294,967,295"),
+    (["--switch-at", "0.5"], "--switch-at 0.5 needs --switch"),
+    (["--episodes", "5"], "--episodes 5 needs --eval PATH"),
+    (["--lr-schedule", "fixed", "--kl-threshold", "0.1"], "--kl-threshold 0.1 with --lr-schedule fixed"),
+    (["--minibatch-size", "64", "--num-minibatches", "4"], "--num-minibatches 4 with --minibatch-size 64"),
+    (["--plot", "/", "--num-envs", "5"], "--plot takes no other flags (it only draws a run's curves); drop --num-envs"),
 ])
 def test_bad_arguments_raise_value_error(argv, message):
     with pytest.raises(ValueError) as e:
@@ -964,72 +1204,58 @@ def test_resume_and_eval_accept_only_the_flags_that_may_change(tmp_path):
 # ----------------------------------------------------------------------------------------------
 # The committed policy (README, "Learning on a CPU"): it loads and still behaves with the current code
 # ----------------------------------------------------------------------------------------------
-COMMITTED_POLICY = REPO / "checkpoints" / "cpu_permute_seed1.pt"
+COMMITTED_POLICY = REPO / "checkpoints" / "stage1_seed1.pt"
 
 
-@pytest.mark.parametrize("name, settings, succeeds", [
-    # trained before the release's heights and current-object rule became the defaults, and before the grip term
-    ("cpu_permute_seed1.pt", ("resting", "first_pending", None, None, None), False),
-    ("cpu_grip5_seed1.pt", ("release", "release", 5.0, None, None), False),  # grip through reward_scales, first definition
-    ("cpu_grip2cm_seed1.pt", ("release", "release", 5.0, None, None), False),  # the CPU preset's run
-    ("cpu_b50warm_seed1.pt", ("release", "release", 5.0, 50.0, None), False),  # then box-to-goal 25 and 50 (warm starts)
-    ("cpu_b50g1000warm_seed1.pt", ("release", "release", 5.0, 50.0, None), False),  # and then goal achieved 1000
-    ("cpu_adaptwarm_seed1.pt", ("release", "release", 5.0, 50.0, None), True),  # and then the adaptive learning rate
-    ("cpu_adaptwarm2_seed1.pt", ("release", "release", 5.0, 50.0, None), True),  # continued with it
-    ("cpu_adaptwarm3_seed1.pt", ("release", "release", 5.0, 50.0, None), True),  # and further
-    ("cpu_kl16warm_seed1.pt", ("release", "release", 5.0, 50.0, None), True),  # then a KL target of 0.016
-    ("cpu_ent20warm_seed1.pt", ("release", "release", 5.0, 50.0, None), True),  # then an entropy bonus of 0.02 (the best)
-    ("cpu_g99advance_seed1.pt", ("release", "release", 5.0, 50.0, None), True),  # --init-from it, discount 0.99: stage 2
-    ("cpu_ap10advance_seed1.pt", ("release", "release", 5.0, 50.0, None), True),  # and action penalty 0.1: stage 2
-    ("cpu_ap10polish_seed1.pt", ("release", "release", 5.0, 50.0, None), True),  # --init-from it, kept on stage 1: the best
-    ("cpu_ap10advance_seed2.pt", ("release", "release", 5.0, 50.0, None), True),  # the action penalty's run, seed 2: stage 2
-    ("cpu_ap10polish512_seed1.pt", ("release", "release", 5.0, 50.0, None), True),  # kept on stage 1 at 512 envs: the best
-    # one run from scratch: the preset with the success lambda at 1000, the entropy bonus off once it lifted: stage 2
-    ("cpu_ga1000_seed1.pt", ("release", "release", 5.0, None, 5.0), True),
-    ("cpu_ga1000polish_seed1.pt", ("release", "release", 5.0, None, 5.0), True),  # --init-from it, kept on stage 1
-    # the preset's seed 2 from scratch, then the bonus off, the success lambda at 1000 and the action penalty 0.1: stage 2
-    ("cpu_e0ga1000ap10_seed2.pt", ("release", "release", 5.0, None, 5.0), True),
-    ("cpu_e0ga1000ap10polish_seed2.pt", ("release", "release", 5.0, None, 5.0), True),  # --init-from it, on stage 1
-    ("cpu_kl16_seed2.pt", ("release", "release", 5.0, None, 5.0), True),  # the preset with 8 epochs, unchanged: stage 2
-    ("cpu_e4_seed2.pt", ("release", "release", 5.0, None, 5.0), True),  # the CPU preset itself, unchanged: stage 2
-    ("cpu_e4_seed1.pt", ("release", "release", 5.0, None, 5.0), True),  # the default command itself: stage 2 in 54 min
-    ("cpu_e4_seed3.pt", ("release", "release", 5.0, None, 5.0), True),  # and with seed 3: stage 2 in 60.3 min
-])
-def test_committed_policy_loads_evaluates_and_still_reaches(name, settings, succeeds, capsys):
+@pytest.mark.parametrize("name", ["stage1_seed1.pt", "stage1_seed3.pt", "stage1_release-net_seed1.pt"])
+def test_committed_policy_loads_evaluates_and_still_reaches(name, capsys):
+    """The committed policies (README, Checkpoints) load with the settings they trained with and still succeed with the
+    current code: 0.89-0.91 of 1,000 episodes (README), so at least 6 of 8 here."""
     policy = COMMITTED_POLICY.parent / name
     assert policy.stat().st_size < 2_000_000  # a policy-only export
     args = ppo_cli.parse_args(["--eval", str(policy), "--episodes", "8", "--eval-stages", "1",
                                  "--seed", "3", "--torch-threads", "1", "--env-threads", "1", "--no-compile-env"])
-    # each keeps the settings it trained with (the raw-observation clip: None for those trained before it was followed)
-    assert (args.heights, args.current_object, args.grip_scale, args.box_to_goal_scale, args.clip_observations) == settings
-    # the action penalty's lambda, set through --reward-scales before it had a flag, is read into the flag's field
-    assert (args.action_penalty_scale, args.reward_scales) == (0.1 if "ap10" in name else None, {})
-    assert (ppo_stack.Args().heights, ppo_stack.Args().current_object) == ("release", "release")
-    assert ppo_stack.Args().clip_observations == 5.0 and ppo_stack.PRESETS["paper"].clip_observations == 5.0
+    # each keeps the settings it trained with: the release's heights and current-object rule, the grip term
+    assert (args.heights, args.current_object, args.grip_scale) == ("release", "release", 5.0)
+    release_net = "release-net" in name  # the chain's policy: the 256-wide trunk, box-to-goal 50, action penalty 0.1
+    assert ppo_stack.default_hidden(args) == ((256, 256, 256) if release_net else (256, 128, 64)), args.hidden
+    assert (args.box_to_goal_scale, args.action_penalty_scale) == ((50.0, 0.1) if release_net else (None, None))
+    assert args.clip_observations == (None if release_net else 5.0) and args.reward_scales == {}
+    if not release_net:  # the CPU preset's settings from scratch, as they are today
+        preset = ppo_stack.Args()
+        trained = (args.kl_threshold, args.ent_coef, args.goal_achieved_scale, args.update_epochs, args.gamma)
+        assert trained == (preset.kl_threshold, preset.ent_coef, preset.goal_achieved_scale, preset.update_epochs,
+                           preset.gamma), trained
     successes, episodes, length, ee_dist = eval_policy.evaluate(args)[1]
-    assert episodes == 8 and 1 <= length <= 150
-    if succeeds:  # the best (README: 0.47-0.91 of 500 episodes); untrained policies never succeed
-        assert args.lr_schedule == "adaptive" and successes >= 1, successes
-        if any(k in name for k in ("polish512", "ga1000", "kl16_", "e4_")):  # 0.879-0.924 of 1,000 (README): 6+ of 8
-            assert successes >= 6, successes
-        trained = (args.kl_threshold, args.ent_coef, args.goal_achieved_scale, args.update_epochs)
-        if "kl16_" in name:  # the CPU preset's settings from scratch, with the 8 epochs of its day
-            assert trained == (0.016, 0.005, None, 8), trained
-        if "e4_" in name:  # the CPU preset's settings from scratch, as they are today
-            preset = ppo_stack.Args()
-            assert trained == (preset.kl_threshold, preset.ent_coef, preset.goal_achieved_scale, 4), trained
-            assert preset.update_epochs == 4
-        if "ga1000" in name:
-            assert (args.goal_achieved_scale, args.ent_coef) == (1000.0, 0.0), (args.goal_achieved_scale, args.ent_coef)
-    else:  # trained: the hand ends at the cube (README: ~0.1 m at the episodes' ends); untrained policies ~0.6 m away
-        assert ee_dist < 0.2, ee_dist
+    assert episodes == 8 and 1 <= length <= 150 and args.lr_schedule == "adaptive"
+    assert successes >= 6, successes
     assert capsys.readouterr().out.strip().splitlines()[-1].startswith("success_rate: ")
+
+
+def test_a_policy_from_before_a_setting_existed_keeps_the_behaviour_it_trained_with(tmp_path):
+    """A policy export whose settings lack the fields added later (the goal heights, the current-object rule, the raw
+    observation clip, the critic's trunk, the switch, the start states, the release's values for the CPU preset's
+    departures) is read with the behaviour it trained with (ppo_cli.LEGACY_VALUES and RELEASE_VALUES), and a lambda set
+    through --reward-scales before it had a flag is read into the flag's field."""
+    ckpt = torch.load(COMMITTED_POLICY, weights_only=False)
+    new_fields = ("heights", "current_object", "clip_observations", "separate_critic", "switch_at", "switch",
+                  "start_snapshots", "start_placed", "gamma", "grasp_scale", "grip_scale", "action_penalty_scale")
+    ckpt["args"] = {k: v for k, v in ckpt["args"].items() if k not in new_fields}
+    ckpt["args"]["reward_scales"] = {"grip": 5.0, "action_penalty": 0.1}
+    old = tmp_path / "old_policy.pt"
+    torch.save(ckpt, old)
+    args = ppo_cli.parse_args(["--eval", str(old), "--episodes", "2", "--eval-stages", "1"])
+    assert (args.heights, args.current_object, args.clip_observations) == ("resting", "first_pending", None)
+    assert (args.separate_critic, args.switch_at, args.switch, args.start_snapshots, args.start_placed) == \
+        (False, None, {}, 0.0, 0.0)
+    assert (args.gamma, args.grasp_scale) == (0.99, None)  # the release's, as the CPU preset's departures are newer
+    assert (args.grip_scale, args.action_penalty_scale, args.reward_scales) == (5.0, 0.1, {})
 
 
 def test_eval_from_the_command_line_runs_the_tool_beside_the_trainer(tmp_path):
     """python ppo_stack.py --eval: the trainer parses the flags and tools/eval_policy.py evaluates, sharing one
     copy of the trainer's module (the one run as __main__)."""
-    policy = str(COMMITTED_POLICY.parent / "cpu_ap10advance_seed1.pt")
+    policy = str(COMMITTED_POLICY)
     r = subprocess.run([sys.executable, str(REPO / "ppo_stack.py"), "--eval", policy, "--episodes", "2",
                         "--eval-stages", "1", "--torch-threads", "1", "--env-threads", "1"], cwd=tmp_path,
                        capture_output=True, text=True, timeout=300)
@@ -1089,7 +1315,7 @@ def test_success_by_height_splits_the_eval_episodes(capsys):
     assert [(r["episodes"], r["successes"]) for r in rows] == [(2, 1), (1, 1), (1, 0), (1, 0)]
     assert rows[0]["failed_lift"] == pytest.approx(0.01) and math.isnan(rows[1]["failed_lift"])
     assert rows[3]["failed_lift"] == pytest.approx(0.05)
-    policy = str(COMMITTED_POLICY.parent / "cpu_b50warm_seed1.pt")
+    policy = str(COMMITTED_POLICY)
     out = tool.main(tool.Split(policy, episodes=8, seed=3))
     split, carry, kinds = out["bands"], out["carry"], out["kinds"]
     args = ppo_cli.parse_args(["--eval", policy, "--episodes", "8", "--eval-stages", "1", "--seed", "3"])
@@ -1107,7 +1333,7 @@ def test_stage2_probe_release_opens_the_fingers_and_the_rise_lifts_the_hand(caps
     """tools/stage2_probe.py on the best committed policy at stage 2: a forced release opens the fingers wider than
     the policy's own actions do, and a rising release takes the hand higher, in the steps after the first placement."""
     import stage2_probe as tool  # tools/ is on the path (conftest.py)
-    policy = str(COMMITTED_POLICY.parent / "cpu_ap10polish512_seed1.pt")
+    policy = str(COMMITTED_POLICY.parent / "stage1_release-net_seed1.pt")
     own = tool.main(tool.Probe(policy, episodes=24, seed=7, release_steps=(0, 8)))
     risen = tool.main(tool.Probe(policy, episodes=24, seed=7, release_steps=(10,), rise=0.1))[10]
     assert own[0]["placed_first"].sum() >= 12, "test set-up: the policy should place its first cube in most episodes"

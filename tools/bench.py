@@ -97,12 +97,18 @@ def main(argv: list[str] | None = None) -> dict:
 
     argv = list(sys.argv[1:] if argv is None else argv)
     try:
-        base = P.PRESETS[ppo_cli.launch_flags(argv).preset or "cpu"]
-        args = tyro.cli(Bench, default=Bench(**dataclasses.asdict(base)), args=argv, description=__doc__.split("\n\n")[0])
+        base = P.PRESETS[ppo_cli.launch_flags(argv, "bench.py").preset or "cpu"]
+        args = P.run_io.one_line_cli("bench.py", lambda: tyro.cli(Bench, default=Bench(**dataclasses.asdict(base)),
+                                                                   args=argv, description=__doc__.split("\n\n")[0]))
+        P.validate(args)
         ppo_cli.check_machine(args)
+        ppo_cli.check_checkpoint(args)  # a --resume or --init-from file that does not fit: one line, before work
         return bench(args)
     except ValueError as e:
         raise SystemExit(f"bench.py: error: {e}")
+    except KeyboardInterrupt:
+        print("bench.py: interrupted; nothing was written", file=sys.stderr)
+        raise SystemExit(130)
 
 
 if __name__ == "__main__":

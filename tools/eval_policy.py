@@ -2,11 +2,12 @@
 runs. The trainer's command line parses and checks the flags (the checkpoint's settings are the defaults) and
 calls evaluate() here; tools/success_by_height.py reuses load_policy() and run_episodes().
 
-    python ppo_stack.py --eval checkpoints/cpu_ap10advance_seed1.pt --episodes 100 [--video eval.gif]
+    python ppo_stack.py --eval checkpoints/stage1_seed1.pt --episodes 100 [--video eval.gif]
 """
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import sys
 from pathlib import Path
@@ -65,9 +66,12 @@ def load_policy(args: Args, env_fn: EnvFn = P.make_env) -> tuple[Agent, object, 
     """The --eval checkpoint's deterministic policy, an environment per episode built from its settings, and the
     stage it trained up to."""
     ckpt = P.run_io.load_checkpoint(args.eval, "--eval")
-    env = env_fn(args, num_envs=args.episodes, seed=args.seed, device=P.run_io.resolve_device(args, 0),
+    normal = dataclasses.replace(args, start_snapshots=0.0, start_placed=0.0)  # an evaluation counts normal starts only
+    env = env_fn(normal, num_envs=args.episodes, seed=args.seed, device=P.run_io.resolve_device(args, 0),
                  nthread=P.run_io.cpu_share(args.env_threads))
     agent = P.make_agent(args, env).to(torch.device(env.device))
+    if (problem := P.run_io.fit_problem(agent, ckpt["agent"])) is not None:  # a damaged or hand-made file
+        raise ValueError(f"--eval {args.eval}: {problem}")
     agent.load_state_dict(ckpt["agent"])
     return agent.eval(), env, int(ckpt["curriculum"]["stage"])
 
@@ -118,3 +122,8 @@ def tile(images: list[np.ndarray]) -> np.ndarray:
     blank = np.zeros_like(images[0])
     images = images + [blank] * (4 - len(images))
     return np.concatenate([np.concatenate(images[:2], 1), np.concatenate(images[2:], 1)], 0)
+
+
+if __name__ == "__main__":
+    raise SystemExit("eval_policy.py: error: this file is the evaluation behind the trainer's command line; run "
+                     "python ppo_stack.py --eval CHECKPOINT [--episodes N] [--video FILE]")

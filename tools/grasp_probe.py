@@ -8,7 +8,7 @@ with the fingers closing. A pinch held if the object rose more than half of that
 within LIFT_STEPS of its start, the object not yet that high, is left out (the lift had no time to show). The
 pinches are then split by where the pads were on the object and by yaw, with the fraction that held in each group.
 
-    python tools/grasp_probe.py checkpoints/cpu_grip5_seed1.pt --envs 256
+    python tools/grasp_probe.py checkpoints/stage1_seed1.pt --envs 256
 """
 
 from __future__ import annotations
@@ -70,7 +70,8 @@ def check(p: Probe) -> None:
     for name, value, ok, allowed in (("envs", p.envs, p.envs >= 1, ">= 1"),
                                      ("pinch-steps", p.pinch_steps, p.pinch_steps >= 1, ">= 1"),
                                      ("radius-max", p.radius_max, positive(p.radius_max), "> 0"),
-                                     ("lift", p.lift, positive(p.lift), "> 0")):
+                                     ("lift", p.lift, positive(p.lift), "> 0"),
+                                     ("seed", p.seed, 0 <= p.seed <= 2**32 - 1, "from 0 to 2**32 - 1")):
         if not ok:
             raise ValueError(f"--{name} {value}: must be {allowed}")
 
@@ -79,8 +80,8 @@ def check(p: Probe) -> None:
 def main(p: Probe) -> None:
     check(p)
     torch.set_num_threads(1)
-    args = ppo_cli.parse_args(["--eval", p.checkpoint, "--torch-threads", "1"])
-    ckpt = P.run_io.load_checkpoint(p.checkpoint, "--eval")
+    args = ppo_cli.tool_eval_args(p.checkpoint, ["--torch-threads", "1"], stage=1)  # the network checked
+    ckpt = P.run_io.load_checkpoint(p.checkpoint, "CHECKPOINT")
     env = P.make_env(args, num_envs=p.envs, seed=p.seed, device="cpu", nthread=P.run_io.cpu_share(0))
     agent = P.make_agent(args, env).eval()
     agent.load_state_dict(ckpt["agent"])
@@ -142,6 +143,6 @@ def main(p: Probe) -> None:
 
 if __name__ == "__main__":
     try:
-        main(tyro.cli(Probe))
+        main(P.run_io.one_line_cli("grasp_probe.py", lambda: tyro.cli(Probe)))
     except ValueError as e:
         raise SystemExit(f"grasp_probe.py: error: {e}")

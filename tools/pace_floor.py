@@ -256,10 +256,14 @@ def push_floors(env: StackEnv, objects: int, table: dict[str, np.ndarray], clear
 def main() -> None:
     import tyro
 
-    args = tyro.cli(Args)
+    from ppo_stack import run_io  # noqa: PLC0415  (tyro's parse errors in one line)
+
+    args = run_io.one_line_cli("pace_floor.py", lambda: tyro.cli(Args))
     for name in ("envs", "episodes"):
         if getattr(args, name) < 1:
             raise SystemExit(f"pace_floor.py: error: --{name} {getattr(args, name)}: must be >= 1")
+    if not 0 <= args.seed <= 2**32 - 2:  # the episodes' environment takes seed + 1
+        raise SystemExit(f"pace_floor.py: error: --seed {args.seed}: must be from 0 to 2**32 - 2")
     torch.set_num_threads(1)
     steps, reach = drive_table()
     print("joint: one joint's fastest rest-to-rest move of " + ", ".join(

@@ -72,7 +72,8 @@ def plot_run(run_dir: str, out: Optional[str] = None) -> Path:
     acc.Reload()
     tags = acc.Tags()["scalars"]
     if "curriculum/stage" not in tags:
-        raise ValueError(f"--plot {run_dir}: no training events there (TensorBoard files of a run)")
+        raise ValueError(f"{run_dir}: its events hold no training update (a start that stopped before its first "
+                         f"update logs none), so there is nothing to draw")
     series = {t: (np.array([e.step for e in acc.Scalars(t)]), np.array([e.value for e in acc.Scalars(t)]))
               for t in tags}
     steps, stages = series["curriculum/stage"]
@@ -149,10 +150,19 @@ def plot_run(run_dir: str, out: Optional[str] = None) -> Path:
     return path
 
 
-if __name__ == "__main__":
-    if len(sys.argv) != 2 or not Path(sys.argv[1]).is_dir():
-        raise SystemExit(f"usage: python tools/plot.py RUN_DIR (a directory of TensorBoard events); got {sys.argv[1:]}")
+if __name__ == "__main__":  # exit status: 0 written, 1 refused (one line), 130 interrupted
+    if sys.argv[1:] in (["-h"], ["--help"]):
+        print(__doc__.split("\n\n")[0] + "\n\nusage: python tools/plot.py RUN_DIR   (writes RUN_DIR/curves.png)")
+        raise SystemExit(0)
+    if len(sys.argv) != 2 or sys.argv[1].startswith("-"):
+        raise SystemExit(f"plot.py: error: usage: python tools/plot.py RUN_DIR (a run's folder of TensorBoard events); "
+                         f"got {sys.argv[1:]}")
+    if not (Path(sys.argv[1]).is_dir() and any(Path(sys.argv[1]).glob("events.out.tfevents*"))):
+        raise SystemExit(f"plot.py: error: {sys.argv[1]}: not a run directory (no TensorBoard events in it)")
     try:
         print(f"wrote {plot_run(sys.argv[1])}")
     except ValueError as e:
         raise SystemExit(f"plot.py: error: {e}")
+    except KeyboardInterrupt:
+        print("plot.py: interrupted", file=sys.stderr)
+        raise SystemExit(130)

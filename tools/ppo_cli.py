@@ -2,7 +2,8 @@
 ppo_stack.Args, takes the defaults from --preset or from a checkpoint (--resume, --eval, --init-from: which settings
 come from the checkpoint and which a flag may change), checks the settings (validate: ppo_stack.train runs the same
 checks on Args built in code) and the machine, and then trains, evaluates (tools/eval_policy.py) or plots
-(tools/plot.py). Code that builds Args itself calls ppo_stack.train directly.
+(tools/plot.py). Code that builds Args itself calls ppo_stack.train directly. Exit status (EXIT_STATUS, also in
+--help): 0 finished, 1 refused or diverged (one line), 2 a flag that cannot be parsed, 130 interrupted.
 """
 
 from __future__ import annotations
@@ -39,10 +40,12 @@ LEGACY_VALUES = dict(heights="resting", current_object="first_pending", clip_obs
 RESUME_MAY_CHANGE = ("total_timesteps", "save_interval", "torch_threads", "env_threads", "rollout_torch_threads",
                      "compile_env", "gamma", "learning_rate", "lr_schedule", "kl_threshold", "ent_coef", "switch_at",
                      "switch", "num_minibatches",
-                     "minibatch_size", "update_epochs", "stage_window", *LAMBDA_FLAGS.values())
+                     "minibatch_size", "update_epochs", "stage_window", "start_snapshots", "start_placed", *LAMBDA_FLAGS.values())
 # What --init-from must keep: what the network's shape (and its normalisers') depends on.
 INIT_MUST_KEEP = ("num_objects", "shapes", "random_orientation", "hidden", "normalize_obs", "normalize_value",
                   "separate_critic")
+SEED_MAX = 2**32 - 1  # numpy's np.random.seed takes 0 to 2**32 - 1
+INIT_LOGSTD = (-10.0, 5.0)  # the allowed initial log standard deviations
 EVAL_MAY_CHANGE = ("episodes", "eval_stages", "video", "seed", "torch_threads", "env_threads", "backend", "device",
                    "compile_env")
 
@@ -111,8 +114,29 @@ def validate(args: Args) -> None:
             raise ValueError(f"--switch: {e}") from None
     if args.clip_observations is not None and not (math.isfinite(args.clip_observations) and args.clip_observations > 0):
         raise ValueError(f"--clip-observations {args.clip_observations}: must be finite and > 0, or None (no clip)")
-    if args.seed < 0:
-        raise ValueError(f"--seed {args.seed}: must be >= 0")
+    for name in ("start_snapshots", "start_placed"):
+        value = getattr(args, name)
+        if not (math.isfinite(value) and 0 <= value < 1):
+            raise ValueError(f"--{name.replace('_', '-')} {value}: must be a fraction >= 0 and < 1 (0: normal starts only)")
+    if args.start_snapshots + args.start_placed >= 1:
+        raise ValueError(f"--start-snapshots {args.start_snapshots} and --start-placed {args.start_placed}: their sum "
+                         "must stay below 1 (the rest of the episodes start normally)")
+    world = int(os.environ.get("WORLD_SIZE", "1"))  # rank r seeds numpy with seed + r, its envs with seed + 10000 r
+    if not 0 <= args.seed <= SEED_MAX - 10_000 * (world - 1):
+        raise ValueError(f"--seed {args.seed}: must be >= 0 and <= {SEED_MAX - 10_000 * (world - 1):,} (numpy's seeds "
+                         f"stop at 2**32 - 1; rank r adds 10000 r)")
+    if not (math.isfinite(args.init_logstd) and INIT_LOGSTD[0] <= args.init_logstd <= INIT_LOGSTD[1]):
+        raise ValueError(f"--init-logstd {args.init_logstd}: must be finite, from {INIT_LOGSTD[0]} to {INIT_LOGSTD[1]} "
+                         "(a standard deviation of e^-10 to e^5; the actions are in [-1, 1])")
+    if args.switch_at is not None and not args.switch:
+        raise ValueError(f"--switch-at {args.switch_at} needs --switch (the settings it changes, e.g. --switch "
+                         "ent_coef 0); without them it would change nothing")
+    if args.resume is None and args.eval is None:  # a new run's folder: <runs-dir>/<run name>
+        if not args.runs_dir or "\0" in args.runs_dir:
+            raise ValueError(f"--runs-dir {args.runs_dir!r}: must name a folder (default runs)")
+        for flag, name in (("--run-name", args.run_name), ("--exp-name", args.exp_name)):
+            if (name is not None or flag == "--exp-name") and (problem := run_io.folder_name_problem(name)):
+                raise ValueError(f"{flag} {name!r}: {problem}")
     if args.stage_window is not None and args.stage_window < 1:
         raise ValueError(f"--stage-window {args.stage_window}: must be >= 1, or None (num_envs episodes)")
     if not 0.0 < args.stage_threshold <= 1.0:
@@ -146,6 +170,7 @@ def validate(args: Args) -> None:
             raise ValueError(f"--num-minibatches {args.num_minibatches}: must be from 1 to the rollout of H * num_envs "
                              f"= {h} * {args.num_envs} = {h * args.num_envs} samples (stage {stage}); pass a smaller "
                              "--num-minibatches or a --minibatch-size")
+    memory_check(args)
     checkpoint_flag(args)
     if args.eval_stages is not None:
         allowed = range(1, args.num_objects + 1) if args.curriculum in STAGED_CURRICULA else [args.num_objects]
@@ -163,6 +188,26 @@ def validate(args: Args) -> None:
             raise ValueError(f"--video {args.video}: exists; give a new file name (a run does not overwrite files)")
     if args.plot is not None and not (os.path.isdir(args.plot) and list(Path(args.plot).glob("events.out.tfevents*"))):
         raise ValueError(f"--plot {args.plot}: not a run directory (no TensorBoard events in it)")
+
+
+ENV_BYTES = 250_000  # memory of one CPU environment (MuJoCo's data and the env's tensors), measured at 512 envs
+
+
+def memory_check(args: Args) -> None:
+    """Refuse a number of environments this machine's memory cannot hold (CPU backend): each environment, and the
+    rollout's H x num_envs samples of (13 K + 50) floats."""
+    try:
+        total = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (ValueError, OSError, AttributeError):  # no sysconf here: nothing to compare with
+        return
+    flag, envs = ("--episodes", args.episodes) if args.eval is not None else ("--num-envs", args.num_envs)
+    horizon = 0 if args.eval is not None else max(horizon_for(args, s) for s in range(first_stage(args),
+                                                                                        last_stage(args) + 1))
+    need = envs * (ENV_BYTES + horizon * (13 * args.num_objects + 50) * 4)
+    if args.backend == "cpu" and need > total:
+        raise ValueError(f"{flag} {envs:,}: needs about {need / 2**30:,.0f} GiB of memory (about {ENV_BYTES // 1000} "
+                         f"kB per environment{', and the rollout of H x num_envs samples' if horizon else ''}); this "
+                         f"machine has {total / 2**30:,.0f} GiB")
 
 
 def checkpoint_flag(args) -> Optional[str]:
@@ -183,9 +228,9 @@ class _Launch:
     init_from: Optional[str] = None
 
 
-def launch_flags(argv: list[str]) -> _Launch:
+def launch_flags(argv: list[str], prog: str = "ppo_stack.py") -> _Launch:
     """--preset (checked; default cpu), --resume, --eval and --init-from from argv, the other flags left alone."""
-    known = tyro.cli(_Launch, args=argv, return_unknown_args=True, add_help=False)[0]
+    known = run_io.one_line_cli(prog, lambda: tyro.cli(_Launch, args=argv, return_unknown_args=True, add_help=False))[0]
     if known.preset is not None and known.preset not in PRESETS:
         raise ValueError(f"--preset {known.preset!r}: must be one of {', '.join(PRESETS)}")
     return known
@@ -195,6 +240,10 @@ def parse_args(argv: Optional[list[str]] = None) -> Args:
     """tyro over Args. The defaults come from --preset, or from the checkpoint's Args with --resume, --eval or
     --init-from (so a resumed run keeps its settings unless a flag overrides one, as far as the flag may)."""
     argv = list(sys.argv[1:] if argv is None else argv)
+    used = {a.split("=")[0] for a in argv if a.startswith("-")}
+    if "--plot" in used and not used & {"-h", "--help"} and used - {"--plot"}:
+        raise ValueError(f"--plot takes no other flags (it only draws a run's curves); drop "
+                         f"{', '.join(sorted(used - {'--plot'}))}")
     known = launch_flags(argv)
     given = checkpoint_flag(known)
     checkpoint = getattr(known, given) if given else None
@@ -225,7 +274,9 @@ def parse_args(argv: Optional[list[str]] = None) -> Args:
         defaults = Args(**saved)
     else:
         defaults = PRESETS[known.preset or "cpu"]
-    args = tyro.cli(Args, default=defaults, args=argv, description=P.__doc__.split("\n\n")[0])
+    args = run_io.one_line_cli("ppo_stack.py", lambda: tyro.cli(Args, default=defaults, args=argv,
+                                                                 description=P.__doc__.split("\n\n")[0] + " " +
+                                                                 EXIT_STATUS))
     given_start = any(a.split("=")[0] in ("--start-stage", "--start_stage") for a in argv)
     if known.init_from and args.curriculum not in STAGED_CURRICULA and not given_start:
         args = dataclasses.replace(args, start_stage=None)  # the checkpoint's stage means nothing to this curriculum
@@ -243,6 +294,68 @@ def parse_args(argv: Optional[list[str]] = None) -> Args:
                 raise ValueError(f"--{name} {new}: {flag} {checkpoint} was run with --{name} {old}, and with {flag} "
                                  f"only {', '.join('--' + c.replace('_', '-') for c in changeable)} may be given")
     validate(args)
+    given_flags(argv, args)
+    return args
+
+
+def _given(argv: list[str], field: str) -> bool:
+    """Whether argv sets the Args field `field` (--name, --name=value, or --no-name for a flag)."""
+    names = {f"--{field.replace('_', '-')}", f"--{field}", f"--no-{field.replace('_', '-')}", f"--no_{field}"}
+    return any(a.split("=")[0] in names for a in argv)
+
+
+def given_flags(argv: list[str], args: Args) -> None:
+    """The flags given on the command line that would change nothing in what runs: refused, not ignored."""
+    if args.plot is not None:
+        return
+    if args.eval is None:
+        for field in ("episodes",):
+            if _given(argv, field):
+                raise ValueError(f"--{field} {getattr(args, field)} needs --eval PATH (it sets the evaluation's "
+                                 "episodes)")
+    if _given(argv, "kl_threshold") and args.lr_schedule != "adaptive":
+        raise ValueError(f"--kl-threshold {args.kl_threshold} with --lr-schedule {args.lr_schedule}: only the adaptive "
+                         "schedule uses a KL target; pass --lr-schedule adaptive, or leave --kl-threshold out")
+    if _given(argv, "num_minibatches") and args.minibatch_size is not None:
+        raise ValueError(f"--num-minibatches {args.num_minibatches} with --minibatch-size {args.minibatch_size}: the "
+                         "minibatch size decides; pass --minibatch-size None to cut the rollout into "
+                         "--num-minibatches")
+
+
+def check_checkpoint(args: Args) -> None:
+    """The --resume, --init-from or --eval checkpoint against the network these settings build (and, resumed, its
+    optimiser state), before any work: a damaged or hand-made file gets one line naming it and what is wrong."""
+    given = checkpoint_flag(args)
+    if given is None:
+        return
+    path, flag = getattr(args, given), "--" + given.replace("_", "-")
+    ckpt = run_io.load_checkpoint(path, flag)
+    shape = dataclasses.replace(args, backend="cpu", device="cpu", compile_env=False, num_envs=1, resume=None,
+                                init_from=None, eval=None)
+    agent = P.make_agent(args, P.make_env(shape, num_envs=1, seed=0, device="cpu", nthread=1))
+    problem = run_io.fit_problem(agent, ckpt["agent"])
+    if problem is None and given == "resume":
+        problem = run_io.optimizer_problem(agent, ckpt["optimizer"])
+    if problem is not None:
+        raise ValueError(f"{flag} {path}: {problem}")
+
+
+def tool_eval_args(checkpoint: str, argv: list[str], stage: Optional[int] = None) -> Args:
+    """The --eval settings of a tool that takes a checkpoint as its positional argument (CHECKPOINT) and passes argv,
+    its own flags under the trainer's names (--episodes, --seed): a bad file, or a stage the checkpoint's curriculum
+    lacks, is told as CHECKPOINT's, not as the --eval or --eval-stages the user never passed; the network checked."""
+    ckpt = run_io.load_checkpoint(checkpoint, "CHECKPOINT")
+    saved = ckpt["args"]
+    curriculum, objects = saved.get("curriculum", "permute"), saved.get("num_objects", 3)
+    allowed = range(1, objects + 1) if curriculum in STAGED_CURRICULA else [objects]
+    if stage is not None and stage not in allowed:
+        raise ValueError(f"CHECKPOINT {checkpoint}: trained with --curriculum {curriculum} and --num-objects "
+                         f"{objects}, which has no stage {stage} (this tool looks at stage {stage})")
+    try:
+        args = parse_args(["--eval", checkpoint, *argv, *(["--eval-stages", str(stage)] if stage else [])])
+        check_checkpoint(args)
+    except ValueError as e:
+        raise ValueError(str(e).replace(f"--eval {checkpoint}", f"CHECKPOINT {checkpoint}")) from None
     return args
 
 
@@ -271,24 +384,70 @@ def export_policy(checkpoint: str, out: str) -> Path:
     return Path(out)
 
 
+# What a script may rely on (also in --help).
+EXIT_STATUS = ("Exit status: 0 finished (or nothing left to do); 1 refused (a bad setting or file, told in one line "
+               "before any work) or failed (a diverged run); 2 a flag that cannot be parsed; 130 interrupted (Ctrl-C "
+               "or SIGTERM: a run that saved last.pt continues with --resume).")
+
+
+def _interrupted(left: str) -> None:
+    print(f"ppo_stack.py: interrupted{left}", file=sys.stderr, flush=True)
+    raise SystemExit(130)
+
+
 def main(argv: Optional[list[str]] = None) -> None:
+    """`python ppo_stack.py ...`: exits as EXIT_STATUS says."""
     try:
         args = parse_args(argv)
         if args.plot is None:
             check_machine(args)  # before any work
         if args.plot is None and args.eval is None:
+            if not args.resume and args.run_name is None:  # named now, so that a start that fails knows its folder
+                args = dataclasses.replace(args, run_name=run_io.auto_run_name(args))
             run_io.check_run_dir(args)
+        check_checkpoint(args)
         tool = P.load_tool("plot", "--plot") if args.plot else P.load_tool("eval_policy", "--eval") if args.eval else None
     except ValueError as e:
         raise SystemExit(f"ppo_stack.py: error: {e}")
-    if args.plot is not None:
-        print(f"[ppo] wrote {tool.plot_run(args.plot)}")
-    elif args.eval is not None:
-        try:
+    except KeyboardInterrupt:
+        _interrupted("; nothing was written")
+    try:
+        if args.plot is not None:
+            print(f"[ppo] wrote {tool.plot_run(args.plot)}")
+        elif args.eval is not None:
             tool.evaluate(args)
-        except KeyboardInterrupt:
-            raise SystemExit("ppo_stack.py: evaluation interrupted; nothing was written")
-    else:
-        P.train(args)
+    except ValueError as e:
+        raise SystemExit(f"ppo_stack.py: error: {'--plot ' if args.plot is not None else ''}{e}")
+    except KeyboardInterrupt:
+        _interrupted("; nothing was written")
+    if args.plot is None and args.eval is None:
+        run_training(args)
     if run_io.dist_on():
         run_io.dist.destroy_process_group()
+
+
+def run_training(args: Args) -> None:
+    """ppo_stack.train for the command line: a start that fails (a refusal inside, a divergence, an interrupt) leaves
+    either a resumable run or nothing (run_io.StartRecord) and one line; a run stopped by Ctrl-C exits 130."""
+    record = run_io.StartRecord(run_io.run_dir_for(args)) if int(os.environ.get("RANK", "0")) == 0 else None
+    left = (lambda: record.discard()) if record is not None else (lambda: "")
+    run_io.GracefulStop.latest = None
+    try:
+        P.train(args)
+    except (ValueError, run_io.TrainingDiverged) as e:
+        raise SystemExit(f"ppo_stack.py: error: {e}{left()}") from None
+    except KeyboardInterrupt:
+        _interrupted(left())
+    except BaseException:
+        left()
+        raise
+    stop = run_io.GracefulStop.latest
+    if stop is not None and stop.requested:  # stopped on request after saving last.pt: not finished
+        if run_io.dist_on():
+            run_io.dist.destroy_process_group()
+        raise SystemExit(130)
+
+
+if __name__ == "__main__":
+    raise SystemExit("ppo_cli.py: error: this file is the trainer's command line, not a command of its own; run python "
+                     "ppo_stack.py --help")

@@ -13,6 +13,7 @@ run_stacker from here.
 from __future__ import annotations
 
 import math
+import os
 import sys
 import time
 from dataclasses import dataclass
@@ -363,8 +364,30 @@ def _check_cli(args) -> None:
         if not values or min(values) < 1:
             raise ValueError(f"--{name.replace('_', '-')} {value}: must be >= 1")
     active, objects = getattr(args, "active_objects", None), getattr(args, "num_objects", None)
+    if objects is not None and not 1 <= objects <= 6:
+        raise ValueError(f"--num-objects {objects}: must be from 1 to 6")
+    if getattr(args, "nthread", 0) < 0:
+        raise ValueError(f"--nthread {args.nthread}: must be >= 0 (0: all cores)")
     if active is not None and not 1 <= active <= objects:
         raise ValueError(f"--active-objects {active}: must be from 1 to --num-objects ({objects})")
+    envs = max(args.num_envs) if isinstance(args.num_envs, tuple) else min(args.num_envs, args.episodes)
+    try:
+        total = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (ValueError, OSError, AttributeError):
+        total = math.inf
+    if getattr(args, "backend", "cpu") == "cpu" and envs * 250_000 > total:  # ~250 kB per CPU environment
+        raise ValueError(f"--num-envs {envs:,}: needs about {envs * 250_000 / 2**30:,.0f} GiB of memory (about 250 kB "
+                         f"per environment); this machine has {total / 2**30:,.0f} GiB")
+    seed = getattr(args, "seed", 0)
+    if not 0 <= seed <= 2**32 - 1:
+        raise ValueError(f"--seed {seed}: must be from 0 to 2**32 - 1")
+    if getattr(args, "backend", "cpu") == "warp":
+        import importlib.util  # noqa: PLC0415
+
+        if importlib.util.find_spec("mujoco_warp") is None:
+            raise ValueError("--backend warp: mujoco_warp is not installed; pip install -e \".[warp]\"")
+    if str(getattr(args, "device", "cpu")).startswith("cuda") and not torch.cuda.is_available():
+        raise ValueError(f"--device {args.device}: no CUDA GPU is visible to torch; use --device cpu")
     video = getattr(args, "video", None)
     if video is not None and (Path(video).suffix.lower() != ".mp4" or not Path(video).parent.resolve().is_dir()):
         raise ValueError(f"--video {video}: must end in .mp4, in a folder that exists")
@@ -432,14 +455,20 @@ def main() -> None:
     import tyro
 
     prog = Path(sys.argv[0]).name  # stack_env.py, or stacker.py when run from here
-    cmd = tyro.extras.subcommand_cli_from_dict({"demo": Demo, "bench": Bench}, prog=prog)
+    try:
+        from ppo_stack import run_io  # noqa: PLC0415  (tyro's parse errors in one line)
+        parse = run_io.one_line_cli
+    except ImportError:  # the environment without the trainer beside it
+        parse = lambda prog, call: call()  # noqa: E731
+    cmd = parse(prog, lambda: tyro.extras.subcommand_cli_from_dict({"demo": Demo, "bench": Bench}, prog=prog))
     try:
         _check_cli(cmd)
         demo(cmd) if isinstance(cmd, Demo) else bench(cmd)
     except ValueError as e:
         raise SystemExit(f"{prog}: error: {e}")
-    except KeyboardInterrupt:
-        raise SystemExit(f"{prog}: interrupted")
+    except KeyboardInterrupt:  # exit status 130, as the trainer's (0 done, 1 refused, 2 a flag tyro cannot parse)
+        print(f"{prog}: interrupted", file=sys.stderr, flush=True)
+        raise SystemExit(130)
 
 
 if __name__ == "__main__":

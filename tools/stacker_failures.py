@@ -23,6 +23,9 @@ import tyro
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the environment beside this folder
 from stack_env import StackEnv  # noqa: E402
 from stacker import in_base_way, run_stacker  # noqa: E402
+from ppo_stack import run_io  # noqa: E402  (tyro's parse errors in one line)
+
+one_line_cli = run_io.one_line_cli
 
 
 @dataclasses.dataclass
@@ -51,7 +54,11 @@ def blocked_and_fallen(env: StackEnv) -> tuple[torch.Tensor, torch.Tensor]:
 def main(c: Failures) -> None:
     for name in ("episodes", "episode_length", "num_envs"):
         if getattr(c, name) < 1:
-            raise SystemExit(f"--{name.replace('_', '-')} {getattr(c, name)}: must be >= 1")
+            raise ValueError(f"--{name.replace('_', '-')} {getattr(c, name)}: must be >= 1")
+    if not 1 <= c.num_objects <= 6:
+        raise ValueError(f"--num-objects {c.num_objects}: must be from 1 to 6")
+    if not 0 <= c.seed <= 2**32 - 1:
+        raise ValueError(f"--seed {c.seed}: must be from 0 to 2**32 - 1")
     env = StackEnv(min(c.num_envs, c.episodes), c.num_objects, c.seed, episode_length=c.episode_length,
                    order="permute", shape=c.shapes)  # as `python stack_env.py demo`
 
@@ -70,6 +77,9 @@ def main(c: Failures) -> None:
 
 if __name__ == "__main__":
     try:
-        main(tyro.cli(Failures))
+        main(one_line_cli("stacker_failures.py", lambda: tyro.cli(Failures)))
     except ValueError as e:
         raise SystemExit(f"stacker_failures.py: error: {e}")
+    except KeyboardInterrupt:
+        print("stacker_failures.py: interrupted", file=sys.stderr)
+        raise SystemExit(130)

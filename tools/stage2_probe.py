@@ -8,7 +8,7 @@ opening; then the policy acts again. For each number of release steps it prints 
 steps after the first placement, the means of: the hand (finger midpoint) to the second object, the first
 object to its slot, the finger gap, and the hand's height over the table.
 
-    python tools/stage2_probe.py checkpoints/cpu_ap10polish512_seed1.pt --release-steps 0 4 8 [--rise 0.1]
+    python tools/stage2_probe.py checkpoints/stage1_release-net_seed1.pt --release-steps 0 4 8 [--rise 0.1]
 """
 
 from __future__ import annotations
@@ -91,12 +91,11 @@ def rollout(agent, env, args, release_steps: int, rise: float = 0.0) -> dict:
 
 
 def main(p: Probe) -> dict[int, dict]:
-    if any(k < 0 for k in p.release_steps):
+    if not p.release_steps or any(k < 0 for k in p.release_steps):
         raise ValueError(f"--release-steps {p.release_steps}: not allowed; use whole numbers >= 0")
     if not 0.0 <= p.rise <= 0.3:
         raise ValueError(f"--rise {p.rise}: not allowed; use a height from 0 to 0.3 m")
-    args = ppo_cli.parse_args(["--eval", p.checkpoint, "--episodes", str(p.episodes), "--seed", str(p.seed),
-                               "--eval-stages", "2"])
+    args = ppo_cli.tool_eval_args(p.checkpoint, ["--episodes", str(p.episodes), "--seed", str(p.seed)], stage=2)
     torch.set_num_threads(P.run_io.cpu_share(args.torch_threads))
     out = {}
     for k in p.release_steps:
@@ -113,6 +112,7 @@ def main(p: Probe) -> dict[int, dict]:
 
 if __name__ == "__main__":
     try:
-        main(tyro.cli(Probe, description=__doc__.split("\n\n")[0]))
+        probe = P.run_io.one_line_cli("stage2_probe.py", lambda: tyro.cli(Probe, description=__doc__.split("\n\n")[0]))
+        main(probe)
     except ValueError as e:
         raise SystemExit(f"stage2_probe.py: error: {e}")

@@ -13,7 +13,7 @@ failed episodes. It follows the current object through every episode and sorts e
 with the closest the grip point (the pads' centre) came to the object, and how many objects left the table.
 It also splits the episodes by the carry: the horizontal distance from where the object starts to its goal.
 
-    python tools/success_by_height.py checkpoints/cpu_kl16warm_seed1.pt --episodes 500 --seed 7
+    python tools/success_by_height.py checkpoints/stage1_seed1.pt --episodes 500 --seed 7
 """
 
 from __future__ import annotations
@@ -101,10 +101,11 @@ def failure_kinds(success: torch.Tensor, lift: torch.Tensor, shift: torch.Tensor
 def main(split: Split) -> dict:
     """{"bands", "carry": the rows of by_band by goal height and by carry, "kinds": failure_kinds of the failures}."""
     for flag, bands in (("--bands", split.bands), ("--carry-bands", split.carry_bands)):
-        if list(bands) != sorted(set(bands)):  # --episodes and the rest are checked by parse_args
-            raise ValueError(f"{flag} {bands}: not allowed; use rising bands, each upper edge above the one before")
-    args = ppo_cli.parse_args(["--eval", split.checkpoint, "--episodes", str(split.episodes), "--eval-stages", "1",
-                         "--seed", str(split.seed)])
+        if not all(map(math.isfinite, bands)) or list(bands) != sorted(set(bands)):  # the rest: tool_eval_args
+            raise ValueError(f"{flag} {bands}: not allowed; use rising bands of finite heights, each upper edge above the "
+                             "one before")
+    args = ppo_cli.tool_eval_args(split.checkpoint, ["--episodes", str(split.episodes), "--seed", str(split.seed)],
+                                  stage=1)
     torch.set_num_threads(P.run_io.cpu_share(args.torch_threads))
     agent, env, _ = E.load_policy(args)
     follow = Follow()
@@ -136,6 +137,6 @@ def main(split: Split) -> dict:
 
 if __name__ == "__main__":
     try:
-        main(tyro.cli(Split))
+        main(P.run_io.one_line_cli("success_by_height.py", lambda: tyro.cli(Split)))
     except ValueError as e:
         raise SystemExit(f"success_by_height.py: error: {e}")

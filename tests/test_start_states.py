@@ -1,0 +1,142 @@
+"""The options beyond the paper for stage 2 and on: the release's released term (a placed object the hand has let go)
+and the start-state curriculum (episodes that restart a state an earlier episode reached at a sub-goal), and how the
+trainer keeps those episodes out of the stage window and the logged success.
+
+Expected values come from MuJoCo's own state (an MjData of one environment) and from numbers set here by hand."""
+
+from __future__ import annotations
+
+import types
+
+import numpy as np
+import pytest
+import torch
+
+import ppo_stack
+from stack_env import StackEnv
+
+TABLE_TOP, HALF = 0.15, 0.03
+
+
+def put(env, i, positions, robot_q=None):
+    """Write env i's objects (upright, at rest) to positions {object: xyz}, the rest of its state unchanged."""
+    m = env.model
+    qpos, qvel = env.physics._qpos[i].copy(), np.zeros(m.nv)
+    for j, p in positions.items():
+        a = int(m.joint(f"object{j}").qposadr[0])
+        qpos[a:a + 7] = (*p, 1.0, 0.0, 0.0, 0.0)
+    env.physics.reset(torch.tensor([i]), torch.from_numpy(qpos[None]), torch.from_numpy(qvel[None]),
+                      env.targets[i:i + 1].double())
+
+
+def grasp_point(env, i):
+    """The grasp test's point: the finger bodies' midpoint lowered by 4 cm (docs/reference.md), from MuJoCo."""
+    d = env.physics.mjdata(i)
+    return 0.5 * (d.body("left_finger").xpos + d.body("right_finger").xpos) - (0.0, 0.0, 0.04)
+
+
+def test_released_pays_each_placed_object_the_hand_is_away_from_on_every_axis():
+    """env 0: the first object in its slot, the hand far away: paid. env 1: the first object in its slot, the grasp
+    point 1 cm from it across x but 10 cm in y and z: not let go by the release's every-axis rule. env 2: nothing
+    placed. The lambda multiplies the count."""
+    env = StackEnv(3, 3, seed=4, active_objects=2, reward_scales={"released": 2.0})
+    env.reset()
+    far = (0.40, 0.28), (0.72, 0.28), (0.72, -0.28)  # cells away from the tower sites below
+    for i in range(3):
+        gp = grasp_point(env, i)
+        slot = np.array([0.45, -0.2, TABLE_TOP + HALF]) if i != 1 else np.array([gp[0] + 0.01, gp[1] + 0.10,
+                                                                                  TABLE_TOP + HALF])
+        assert i != 1 or (np.abs(slot - gp) > [0.005, 0.09, 0.05]).all(), "test set-up: where the hand is"
+        env.goal[i] = torch.tensor(slot if i != 2 else (0.45, -0.2, 0.40), dtype=torch.float32)
+        order = env.order[i].tolist()
+        put(env, i, {order[0]: slot, order[1]: (*far[1], TABLE_TOP + HALF + 1e-3),
+                     order[2]: (*far[2], TABLE_TOP + HALF + 1e-3)})
+    _, _, _, _, infos = env.step(torch.zeros(3, 9))
+    assert infos["reward_terms"]["objects_on_target"].tolist() == [1.0, 1.0, 0.0]
+    assert infos["reward_terms"]["released"].tolist() == [2.0, 0.0, 0.0]
+    assert StackEnv(1, 3).reward_scales["released"] == 0.0  # not a term of the paper's reward: off unless set
+
+
+def test_start_snapshots_restart_a_stored_sub_goal_state_with_its_bonus_collected():
+    env = StackEnv(3, 3, seed=5, start_snapshots=0.999, episode_length=20)
+    env.set_active_objects([2, 2, 1])
+    env.reset()
+    first = env.order[0, 0].item()
+    env.goal[0] = torch.tensor((0.45, -0.2, TABLE_TOP + HALF))
+    put(env, 0, {first: (0.45, -0.2, TABLE_TOP + HALF)})
+    _, _, _, _, infos = env.step(torch.zeros(3, 9))
+    assert infos["reward_terms"]["sub_goal_bonus"][0] == 150.0 and int(env._snap_meta[0]) == 1  # stored
+    stored = {"qpos": env.physics._qpos[0].copy(), "goal": env.goal[0].clone(), "order": env.order[0].clone(),
+              "targets": env.targets[0].clone()}
+    env.t[1:] = env.episode_length - 1  # envs 1 (stage 2) and 2 (stage 1) end on the next step and restart
+    obs, _, _, truncated, infos = env.step(torch.zeros(3, 9))
+    assert truncated[1:].all() and infos["episode"]["normal_start"][1:].tolist() == [1.0, 1.0]
+    assert env.from_snapshot.tolist() == [False, True, False]  # a stage-1 episode always starts normally
+    np.testing.assert_allclose(env.physics._qpos[1], stored["qpos"], atol=1e-6)  # float32 copies of the state
+    assert torch.equal(env.goal[1], stored["goal"]) and torch.equal(env.order[1], stored["order"])
+    assert torch.equal(env.targets[1], stored["targets"]) and env.t[1] == 1
+    assert env.ever_placed[1].tolist() == [True, False, False]
+    _, _, _, _, infos = env.step(torch.zeros(3, 9))
+    assert infos["reward_terms"]["sub_goal_bonus"][1] == 0.0  # collected before the snapshot: not paid again
+    assert infos["reward_terms"]["objects_on_target"][1] == 1.0  # the first object still rests in its slot
+    env.t[1] = env.episode_length - 1
+    _, _, _, _, infos = env.step(torch.zeros(3, 9))
+    assert infos["_episode"][1] and infos["episode"]["normal_start"][1] == 0.0
+    # the ring and the episodes' origins are part of the state a resumed run continues from
+    state = env.state_dict()
+    other = StackEnv(3, 3, seed=6, start_snapshots=0.999, episode_length=20)
+    other.load_state_dict(state)
+    assert torch.equal(other.from_snapshot, env.from_snapshot) and int(other._snap_meta[0]) == 1
+
+
+@pytest.mark.parametrize("bad", [1.0, -0.1, float("nan")])
+def test_start_snapshots_must_be_a_fraction_below_one(bad):
+    with pytest.raises(ValueError, match="start_snapshots"):
+        StackEnv(1, 3, start_snapshots=bad)
+
+
+def test_the_window_and_the_logged_success_count_only_normal_starts():
+    cur = ppo_stack.StageCurriculum(2, 3, window=10, threshold=0.9)
+    run = types.SimpleNamespace(curriculum=cur)
+    keys = ["_t", "success", "stage", "normal_start", "l"]
+    rows = torch.tensor([[0, 1.0, 2, 0, 30], [1, 0.0, 2, 1, 150], [2, 1.0, 2, 0, 40], [3, 1.0, 2, 1, 60]])
+    out = ppo_stack.episode_stats(run, {"episodes": rows, "episode_keys": keys, "sim_resets": 0})
+    assert list(cur.successes) == [0.0, 1.0]  # the two normal starts, in the order they finished
+    assert out["success_stage_2"] == 0.5 and out["success_restarted"] == 1.0 and out["restarted"] == 0.5
+    assert out["l"] == 105.0  # the episode means too are over the normal starts
+
+
+def test_start_placed_towers_rest_in_their_slots_touch_nothing_else_and_are_not_paid_again():
+    """Stage 2 and 3 envs begin with 1 (stage 2) or 1-2 (stage 3) objects of the order in their slots; after 30 steps
+    of holding still they still rest there (MuJoCo's positions and speeds), no other object touches them (MuJoCo's
+    contact list), their bonus is not paid again, and the episodes count as not begun normally."""
+    n = 48
+    env = StackEnv(n, 3, seed=7, start_placed=0.999, air_goal_single=False)
+    env.set_active_objects([2] * 24 + [3] * 23 + [1])
+    env.reset()
+    placed = env.ever_placed.clone()
+    assert placed[:24].sum(1).tolist() == [1] * 24 and not placed[47].any()  # stage 1: a normal start
+    assert set(placed[24:47].sum(1).tolist()) == {1, 2}
+    _, _, _, _, infos = env.step(torch.zeros(n, 9))
+    assert (infos["reward_terms"]["sub_goal_bonus"][:47] == 0).all()
+    for _ in range(29):
+        env.step(torch.zeros(n, 9))
+    m = env.model
+    for i in range(47):
+        d = env.physics.mjdata(i)
+        k = int(placed[i].sum())
+        tower = env.order[i, :k].tolist()
+        for pos, j in enumerate(tower):
+            a, v = int(m.joint(f"object{j}").qposadr[0]), int(m.joint(f"object{j}").dofadr[0])
+            slot = env.goal[i].double().numpy() + (0, 0, pos * 0.06)
+            assert (np.abs(d.qpos[a:a + 3] - slot) <= 0.03).all(), (i, pos, d.qpos[a:a + 3], slot)
+            assert np.abs(d.qvel[v:v + 6]).max() < 0.05, (i, j)
+        bodies = {m.body(f"object{j}").id for j in range(3)}
+        for c in d.contact[:d.ncon]:
+            pair = {m.geom_bodyid[c.geom1], m.geom_bodyid[c.geom2]}
+            if pair & {m.body(f"object{j}").id for j in tower}:  # a tower object touches the table or the one below
+                other = pair - {m.body(f"object{j}").id for j in tower}
+                assert not (other & bodies), (i, pair)
+        assert infos["episode"]["normal_start"][i] == 0.0 or not env.from_snapshot[i]
+    assert env.from_snapshot[:47].all() and not env.from_snapshot[47]
+    assert (env.physics._qpos[:, [m.joint("joint1").qposadr[0]]] != 0).all()  # the arm at its start pose
