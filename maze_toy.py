@@ -218,6 +218,9 @@ class MazeEnv:
 # ----------------------------------------------------------------------------------------------
 @dataclass
 class TrainArgs:
+    """One PPO run on the 10 x 10 maze at horizon H (the rollout length, and the episode length as in the paper): a
+    progress line, TensorBoard events under runs/, and the environment steps until the success over the last
+    num_envs episodes reaches 0.9."""
     horizon: int = 40
     """H: PPO rollout length and episode length (the paper's setting)"""
     seed: int = 0
@@ -460,6 +463,8 @@ def train_run(args: TrainArgs, log_dir: str | None = None) -> RunResult:
 # ----------------------------------------------------------------------------------------------
 @dataclass
 class SweepArgs:
+    """The paper's horizon study: PPO on the maze at every H of --horizons, --seeds runs each (in worker processes),
+    the steps to solve against H; writes sweep.csv (resumable) and sweep.png to --out."""
     horizons: tuple[int, ...] = (12, 18, 24, 30, 40, 50, 60, 80, 120, 160, 240, 480)
     """H values; the default maze has L = 18, so this runs from below L to well above it"""
     seeds: int = 3
@@ -755,9 +760,9 @@ def main_sweep(args: SweepArgs) -> list[dict]:
 
 
 if __name__ == "__main__":  # exit status: 0 done, 1 refused (one line), 2 a flag that cannot be parsed, 130 interrupted
-    from ppo_stack import run_io  # tyro's parse errors in one line
+    from ppo_stack import ppo_io  # tyro's parse errors in one line
 
-    args = run_io.one_line_cli("maze_toy.py", lambda: tyro.extras.subcommand_cli_from_dict(
+    args = ppo_io.one_line_cli("maze_toy.py", lambda: tyro.extras.subcommand_cli_from_dict(
         {"train": TrainArgs, "sweep": SweepArgs}))
     try:
         main_train(args) if isinstance(args, TrainArgs) else main_sweep(args)

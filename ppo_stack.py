@@ -2,8 +2,9 @@
 using Reward Shaping and Curriculum Learning").
 
 Read top to bottom, in the style of CleanRL's ppo_continuous_action.py: the settings (Args), the agent, GAE and the
-update, the stage curriculum, the rollout and the training loop. Beside it in tools/: run_io.py (processes,
-checkpoints, run directories, progress) and ppo_cli.py (the command line and the settings' checks). The PPO is the
+update, the stage curriculum, the rollout and the training loop. Beside it: ppo_io.py (processes, checkpoints, run
+directories, progress), ppo_cli.py (the command line and the settings' checks), ppo_eval.py (--eval) and ppo_plot.py
+(--plot). The PPO is the
 release's (rl_games a2c_continuous, docs/reference.md "PPO"); the curricula are the rows of the paper's Table 3
 and the horizon curriculum its Table 4.
 
@@ -13,16 +14,15 @@ and the horizon curriculum its Table 4.
     python ppo_stack.py --resume runs/<run>/last.pt                  # continue exactly where it stopped
     python ppo_stack.py --eval runs/<run>/best.pt --episodes 100 [--video eval.mp4]
     python tools/bench.py                                            # where the time goes
-    python ppo_stack.py --plot runs/<run>                            # runs/<run>/curves.png (tools/plot.py)
+    python ppo_stack.py --plot runs/<run>                            # runs/<run>/curves.png (ppo_plot.py)
 
-Importing this module starts nothing (it loads tools/run_io.py): maze_toy.py reuses Agent, compute_gae and ppo_update.
+Importing this module starts nothing: maze_toy.py reuses Agent, compute_gae and ppo_update.
 """
 
 from __future__ import annotations
 
 import collections
 import dataclasses
-import importlib.util
 import math
 import random
 import sys
@@ -39,26 +39,9 @@ import torch.nn as nn
 from torch.distributions import Categorical, Normal
 from torch.nn.parallel import DistributedDataParallel as DDP
 
-
-def load_tool(name: str, flag: str):
-    """tools/<name>.py, the checkout's or the copy a wheel installs: run_io.py (below), the command line
-    (ppo_cli.py, which also checks the settings) and what it runs for --eval (eval_policy.py) and --plot (plot.py)."""
-    from stack_env import installed_file
-
-    key = f"ppo_stack_tools.{name}"  # its own name in sys.modules (tyro reads a dataclass's module there)
-    if key in sys.modules:
-        return sys.modules[key]
-    path = installed_file(f"tools/{name}.py")
-    if not path.is_file():
-        raise ValueError(f"{flag}: needs {path} (the tools folder)")
-    spec = importlib.util.spec_from_file_location(key, path)
-    module = sys.modules[key] = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+import ppo_io  # processes, checkpoints, run directories, progress and TensorBoard (a reader of the PPO can skip it)
 
 
-# Processes, checkpoints, run directories, progress and TensorBoard: tools/run_io.py (a reader of the PPO can skip it).
-run_io = load_tool("run_io", "ppo_stack.py")
 
 
 @dataclass
@@ -82,13 +65,16 @@ class Args:
     exp_name: str = "ppo_stack"
     """the name of this experiment (first part of the run name)"""
     run_name: Optional[str] = None
-    """run directory name under --runs-dir (default: <exp_name>__<curriculum>__<seed>__<date-time>_<pid>_<n>)"""
+    """run directory name under --runs-dir, one plain folder name (None:
+    <exp_name>__<curriculum>__<seed>__<date-time>_<pid>_<n>)"""
     runs_dir: str = "runs"
     """where runs/<run name>/ (TensorBoard events and checkpoints) are written"""
     seed: int = 1
     """seed of the experiment (rank r of a distributed run seeds its environments with seed + 10000 r)"""
-    preset: Literal["cpu", "paper"] = "cpu"
-    """cpu: the defaults below (2 CPU cores); paper: 16384 envs, minibatch 32768, Warp backend (see PRESETS)"""
+    preset: Literal["cpu", "paper", "paper-cpu"] = "cpu"
+    """cpu: the defaults shown here (2 CPU cores); paper: the release's configuration exactly (16384 envs, minibatch
+    32768, the Warp backend on a GPU, its reward, discount and PPO); paper-cpu: the release's reward, discount, PPO,
+    stage rule and network at this CPU scale (256 envs)"""
     total_timesteps: int = 50_000_000
     """total environment steps over all environments and ranks"""
     torch_threads: int = 0
@@ -106,7 +92,7 @@ class Args:
     episodes: int = 100
     """episodes per number of active objects in --eval"""
     eval_stages: Optional[tuple[int, ...]] = None
-    """with --eval: the numbers of active objects to evaluate (default: every one, 1 to --num-objects)"""
+    """with --eval: the numbers of active objects to evaluate (None: every one, 1 to --num-objects)"""
     video: Optional[str] = None
     """with --eval: an mp4 or GIF (front camera, 2 x 2 envs) of one episode per number of active objects"""
     plot: Optional[str] = None
@@ -133,7 +119,7 @@ class Args:
     goal_achieved_scale: Optional[float] = None
     """lambda of the goal-achieved term, paid on the step that ends the episode in success (None: the paper's 150)"""
     reward_scales: dict[str, float] = dataclasses.field(default_factory=dict)
-    """other reward lambdas overridden by term name, e.g. --reward-scales ee_to_box 10 (default: the paper's)"""
+    """other reward lambdas by term name, e.g. --reward-scales ee_to_box 10 released 5 (a term not named keeps the paper's)"""
     distance: Literal["l1", "l2sq"] = "l1"
     """distance in the dense terms: l1 (the release) or l2sq (the paper's text)"""
     start_noise: Literal["release", "paper"] = "release"
@@ -150,13 +136,13 @@ class Args:
     """the orientation term: the hand against pointing down (the release), or against its orientation at the
     episode's start pose (the paper's text)"""
     heights: Literal["release", "resting"] = "release"
-    """goal and spawn heights: the release's z = 0.193, or centred on a resting object (stack_env.StackEnv)"""
+    """goal and spawn heights: the release's z = 0.193, or centred on a resting object """
     current_object: Literal["release", "first_pending"] = "release"
     """current object: the number of sub-goals achieved (the release), or the first active one not yet placed"""
     clip_observations: Optional[float] = 5.0
     """clip the raw observation to +-this before normalising (the release's clipObservations 5; None: no clip)"""
     backend: Literal["cpu", "warp"] = "cpu"
-    """physics backend of StackEnv: C MuJoCo on the CPU, or MuJoCo Warp on a GPU"""
+    """physics backend: C MuJoCo on the CPU, or MuJoCo Warp on a GPU"""
     device: str = "auto"
     """torch device for the env and the network (auto: cpu for backend cpu, cuda:<local rank> for warp)"""
     env_threads: int = 0
@@ -164,19 +150,20 @@ class Args:
     rollout_torch_threads: int = 1
     """torch threads while a rollout is collected (0: as --torch-threads); more would spin while MuJoCo steps"""
     compile_env: bool = False
-    """the environment's per-step torch work through torch.compile (fused ops: README, Speed; ~30 s to compile)"""
+    """the environment's per-step torch work through torch.compile (fused ops, 1.07-1.20x end to end; ~30 s to compile)"""
     # --- curricula (paper Table 3 rows and Table 4) --------------------------------------------
     curriculum: Literal["absolute", "fixed", "padded", "staggered", "permute"] = "permute"
-    """absolute | padded (1a) | fixed (1b) | staggered | permute (1c); see CURRICULA"""
+    """the paper's Table 3 rows: absolute; padded (1a, inactive objects zeroed); fixed (1b, fixed order); staggered (all
+    objects active, rewarded one at a time); permute (1c, a new order each episode, the best)"""
     start_stage: Optional[int] = None
-    """first stage S (active objects) of the staged curricula (default 1); absolute and staggered use all"""
+    """first stage S (active objects) of the staged curricula (None: 1); absolute and staggered use all"""
     max_stage: Optional[int] = None
-    """last stage of the staged curricula (default --num-objects; Table 4 trains up to 2 active objects)"""
+    """last stage of the staged curricula (None: --num-objects; Table 4 trains up to 2 active objects)"""
     stage_threshold: float = 0.9
     """advance S when the success over the last --stage-window episodes of stage S reaches this (paper: 90 %)"""
     stage_window: Optional[int] = 2048
     """episodes in the stage's success window; CPU preset 2048 (None: num_envs, the release's rule, which a 256-env
-    run can cross by chance: README, Learning on a CPU)"""
+    run can cross by chance)"""
     switch_at: Optional[float] = None
     """once a full success window of the first stage reaches this (or the curriculum has moved on), the run goes on
     with --switch's settings, as a --resume with them would (checkpoints keep whether it has); None: never"""
@@ -219,8 +206,9 @@ class Args:
     """discount factor; CPU preset 0.95 (the release: 0.99, paper Table A2)"""
     gae_lambda: float = 0.95
     """GAE lambda (paper Table A2: GAE tau)"""
-    reward_scale: float = 0.01
-    """the env's reward is multiplied by this before GAE (rl_games reward_shaper scale_value)"""
+    reward_multiplier: float = 0.01
+    """the environment's summed reward is multiplied by this before GAE (rl_games' reward_shaper scale_value); not a
+    lambda: the lambdas weight the terms inside the environment (the reward group)"""
     clip_coef: float = PPOConfig.clip_coef
     """surrogate clipping, also the value clipping range (rl_games e_clip)"""
     clip_vloss: bool = PPOConfig.clip_vloss
@@ -265,6 +253,8 @@ PRESETS: dict[str, Args] = {
     # Paper scale (Table A2): 16384 envs, minibatch 32768, on a GPU physics backend, the release's PPO.
     "paper": dataclasses.replace(Args(), preset="paper", num_envs=16384, minibatch_size=32768,
                                  backend="warp", total_timesteps=30_000_000_000, **RELEASE_VALUES),
+    # The release's settings at CPU scale: the CPU preset's environments and minibatches, the rest the release's.
+    "paper-cpu": dataclasses.replace(Args(), preset="paper-cpu", **RELEASE_VALUES),
 }
 
 
@@ -298,7 +288,7 @@ class RunningMeanStd(nn.Module):
         k = self.mean.numel()
         x = x.reshape(-1, k).double()
         stats = torch.cat([x.new_tensor([x.shape[0]]), x.sum(0), (x * x).sum(0)])
-        run_io.all_reduce_(stats)
+        ppo_io.all_reduce_(stats)
         n = stats[0]
         mean = (stats[1: 1 + k] / n).view_as(self.mean)
         var = (stats[1 + k:] / n).view_as(self.mean) - mean * mean
@@ -415,7 +405,7 @@ def compute_gae(rewards: torch.Tensor, values: torch.Tensor, dones: torch.Tensor
 
 
 def _global_mean_std(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    s = run_io.all_reduce_(torch.stack([x.new_tensor(float(x.numel())), x.sum(), (x * x).sum()]).double())
+    s = ppo_io.all_reduce_(torch.stack([x.new_tensor(float(x.numel())), x.sum(), (x * x).sum()]).double())
     mean = s[1] / s[0]
     std = torch.sqrt((s[2] / s[0] - mean * mean).clamp_min(0.0) * s[0] / (s[0] - 1).clamp_min(1.0))
     return mean.float(), std.float()
@@ -483,7 +473,7 @@ def ppo_update(model: nn.Module, optimizer: torch.optim.Optimizer, batch: dict[s
                              ("clipfrac", ((ratio - 1).abs() > cfg.clip_coef).float().mean())):
                     sums[k] += x.detach()
         if cfg.kl_threshold is not None:
-            adapt_learning_rate(optimizer, float(run_io.all_reduce_(epoch_kl)) / run_io.world_size(), cfg.kl_threshold)
+            adapt_learning_rate(optimizer, float(ppo_io.all_reduce_(epoch_kl)) / ppo_io.world_size(), cfg.kl_threshold)
     if agent.obs_rms is not None:
         agent.obs_rms.update(obs)
     stats = {k: float(v) / (cfg.update_epochs * num_minibatches) for k, v in sums.items()}
@@ -564,7 +554,7 @@ def reward_overrides(args: Args) -> dict[str, float]:
 EnvFn = Callable[..., object]
 
 
-def collect_rollout(agent: Agent, env, obs: torch.Tensor, horizon: int, args: Args, timer: run_io.Timer) -> dict:
+def collect_rollout(agent: Agent, env, obs: torch.Tensor, horizon: int, args: Args, timer: ppo_io.Timer) -> dict:
     """H steps of every env. Returns the PPO buffers [H, N, ...], the next observation and the finished
     episodes: one row per episode in the order they finished, columns `episode_keys` ("_t", the step, then
     the keys of infos["episode"], docs/interface.md)."""
@@ -574,14 +564,14 @@ def collect_rollout(agent: Agent, env, obs: torch.Tensor, horizon: int, args: Ar
     for k in ("logprobs", "values", "rewards", "dones"):
         buf[k] = torch.zeros(horizon, n, device=dev)
     keys, rows, sim_resets = ["_t"], [], 0
-    with run_io.torch_threads(args.rollout_torch_threads):
+    with ppo_io.torch_threads(args.rollout_torch_threads):
         for t in range(horizon):
             with timer("inference"), torch.no_grad():
                 action, logprob, _, value = agent.get_action_and_value(obs)
             buf["obs"][t], buf["actions"][t], buf["logprobs"][t], buf["values"][t] = obs, action, logprob, value
             with timer("env"):
                 obs, reward, terminated, truncated, infos = env.step(action)
-            reward = reward.to(dev).float() * args.reward_scale
+            reward = reward.to(dev).float() * args.reward_multiplier
             bootstrap = (truncated & ~terminated).nonzero().squeeze(1)
             if bootstrap.numel():  # time limit: bootstrap through truncation, not through termination
                 with timer("inference"), torch.no_grad():
@@ -618,21 +608,21 @@ class Run:
         shared = {"args": asdict(self.args), "agent": self.agent.state_dict(), "optimizer": self.optimizer.state_dict(),
                   "curriculum": self.curriculum.state_dict(), "global_step": self.global_step, "update": self.update,
                   "elapsed": self.elapsed, "best_score": list(self.best_score)}
-        mine = {"rng": run_io.rng_state(self.obs.device), "next_obs": self.obs,
+        mine = {"rng": ppo_io.rng_state(self.obs.device), "next_obs": self.obs,
                 "env": self.env.state_dict() if hasattr(self.env, "state_dict") else None}
-        run_io.save_checkpoint(path, shared, mine, self.rank, self.world)
+        ppo_io.save_checkpoint(path, shared, mine, self.rank, self.world)
 
 
 def make_run(args: Args, env_fn: EnvFn, rank: int, world: int, local_rank: int) -> Run:
     """Seeded env, agent, optimiser and curriculum; restored from args.resume if given."""
-    ckpt = run_io.load_checkpoint(args.resume, "--resume") if args.resume else None  # read first: a bad file stops
-    source = run_io.load_checkpoint(args.init_from, "--init-from") if args.init_from else None  # nothing built yet
+    ckpt = ppo_io.load_checkpoint(args.resume, "--resume") if args.resume else None  # read first: a bad file stops
+    source = ppo_io.load_checkpoint(args.init_from, "--init-from") if args.init_from else None  # nothing built yet
     random.seed(args.seed + rank)
     np.random.seed(args.seed + rank)
     torch.manual_seed(args.seed)  # the same initial network on every rank
     env_seed = args.seed + 10_000 * rank
-    env = env_fn(args, num_envs=args.num_envs // world, seed=env_seed, device=run_io.resolve_device(args, local_rank),
-                 nthread=run_io.cpu_share(args.env_threads))
+    env = env_fn(args, num_envs=args.num_envs // world, seed=env_seed, device=ppo_io.resolve_device(args, local_rank),
+                 nthread=ppo_io.cpu_share(args.env_threads))
     device = torch.device(env.device)
     agent = make_agent(args, env).to(device)
     # fused: one kernel for the whole parameter update (about 10 % of the update's time on 2 CPU cores)
@@ -642,7 +632,7 @@ def make_run(args: Args, env_fn: EnvFn, rank: int, world: int, local_rank: int) 
                                  threshold=args.stage_threshold, enabled=args.curriculum in STAGED_CURRICULA)
     # DDP averages the gradients over ranks and broadcasts rank 0's parameters now. The normalisers are buffers
     # that every rank updates with the same all-reduced statistics, so they need no broadcast.
-    model = DDP(agent, broadcast_buffers=False) if run_io.dist_on() else agent
+    model = DDP(agent, broadcast_buffers=False) if ppo_io.dist_on() else agent
     run = Run(args, env, agent, model, optimizer, curriculum, obs=torch.zeros(0, device=device), rank=rank,
               world=world)
     if ckpt is not None:
@@ -655,13 +645,13 @@ def make_run(args: Args, env_fn: EnvFn, rank: int, world: int, local_rank: int) 
         curriculum.load_state_dict(ckpt["curriculum"])
         run.global_step, run.update, run.elapsed = ckpt["global_step"], ckpt["update"], ckpt["elapsed"]
         run.best_score = tuple(ckpt["best_score"])
-    if source is not None:  # weights and normalisers only (tools/ppo_cli.py set the stage and kept the network's shape)
+    if source is not None:  # weights and normalisers only (ppo_cli.py set the stage and kept the network's shape)
         agent.load_state_dict(source["agent"])
         if agent.continuous and args.init_logstd != source["args"].get("init_logstd", Args.init_logstd):
             with torch.no_grad():  # a start noise asked for on the command line replaces the policy's learned one
                 agent.actor_logstd.fill_(args.init_logstd)
     set_stage(env, args, curriculum.stage)
-    obs = run_io.restore_rank_state(ckpt, rank, world, env, device) if ckpt is not None else None
+    obs = ppo_io.restore_rank_state(ckpt, rank, world, env, device) if ckpt is not None else None
     run.obs = obs if obs is not None else env.reset(seed=env_seed + run.global_step)[0]
     return run
 
@@ -685,7 +675,7 @@ def ppo_config(args: Args, horizon: int, world: int) -> PPOConfig:
                         "kl_threshold": args.kl_threshold if args.lr_schedule == "adaptive" else None})
 
 
-# What --switch may set: what a --resume may change about the loss and the return (tools/ppo_cli.py).
+# What --switch may set: what a --resume may change about the loss and the return (ppo_cli.py).
 SWITCHABLE = ("ent_coef", "gamma", *LAMBDA_FLAGS.values())
 
 
@@ -701,7 +691,7 @@ def switched(args: Args, best_score: tuple, stage: int) -> bool:
 def episode_stats(run: Run, roll: dict) -> dict:
     """Every rank's finished episodes of this rollout, in the order they finished (rank order on ties), fed to
     the curriculum's window; their means, success per stage, the window's statistics and the sim resets."""
-    rows = run_io.all_gather_rows(roll["episodes"])
+    rows = ppo_io.all_gather_rows(roll["episodes"])
     ep = dict(zip(roll["episode_keys"], rows[torch.sort(rows[:, 0], stable=True).indices].T))
     cur, out = run.curriculum, {"episodes": float(rows.shape[0])}
     if "normal_start" in ep:  # --start-snapshots, --start-placed: the episodes begun that way count apart
@@ -716,7 +706,7 @@ def episode_stats(run: Run, roll: dict) -> dict:
         out.update({f"success_stage_{s}": float(ep["success"][stage == s].mean()) for s in stage.unique().tolist()})
     # nanmean: a diverged simulation's episode reads NaN distances (unknown); it still counts for the rest
     out.update({k: float(v.nanmean()) for k, v in ep.items() if len(v) and not k.startswith("_") and k != "stage"})
-    out["sim_resets"] = int(run_io.all_reduce_(torch.tensor([roll["sim_resets"]], device=rows.device))[0])
+    out["sim_resets"] = int(ppo_io.all_reduce_(torch.tensor([roll["sim_resets"]], device=rows.device))[0])
     return {**out, "stage": cur.stage, "success_window": cur.success_rate, "window_episodes": len(cur.successes),
             "window_full": cur.full}
 
@@ -731,15 +721,15 @@ def advance_curriculum(run: Run) -> int:
 def train(args: Args, env_fn: EnvFn = make_env) -> dict:
     """Train. Returns {"agent", "curriculum", "history", "run_dir"}."""
     validate(args)
-    rank, world, local_rank = run_io.setup_distributed(args)
+    rank, world, local_rank = ppo_io.setup_distributed(args)
     if args.num_envs % world or (args.minibatch_size or 0) % world:
         raise ValueError(f"--num-envs {args.num_envs} and --minibatch-size {args.minibatch_size} must be "
                          f"divisible by the number of processes ({world})")
     if not args.resume and args.run_name is None:
-        args = dataclasses.replace(args, run_name=run_io.auto_run_name(args))  # recorded in the checkpoints
+        args = dataclasses.replace(args, run_name=ppo_io.auto_run_name(args))  # recorded in the checkpoints
     if rank == 0:
-        run_io.check_run_dir(args)
-    torch.set_num_threads(run_io.cpu_share(args.torch_threads))
+        ppo_io.check_run_dir(args)
+    torch.set_num_threads(ppo_io.cpu_share(args.torch_threads))
     run = make_run(args, env_fn, rank, world, local_rank)
     device = run.obs.device
     if args.resume and run.global_step >= args.total_timesteps:
@@ -748,12 +738,12 @@ def train(args: Args, env_fn: EnvFn = make_env) -> dict:
                   f" steps: nothing to do; extend it with --resume {args.resume} --total-timesteps N > "
                   f"{run.global_step:,}")
         return {"agent": run.agent, "curriculum": run.curriculum, "history": [], "run_dir": None}
-    run_dir, writer = run_io.open_run_dir(args, world, run.global_step) if rank == 0 else (None, None)
+    run_dir, writer = ppo_io.open_run_dir(args, world, run.global_step) if rank == 0 else (None, None)
     total = args.total_timesteps
     if rank == 0:
         h = horizon_for(args, run.curriculum.stage)
-        print(run_io.start_banner(args, run, run_dir, world, h, minibatch_for(args, h)), flush=True)
-    timer, stopper, history = run_io.Timer(device), run_io.GracefulStop(), []
+        print(ppo_io.start_banner(args, run, run_dir, world, h, minibatch_for(args, h)), flush=True)
+    timer, stopper, history = ppo_io.Timer(device), ppo_io.GracefulStop(), []
     start, step0, elapsed0, env_time0 = time.time(), run.global_step, run.elapsed, 0.0
     live = args
     try:
@@ -771,7 +761,7 @@ def train(args: Args, env_fn: EnvFn = make_env) -> dict:
             with timer("update"):
                 stats = learn(run, roll, horizon, live)
             # a non-finite loss or weight stops the run before anything of this update is saved
-            run_io.check_finite(run.agent, stats, run.update + 1, run.global_step + horizon * args.num_envs)
+            ppo_io.check_finite(run.agent, stats, run.update + 1, run.global_step + horizon * args.num_envs)
             run.global_step += horizon * args.num_envs
             run.update += 1
             run.elapsed = elapsed0 + time.time() - start
@@ -786,14 +776,14 @@ def train(args: Args, env_fn: EnvFn = make_env) -> dict:
                 run.best_score = (r["stage"], r["success_window"])  # best by success at the highest stage
                 run.save(run_dir / "best.pt" if run_dir else None)  # before an advance: its stage is r["stage"]
                 if run_dir is not None:  # small policy-only copy of the best policy of each stage
-                    run_io.save_policy(run, run_dir / f"policy_stage{r['stage']}.pt", r["success_window"])
+                    ppo_io.save_policy(run, run_dir / f"policy_stage{r['stage']}.pt", r["success_window"])
             r["next_stage"] = advance_curriculum(run)
             history.append(r)
             if writer is not None:
-                run_io.log_update(writer, r, run.global_step)
-                print(run_io.progress_line(r, total, args.num_objects, run.elapsed), flush=True)
+                ppo_io.log_update(writer, r, run.global_step)
+                print(ppo_io.progress_line(r, total, args.num_objects, run.elapsed), flush=True)
             stop = torch.tensor([float(stopper.requested)], device=device)
-            if bool(run_io.all_reduce_(stop, dist.ReduceOp.MAX if run_io.dist_on() else None)[0]):
+            if bool(ppo_io.all_reduce_(stop, dist.ReduceOp.MAX if ppo_io.dist_on() else None)[0]):
                 run.save(run_dir / "last.pt" if run_dir else None)
                 if run_dir is not None:
                     print(f"[ppo] saved {run_dir / 'last.pt'}; continue with --resume {run_dir / 'last.pt'}")
@@ -805,13 +795,13 @@ def train(args: Args, env_fn: EnvFn = make_env) -> dict:
                 run.save(run_dir / name if run_dir else None)
             if run_dir is not None:
                 done = ", ".join(sorted(p.name for p in run_dir.glob("*.pt")))
-                print(f"[ppo] done: {run.global_step:,} steps in {run_io.fmt_time(run.elapsed)}, stage "
+                print(f"[ppo] done: {run.global_step:,} steps in {ppo_io.fmt_time(run.elapsed)}, stage "
                       f"{run.curriculum.stage}; checkpoints in {run_dir} ({done})", flush=True)
     finally:
         stopper.restore()
         if writer is not None:
             writer.close()
-    if run_io.dist_on():
+    if ppo_io.dist_on():
         dist.barrier()
     return {"agent": run.agent, "curriculum": run.curriculum, "history": history, "run_dir": run_dir}
 
@@ -851,13 +841,17 @@ def last_stage(args: Args) -> int:
 
 
 def validate(args: Args) -> None:
-    """The command line's checks (tools/ppo_cli.py), for Args built in code too: a ValueError naming the bad value."""
-    load_tool("ppo_cli", "ppo_stack.validate").validate(args)
+    """The command line's checks (ppo_cli.py), for Args built in code too: a ValueError naming the bad value."""
+    import ppo_cli  # noqa: PLC0415  (it imports this module)
+
+    ppo_cli.validate(args)
 
 
 def main(argv: Optional[list[str]] = None) -> None:
-    """`python ppo_stack.py ...`: the command line, tools/ppo_cli.py (train, --resume, --eval, --plot)."""
-    load_tool("ppo_cli", "ppo_stack.py").main(argv)
+    """`python ppo_stack.py ...`: the command line, ppo_cli.py (train, --resume, --eval, --plot)."""
+    import ppo_cli  # noqa: PLC0415  (it imports this module)
+
+    ppo_cli.main(argv)
 
 
 if __name__ == "__main__":

@@ -961,7 +961,7 @@ POLICY = str(REPO / "checkpoints" / "stage1_seed1.pt")
     (["maze_toy.py", "train", "--horizon", "0"], "--horizon must be >= 1"),
     (["ppo_stack.py", "--seed", "-5"], "--seed -5: must be >= 0"),
     (["ppo_stack.py", "--gamma", "2"], "--gamma 2.0: must be finite and in (0, 1]"),
-    (["ppo_stack.py", "--reward-scale", "nan"], "--reward-scale nan: must be finite"),
+    (["ppo_stack.py", "--reward-multiplier", "nan"], "--reward-multiplier nan: must be finite"),
     (["ppo_stack.py", "--reward-scales", "foo", "1"], "--reward-scales foo 1.0: foo is not a reward term; use one of"),
     (["ppo_stack.py", "--reward-scales", "ee_to_box", "-1"], "--reward-scales ee_to_box -1.0: must be finite and >= 0"),
     (["ppo_stack.py", "--device", "cuda:0"], "--device cuda:0 with --backend cpu: C MuJoCo's environment lives on"),

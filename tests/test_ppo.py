@@ -28,9 +28,9 @@ import torch
 REPO = Path(__file__).resolve().parents[1]
 sys.path[:0] = [str(REPO), str(REPO / "tools")]  # here too: the torchrun test's script imports this file
 
-import eval_policy  # noqa: E402  (tools/)
-import plot  # noqa: E402  (tools/)
-import ppo_cli  # noqa: E402  (tools/)
+import ppo_eval  # noqa: E402
+import ppo_plot  # noqa: E402
+import ppo_cli  # noqa: E402
 import ppo_stack  # noqa: E402
 import stack_env  # noqa: E402
 from ppo_stack import Agent, Args, PPOConfig, StageCurriculum, compute_gae, ppo_update, train  # noqa: E402
@@ -388,7 +388,7 @@ def test_eval_counts_one_episode_per_env_and_ends_with_summary_line(tmp_path, ca
     assert out["curriculum"].stage == 2
     args = ppo_cli.parse_args(["--eval", str(out["run_dir"] / "final.pt"), "--episodes", "10"])
     capsys.readouterr()
-    results = eval_policy.evaluate(args, env_fn=env_fn)
+    results = ppo_eval.evaluate(args, env_fn=env_fn)
     assert {k: v[:3] for k, v in results.items()} == {1: (10, 10, 3.0), 2: (0, 10, 8.0), 3: (0, 10, 8.0)}
     assert all(math.isfinite(v[3]) and v[3] >= 0 for v in results.values())  # distance at the episodes' ends
     lines = capsys.readouterr().out.strip().splitlines()
@@ -397,7 +397,7 @@ def test_eval_counts_one_episode_per_env_and_ends_with_summary_line(tmp_path, ca
 
 def test_plot_writes_png(tmp_path):
     out = train(tiny_args(tmp_path, total_timesteps=3 * 8 * 4), env_fn=fake_env_fn())
-    path = plot.plot_run(str(out["run_dir"]))
+    path = ppo_plot.plot_run(str(out["run_dir"]))
     assert path.exists() and path.stat().st_size > 10_000
 
 
@@ -408,11 +408,11 @@ def test_plot_of_a_run_of_one_update_draws_points_without_warnings(tmp_path):
     assert len(out["history"]) == 1
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # matplotlib warns of singular limits when it must guess an axis' width
-        assert plot.plot_run(str(out["run_dir"])).stat().st_size > 10_000
+        assert ppo_plot.plot_run(str(out["run_dir"])).stat().st_size > 10_000
 
 
 def test_plot_marks_the_settings_a_resume_changed(tmp_path):
-    from plot import setting_changes
+    from ppo_plot import setting_changes
 
     out = train(tiny_args(tmp_path, total_timesteps=2 * 8 * 4, save_interval=1), env_fn=fake_env_fn())
     last = str(out["run_dir"] / "last.pt")
@@ -431,7 +431,7 @@ def test_plot_of_a_run_whose_window_was_empty_after_an_advance(tmp_path):
                 env_fn=fake_env_fn({1: 1.0, 2: 0.0, 3: 0.0}))
     assert [r["stage"] for r in out["history"]][-1] == 2
     assert any(not math.isfinite(r["success_window"]) for r in out["history"])
-    assert plot.plot_run(str(out["run_dir"])).stat().st_size > 10_000
+    assert ppo_plot.plot_run(str(out["run_dir"])).stat().st_size > 10_000
 
 
 def flat_state(agent) -> torch.Tensor:
@@ -483,7 +483,7 @@ def test_switch_at_a_success_level_changes_the_loss_and_the_reward_from_the_next
     lambdas = ppo_stack.reward_overrides(dataclasses.replace(tiny_args(tmp_path), goal_achieved_scale=1000.0))
     assert envs[0].scale_changes == [(first * 8, lambdas)]
     on_at = out["history"][first]["global_step"]  # the curves mark it
-    assert plot.switch_marks(*zip(*[(r["global_step"], r["switched"]) for r in out["history"]])) == [(on_at, "--switch")]
+    assert ppo_plot.switch_marks(*zip(*[(r["global_step"], r["switched"]) for r in out["history"]])) == [(on_at, "--switch")]
     resumed = ppo_cli.parse_args(["--resume", str(out["run_dir"] / "last.pt"), "--total-timesteps", str(5 * 8 * 8)])
     assert [r["switched"] for r in train(resumed, env_fn=env_fn)["history"]] == [1.0]  # a resumed run switches again
     assert envs[1].scale_changes == [(0, lambdas)]
@@ -690,7 +690,7 @@ def test_a_diverging_run_stops_and_keeps_its_last_good_checkpoint(tmp_path, monk
 
     monkeypatch.setattr(ppo_stack, "ppo_update", diverge_third)
     args = tiny_args(tmp_path, total_timesteps=10 * 8 * 4, save_interval=1, minibatch_size=32)
-    with pytest.raises(ppo_stack.run_io.TrainingDiverged, match=r"training diverged at update 3 \(step 96\): the "
+    with pytest.raises(ppo_stack.ppo_io.TrainingDiverged, match=r"training diverged at update 3 \(step 96\): the "
                                                                 r"network's actor_logstd is not finite"):
         train(args, env_fn=fake_env_fn())
     last = torch.load(tmp_path / "runs" / "tiny" / "last.pt", weights_only=False)
@@ -742,14 +742,14 @@ def test_checkpoint_contents_are_checked_where_they_are_read(tmp_path):
     for name, (ckpt, message) in cases.items():
         torch.save(ckpt, tmp_path / f"{name}.pt")
         with pytest.raises(ValueError, match=f"--resume {tmp_path / name}.pt: .*{message}"):
-            ppo_stack.run_io.load_checkpoint(str(tmp_path / f"{name}.pt"), "--resume")
+            ppo_stack.ppo_io.load_checkpoint(str(tmp_path / f"{name}.pt"), "--resume")
     agent = ppo_stack.make_agent(Args(hidden=(32, 32)), FakeStackEnv(1))
-    assert ppo_stack.run_io.fit_problem(agent, good["agent"]) is None
-    assert ppo_stack.run_io.optimizer_problem(agent, good["optimizer"]) is None
+    assert ppo_stack.ppo_io.fit_problem(agent, good["agent"]) is None
+    assert ppo_stack.ppo_io.optimizer_problem(agent, good["optimizer"]) is None
     other = ppo_stack.make_agent(Args(hidden=(32, 16)), FakeStackEnv(1))
-    assert "trunk.2.weight is [32, 32]; these settings' network has [16, 32]" in ppo_stack.run_io.fit_problem(
+    assert "trunk.2.weight is [32, 32]; these settings' network has [16, 32]" in ppo_stack.ppo_io.fit_problem(
         other, good["agent"])
-    assert "does not fit its network" in ppo_stack.run_io.optimizer_problem(other, good["optimizer"])
+    assert "does not fit its network" in ppo_stack.ppo_io.optimizer_problem(other, good["optimizer"])
 
 
 
@@ -798,7 +798,7 @@ def maze_toy_fields() -> list[str]:
     (["ppo_stack.py", "--resume", "{F}/home/A/nostep.pt"], "nostep.pt: cannot be resumed: its global_step is"),
     (["ppo_stack.py", "--init-from", "{F}/home/A/nan.pt", "--runs-dir", "{F}/runs"], "its network holds non-finite"),
     (["ppo_stack.py", "--plot", "{F}/runs/E"], "--plot {F}/runs/E: its events hold no training update"),
-    (["tools/plot.py", "{F}/runs/E"], "plot.py: error: {F}/runs/E: its events hold no training update"),
+    (["ppo_plot.py", "{F}/runs/E"], "ppo_plot.py: error: {F}/runs/E: its events hold no training update"),
     (["tools/success_by_height.py", "{F}/home/A/badshape.pt"], "CHECKPOINT {F}/home/A/badshape.pt: its network does"),
     (["tools/grasp_probe.py", "{F}/missing.pt"], "CHECKPOINT {F}/missing.pt: checkpoint does not exist"),
     (["tools/bench.py", "--resume", "{F}/home/A/badshape.pt"], "bench.py: error: --resume {F}/home/A/badshape.pt: its"),
@@ -846,7 +846,7 @@ def test_damaged_files_get_one_line_errors(damaged, tmp_path, argv, message):
     (["--max-grad-norm", "-5"], "--max-grad-norm -5.0: must be finite and > 0"),
     (["--learning-rate", "0"], "--learning-rate 0.0: must be finite and > 0"),
     (["--learning-rate", "nan"], "--learning-rate nan: must be finite"),
-    (["--reward-scale", "nan"], "--reward-scale nan: must be finite"),
+    (["--reward-multiplier", "nan"], "--reward-multiplier nan: must be finite"),
     (["--seed", "-5"], "--seed -5: must be >= 0"),
     (["--rollout-torch-threads", "-1"], "--rollout-torch-threads -1: must be >= 0"),
     (["--clip-observations", "0"], "--clip-observations 0.0: must be finite and > 0"),
@@ -884,7 +884,7 @@ def test_rollout_runs_at_its_own_torch_threads(tmp_path, rollout_threads, expect
     agent, before = ppo_stack.make_agent(args, env), torch.get_num_threads()
     torch.set_num_threads(2)
     try:
-        ppo_stack.collect_rollout(agent, env, env.reset()[0], args.horizon, args, ppo_stack.run_io.Timer(torch.device("cpu")))
+        ppo_stack.collect_rollout(agent, env, env.reset()[0], args.horizon, args, ppo_stack.ppo_io.Timer(torch.device("cpu")))
         assert seen == [expected] * args.horizon and torch.get_num_threads() == 2
     finally:
         torch.set_num_threads(before)
@@ -979,7 +979,7 @@ def test_policy_export_is_small_evaluates_and_cannot_be_resumed(tmp_path, capsys
     saved = torch.load(policy, weights_only=False)
     assert saved["policy_only"] and "optimizer" not in saved and "ranks" not in saved
     args = ppo_cli.parse_args(["--eval", str(policy), "--episodes", "6", "--eval-stages", "1"])
-    assert eval_policy.evaluate(args, env_fn=env_fn)[1][:3] == (6, 6, 3.0)
+    assert ppo_eval.evaluate(args, env_fn=env_fn)[1][:3] == (6, 6, 3.0)
     with pytest.raises(ValueError, match="policy-only"):
         ppo_cli.parse_args(["--resume", str(policy)])
     exported = ppo_cli.export_policy(str(out["run_dir"] / "final.pt"), str(tmp_path / "final_policy.pt"))
@@ -1022,7 +1022,7 @@ def test_init_from_starts_a_new_run_from_a_policys_weights_at_its_stage(tmp_path
         with pytest.raises(ValueError, match="--start-stage 2 with --curriculum absolute"):
             ppo_cli.parse_args(argv + ["--curriculum", "absolute", *given])
     train(more, env_fn=env_fn)
-    from plot import setting_changes
+    from ppo_plot import setting_changes
     assert setting_changes(str(fine["run_dir"])) == []  # where the run began is not a change of its settings
     for extra, message in ((["--hidden", "16"], "--init-from .* keeps .*--hidden"),
                            (["--num-objects", "2"], "network for --num-objects 3"),
@@ -1067,7 +1067,7 @@ def test_a_run_directory_holds_one_run(tmp_path):
     train(args, env_fn=fake_env_fn())
     with pytest.raises(ValueError, match="already holds a run.*--resume"):
         train(args, env_fn=fake_env_fn())
-    auto = [ppo_stack.run_io.run_dir_for(dataclasses.replace(args, run_name=None)) for _ in range(2)]
+    auto = [ppo_stack.ppo_io.run_dir_for(dataclasses.replace(args, run_name=None)) for _ in range(2)]
     assert auto[0] != auto[1] and auto[0].parent == Path(args.runs_dir) and str(os.getpid()) in auto[0].name
     two = [train(dataclasses.replace(args, run_name=None), env_fn=fake_env_fn())["run_dir"] for _ in range(2)]
     assert two[0] != two[1] and all((d / "final.pt").exists() for d in two)  # started in the same second
@@ -1226,7 +1226,7 @@ def test_committed_policy_loads_evaluates_and_still_reaches(name, capsys):
         trained = (args.kl_threshold, args.ent_coef, args.goal_achieved_scale, args.update_epochs, args.gamma)
         assert trained == (preset.kl_threshold, preset.ent_coef, preset.goal_achieved_scale, preset.update_epochs,
                            preset.gamma), trained
-    successes, episodes, length, ee_dist = eval_policy.evaluate(args)[1]
+    successes, episodes, length, ee_dist = ppo_eval.evaluate(args)[1]
     assert episodes == 8 and 1 <= length <= 150 and args.lr_schedule == "adaptive"
     assert successes >= 6, successes
     assert capsys.readouterr().out.strip().splitlines()[-1].startswith("success_rate: ")
@@ -1253,7 +1253,7 @@ def test_a_policy_from_before_a_setting_existed_keeps_the_behaviour_it_trained_w
 
 
 def test_eval_from_the_command_line_runs_the_tool_beside_the_trainer(tmp_path):
-    """python ppo_stack.py --eval: the trainer parses the flags and tools/eval_policy.py evaluates, sharing one
+    """python ppo_stack.py --eval: the trainer parses the flags and ppo_eval.py evaluates, sharing one
     copy of the trainer's module (the one run as __main__)."""
     policy = str(COMMITTED_POLICY)
     r = subprocess.run([sys.executable, str(REPO / "ppo_stack.py"), "--eval", policy, "--episodes", "2",
@@ -1320,7 +1320,7 @@ def test_success_by_height_splits_the_eval_episodes(capsys):
     split, carry, kinds = out["bands"], out["carry"], out["kinds"]
     args = ppo_cli.parse_args(["--eval", policy, "--episodes", "8", "--eval-stages", "1", "--seed", "3"])
     assert sum(r["episodes"] for r in split) == sum(r["episodes"] for r in carry) == 8
-    successes = eval_policy.evaluate(args)[1][0]
+    successes = ppo_eval.evaluate(args)[1][0]
     assert sum(r["successes"] for r in split) == sum(r["successes"] for r in carry) == successes
     assert kinds["failed"] == 8 - successes == kinds["lifted"] + kinds["pushed"] + kinds["untouched"]
     with pytest.raises(ValueError, match="rising bands"):
@@ -1344,3 +1344,33 @@ def test_stage2_probe_release_opens_the_fingers_and_the_rise_lifts_the_hand(caps
     assert height[0] > height[1] + 0.01, height
     with pytest.raises(ValueError, match="--rise"):
         tool.main(tool.Probe(policy, rise=-0.1))
+
+
+def test_the_paper_cpu_preset_is_the_release_at_cpu_scale():
+    """--preset paper-cpu: every value the CPU preset departs from is the release's again (the paper preset's), and
+    the scale (environments, minibatches, backend) stays the CPU preset's."""
+    cpu, paper, both = (ppo_cli.parse_args(["--preset", name]) for name in ("cpu", "paper", "paper-cpu"))
+    for field in ppo_stack.RELEASE_VALUES:
+        assert getattr(both, field) == getattr(paper, field) != getattr(cpu, field), field
+    assert (both.num_envs, both.minibatch_size, both.backend) == (cpu.num_envs, cpu.minibatch_size, "cpu")
+    differ = {f.name for f in dataclasses.fields(Args) if getattr(both, f.name) != getattr(cpu, f.name)}
+    assert differ == set(ppo_stack.RELEASE_VALUES) | {"preset"}, differ
+
+
+def test_eval_runs_in_batches_of_num_envs_and_the_multiplier_keeps_its_old_name_s_value(capsys):
+    """--eval --num-envs 3 --episodes 7: three batches (the last cut to one episode), 7 episodes counted; without
+    --num-envs one environment per episode. A checkpoint saved with the 0.01 multiplier under its old name
+    (reward_scale) reads it as --reward-multiplier."""
+    assert "reward_scale" in torch.load(COMMITTED_POLICY, weights_only=False)["args"]
+    base = ["--eval", str(COMMITTED_POLICY), "--episodes", "7", "--eval-stages", "1", "--torch-threads", "1"]
+    assert ppo_cli.parse_args(base).num_envs == 7 and ppo_cli.parse_args(base).reward_multiplier == 0.01
+    args = ppo_cli.parse_args(base + ["--num-envs", "3"])
+    built = []
+
+    def env_fn(a, **kw):
+        built.append(kw["num_envs"])
+        return ppo_stack.make_env(a, **kw)
+
+    successes, episodes, length, _ = ppo_eval.evaluate(args, env_fn=env_fn)[1]
+    assert built == [3] and episodes == 7 and 0 <= successes <= 7 and 1 <= length <= 150
+    assert "(" + f"{successes:>3}/7" in capsys.readouterr().out

@@ -21,7 +21,7 @@ import torch.nn as nn
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the trainer beside this folder
 import ppo_stack as P  # noqa: E402
-import ppo_cli  # noqa: E402  (beside this file)
+import ppo_cli  # noqa: E402  (the trainer's, in the repository root)
 
 
 @dataclasses.dataclass
@@ -39,7 +39,7 @@ def mlp_flops_per_sample(agent: P.Agent) -> int:
 
 def matmul_gflops(m: int, k: int, n: int, device: torch.device, seconds: float = 0.5) -> float:
     a, w = torch.randn(m, k, device=device), torch.randn(k, n, device=device)
-    timer, reps = P.run_io.Timer(device), 0
+    timer, reps = P.ppo_io.Timer(device), 0
     for _ in range(3):
         a @ w
     with timer("mm"):
@@ -55,11 +55,11 @@ def bench(args: Bench) -> dict:
     P.validate(args)
     if args.updates < 1:
         raise ValueError(f"--updates {args.updates}: must be >= 1")
-    rank, world, local_rank = P.run_io.setup_distributed(args)
-    torch.set_num_threads(P.run_io.cpu_share(args.torch_threads))
+    rank, world, local_rank = P.ppo_io.setup_distributed(args)
+    torch.set_num_threads(P.ppo_io.cpu_share(args.torch_threads))
     run = P.make_run(args, P.make_env, rank, world, local_rank)
     device, h = run.obs.device, P.horizon_for(args, run.curriculum.stage)
-    timer = P.run_io.Timer(device)
+    timer = P.ppo_io.Timer(device)
     for i in range(1 + args.updates):
         if i == 1:  # the warm-up update (compilation, allocation) is not timed
             timer.totals.clear()
@@ -98,7 +98,7 @@ def main(argv: list[str] | None = None) -> dict:
     argv = list(sys.argv[1:] if argv is None else argv)
     try:
         base = P.PRESETS[ppo_cli.launch_flags(argv, "bench.py").preset or "cpu"]
-        args = P.run_io.one_line_cli("bench.py", lambda: tyro.cli(Bench, default=Bench(**dataclasses.asdict(base)),
+        args = P.ppo_io.one_line_cli("bench.py", lambda: tyro.cli(Bench, default=Bench(**dataclasses.asdict(base)),
                                                                    args=argv, description=__doc__.split("\n\n")[0]))
         P.validate(args)
         ppo_cli.check_machine(args)

@@ -24,7 +24,7 @@ import tyro
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the trainer beside this folder
 import ppo_stack as P  # noqa: E402
-import ppo_cli  # noqa: E402  (beside this file)
+import ppo_cli  # noqa: E402  (the trainer's, in the repository root)
 from stack_env import GRIP_TOL  # noqa: E402
 from stacker import ScriptedStacker, _yaw  # noqa: E402
 
@@ -81,8 +81,8 @@ def main(p: Probe) -> None:
     check(p)
     torch.set_num_threads(1)
     args = ppo_cli.tool_eval_args(p.checkpoint, ["--torch-threads", "1"], stage=1)  # the network checked
-    ckpt = P.run_io.load_checkpoint(p.checkpoint, "CHECKPOINT")
-    env = P.make_env(args, num_envs=p.envs, seed=p.seed, device="cpu", nthread=P.run_io.cpu_share(0))
+    ckpt = P.ppo_io.load_checkpoint(p.checkpoint, "CHECKPOINT")
+    env = P.make_env(args, num_envs=p.envs, seed=p.seed, device="cpu", nthread=P.ppo_io.cpu_share(0))
     agent = P.make_agent(args, env).eval()
     agent.load_state_dict(ckpt["agent"])
     P.set_stage(env, args, 1)
@@ -143,6 +143,6 @@ def main(p: Probe) -> None:
 
 if __name__ == "__main__":
     try:
-        main(P.run_io.one_line_cli("grasp_probe.py", lambda: tyro.cli(Probe)))
+        main(P.ppo_io.one_line_cli("grasp_probe.py", lambda: tyro.cli(Probe)))
     except ValueError as e:
         raise SystemExit(f"grasp_probe.py: error: {e}")

@@ -256,9 +256,9 @@ def push_floors(env: StackEnv, objects: int, table: dict[str, np.ndarray], clear
 def main() -> None:
     import tyro
 
-    from ppo_stack import run_io  # noqa: PLC0415  (tyro's parse errors in one line)
+    from ppo_stack import ppo_io  # noqa: PLC0415  (tyro's parse errors in one line)
 
-    args = run_io.one_line_cli("pace_floor.py", lambda: tyro.cli(Args))
+    args = ppo_io.one_line_cli("pace_floor.py", lambda: tyro.cli(Args))
     for name in ("envs", "episodes"):
         if getattr(args, name) < 1:
             raise SystemExit(f"pace_floor.py: error: --{name} {getattr(args, name)}: must be >= 1")

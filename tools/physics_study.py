@@ -201,8 +201,8 @@ def main(a: Study) -> None:
 
 if __name__ == "__main__":
     try:
-        from ppo_stack import run_io  # noqa: PLC0415  (tyro's parse errors in one line)
+        from ppo_stack import ppo_io  # noqa: PLC0415  (tyro's parse errors in one line)
 
-        main(run_io.one_line_cli("physics_study.py", lambda: tyro.cli(Study, description=__doc__.split("\n\n")[0])))
+        main(ppo_io.one_line_cli("physics_study.py", lambda: tyro.cli(Study, description=__doc__.split("\n\n")[0])))
     except ValueError as e:
         raise SystemExit(f"physics_study.py: error: {e}")

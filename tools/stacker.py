@@ -456,8 +456,8 @@ def main() -> None:
 
     prog = Path(sys.argv[0]).name  # stack_env.py, or stacker.py when run from here
     try:
-        from ppo_stack import run_io  # noqa: PLC0415  (tyro's parse errors in one line)
-        parse = run_io.one_line_cli
+        from ppo_stack import ppo_io  # noqa: PLC0415  (tyro's parse errors in one line)
+        parse = ppo_io.one_line_cli
     except ImportError:  # the environment without the trainer beside it
         parse = lambda prog, call: call()  # noqa: E731
     cmd = parse(prog, lambda: tyro.extras.subcommand_cli_from_dict({"demo": Demo, "bench": Bench}, prog=prog))

@@ -23,9 +23,9 @@ import tyro
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the environment beside this folder
 from stack_env import StackEnv  # noqa: E402
 from stacker import in_base_way, run_stacker  # noqa: E402
-from ppo_stack import run_io  # noqa: E402  (tyro's parse errors in one line)
+from ppo_stack import ppo_io  # noqa: E402  (tyro's parse errors in one line)
 
-one_line_cli = run_io.one_line_cli
+one_line_cli = ppo_io.one_line_cli
 
 
 @dataclasses.dataclass

@@ -22,8 +22,8 @@ import tyro
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the trainer beside this folder
 import ppo_stack as P  # noqa: E402
-import eval_policy as E  # noqa: E402  (beside this file)
-import ppo_cli  # noqa: E402  (beside this file)
+import ppo_eval as E  # noqa: E402  (the trainer's, in the repository root)
+import ppo_cli  # noqa: E402  (the trainer's, in the repository root)
 from stack_env import TABLE_TOP  # noqa: E402
 from stacker import ScriptedStacker  # noqa: E402
 
@@ -96,7 +96,7 @@ def main(p: Probe) -> dict[int, dict]:
     if not 0.0 <= p.rise <= 0.3:
         raise ValueError(f"--rise {p.rise}: not allowed; use a height from 0 to 0.3 m")
     args = ppo_cli.tool_eval_args(p.checkpoint, ["--episodes", str(p.episodes), "--seed", str(p.seed)], stage=2)
-    torch.set_num_threads(P.run_io.cpu_share(args.torch_threads))
+    torch.set_num_threads(P.ppo_io.cpu_share(args.torch_threads))
     out = {}
     for k in p.release_steps:
         agent, env, _ = E.load_policy(args)
@@ -112,7 +112,7 @@ def main(p: Probe) -> dict[int, dict]:
 
 if __name__ == "__main__":
     try:
-        probe = P.run_io.one_line_cli("stage2_probe.py", lambda: tyro.cli(Probe, description=__doc__.split("\n\n")[0]))
+        probe = P.ppo_io.one_line_cli("stage2_probe.py", lambda: tyro.cli(Probe, description=__doc__.split("\n\n")[0]))
         main(probe)
     except ValueError as e:
         raise SystemExit(f"stage2_probe.py: error: {e}")

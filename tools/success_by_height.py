@@ -28,8 +28,8 @@ import tyro
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the trainer beside this folder
 import ppo_stack as P  # noqa: E402
-import eval_policy as E  # noqa: E402  (beside this file)
-import ppo_cli  # noqa: E402  (beside this file)
+import ppo_eval as E  # noqa: E402  (the trainer's, in the repository root)
+import ppo_cli  # noqa: E402  (the trainer's, in the repository root)
 from stack_env import TABLE_TOP  # noqa: E402
 
 
@@ -67,7 +67,7 @@ LIFTED, PUSHED = 0.04, 0.05  # m: lifted off the table (a cube tipped onto a cor
 
 
 class Follow:
-    """watch(env, done) for eval_policy.run_episodes: per env, over its episode, the current object's highest lift
+    """watch(env, done) for ppo_eval.run_episodes: per env, over its episode, the current object's highest lift
     over its resting height, its largest horizontal shift from where it started, its lowest height, and the grip
     point's smallest distance to it."""
 
@@ -106,7 +106,7 @@ def main(split: Split) -> dict:
                              "one before")
     args = ppo_cli.tool_eval_args(split.checkpoint, ["--episodes", str(split.episodes), "--seed", str(split.seed)],
                                   stage=1)
-    torch.set_num_threads(P.run_io.cpu_share(args.torch_threads))
+    torch.set_num_threads(P.ppo_io.cpu_share(args.torch_threads))
     agent, env, _ = E.load_policy(args)
     follow = Follow()
     r = E.run_episodes(agent, env, args, 1, frames=[], watch=follow)  # as --eval runs stage 1
@@ -137,6 +137,6 @@ def main(split: Split) -> dict:
 
 if __name__ == "__main__":
     try:
-        main(P.run_io.one_line_cli("success_by_height.py", lambda: tyro.cli(Split)))
+        main(P.ppo_io.one_line_cli("success_by_height.py", lambda: tyro.cli(Split)))
     except ValueError as e:
         raise SystemExit(f"success_by_height.py: error: {e}")

@@ -1,29 +1,34 @@
 """The command line of ppo_stack.py: `python ppo_stack.py ...` runs main() here. It parses the flags with tyro over
 ppo_stack.Args, takes the defaults from --preset or from a checkpoint (--resume, --eval, --init-from: which settings
 come from the checkpoint and which a flag may change), checks the settings (validate: ppo_stack.train runs the same
-checks on Args built in code) and the machine, and then trains, evaluates (tools/eval_policy.py) or plots
-(tools/plot.py). Code that builds Args itself calls ppo_stack.train directly. Exit status (EXIT_STATUS, also in
+checks on Args built in code) and the machine, and then trains, evaluates (ppo_eval.py) or plots
+(ppo_plot.py). Code that builds Args itself calls ppo_stack.train directly. Exit status (EXIT_STATUS, also in
 --help): 0 finished, 1 refused or diverged (one line), 2 a flag that cannot be parsed, 130 interrupted.
 """
 
 from __future__ import annotations
 
+import ast
+import copy
 import dataclasses
+import inspect
 import math
 import os
 import sys
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Optional
+import typing
+from typing import Annotated, Optional
 
 import torch
 import tyro
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the trainer beside this folder
-import ppo_stack as P  # noqa: E402
-from ppo_stack import (CURRICULA, LAMBDA_FLAGS, PRESETS, RELEASE_VALUES, STAGED_CURRICULA, SWITCHABLE,  # noqa: E402
+import ppo_eval
+import ppo_plot
+import ppo_stack as P
+from ppo_stack import (CURRICULA, LAMBDA_FLAGS, PRESETS, RELEASE_VALUES, STAGED_CURRICULA, SWITCHABLE,
                        Args, episode_length_for, first_stage, horizon_for, last_stage)
-from ppo_stack import run_io  # noqa: E402
+import ppo_io
 
 # The flags that name a checkpoint; at most one is given.
 CHECKPOINT_FLAGS = ("resume", "eval", "init_from")
@@ -46,7 +51,7 @@ INIT_MUST_KEEP = ("num_objects", "shapes", "random_orientation", "hidden", "norm
                   "separate_critic")
 SEED_MAX = 2**32 - 1  # numpy's np.random.seed takes 0 to 2**32 - 1
 INIT_LOGSTD = (-10.0, 5.0)  # the allowed initial log standard deviations
-EVAL_MAY_CHANGE = ("episodes", "eval_stages", "video", "seed", "torch_threads", "env_threads", "backend", "device",
+EVAL_MAY_CHANGE = ("episodes", "eval_stages", "video", "seed", "num_envs", "torch_threads", "env_threads", "backend", "device",
                    "compile_env")
 
 
@@ -89,7 +94,7 @@ def validate(args: Args) -> None:
             raise ValueError(f"--{name.replace('_', '-')} {getattr(args, name)}: must be >= 0")
     unit, positive, nonneg = (lambda v: 0 < v <= 1, "in (0, 1]"), (lambda v: v > 0, "> 0"), (lambda v: v >= 0, ">= 0")
     ranges = {"gamma": unit, "gae_lambda": (lambda v: 0 <= v <= 1, "in [0, 1]"), "learning_rate": positive,
-              "clip_coef": positive, "max_grad_norm": positive, "reward_scale": positive, "kl_threshold": positive,
+              "clip_coef": positive, "max_grad_norm": positive, "reward_multiplier": positive, "kl_threshold": positive,
               "vf_coef": nonneg, "ent_coef": nonneg, "bounds_loss_coef": nonneg}
     for name, (ok, allowed) in ranges.items():
         value = getattr(args, name)
@@ -135,7 +140,7 @@ def validate(args: Args) -> None:
         if not args.runs_dir or "\0" in args.runs_dir:
             raise ValueError(f"--runs-dir {args.runs_dir!r}: must name a folder (default runs)")
         for flag, name in (("--run-name", args.run_name), ("--exp-name", args.exp_name)):
-            if (name is not None or flag == "--exp-name") and (problem := run_io.folder_name_problem(name)):
+            if (name is not None or flag == "--exp-name") and (problem := ppo_io.folder_name_problem(name)):
                 raise ValueError(f"{flag} {name!r}: {problem}")
     if args.stage_window is not None and args.stage_window < 1:
         raise ValueError(f"--stage-window {args.stage_window}: must be >= 1, or None (num_envs episodes)")
@@ -210,6 +215,54 @@ def memory_check(args: Args) -> None:
                          f"machine has {total / 2**30:,.0f} GiB")
 
 
+# The command line's groups (--help shows one box per group); every field of Args is in exactly one.
+HELP_GROUPS = {
+    "run": ("preset", "exp_name", "run_name", "runs_dir", "seed", "total_timesteps", "save_interval", "resume",
+            "init_from"),
+    "evaluation": ("eval", "episodes", "eval_stages", "video", "plot"),
+    "environment": ("num_envs", "num_objects", "shapes", "random_orientation", "episode_length", "distance",
+                    "start_noise", "joint_penalty", "air_goal_single", "table_threshold", "orientation_ref", "heights",
+                    "current_object", "clip_observations"),
+    "reward": ("grasp_scale", "touching_table_scale", "grip_scale", "action_penalty_scale", "box_to_goal_scale",
+               "goal_achieved_scale", "reward_scales", "reward_multiplier"),
+    "curriculum": ("curriculum", "start_stage", "max_stage", "stage_threshold", "stage_window", "start_placed",
+                   "start_snapshots", "switch_at", "switch", "horizon", "horizon_curriculum", "fixed_episode_length"),
+    "ppo": ("hidden", "learning_rate", "lr_schedule", "kl_threshold", "num_minibatches", "minibatch_size",
+            "update_epochs", "gamma", "gae_lambda", "clip_coef", "clip_vloss", "vf_coef", "ent_coef", "init_logstd",
+            "separate_critic", "bounds_loss_coef", "max_grad_norm", "norm_adv", "normalize_obs", "normalize_value"),
+    "system": ("backend", "device", "torch_threads", "env_threads", "rollout_torch_threads", "compile_env"),
+}
+
+
+def field_help() -> dict[str, str]:
+    """Each Args field's docstring (the string under it in ppo_stack.py), as the help text of its flag."""
+    tree = ast.parse(inspect.getsource(Args))
+    body = tree.body[0].body
+    return {a.target.id: " ".join(b.value.value.split()) for a, b in zip(body, body[1:])
+            if isinstance(a, ast.AnnAssign) and isinstance(b, ast.Expr) and isinstance(b.value, ast.Constant)}
+
+
+def grouped_type(defaults: Args):
+    """A dataclass of one dataclass per help group (each a box of --help), the flags named as Args' fields, with the
+    defaults given; parse_args turns the parsed value back into Args (flatten)."""
+    hints, docs = typing.get_type_hints(Args), field_help()
+    groups = []
+    for title, names in HELP_GROUPS.items():
+        fields = []
+        for name in names:
+            value = getattr(defaults, name)
+            default = dataclasses.field(default_factory=lambda v=value: copy.deepcopy(v))
+            flag = tyro.conf.arg(help=docs.get(name, ""), prefix_name=False)  # --gamma, not --ppo.gamma
+            fields.append((name, Annotated[hints[name], flag], default))
+        cls = dataclasses.make_dataclass(f"{title}_flags", fields)
+        groups.append((title, cls, dataclasses.field(default_factory=cls)))
+    return dataclasses.make_dataclass("Flags", groups)
+
+
+def flatten(flags) -> Args:
+    return Args(**{k: v for title in HELP_GROUPS for k, v in dataclasses.asdict(getattr(flags, title)).items()})
+
+
 def checkpoint_flag(args) -> Optional[str]:
     """The one of --resume/--eval/--init-from that args (Args, or the command line's launch flags) gives, or None; two are refused."""
     given = [n for n in CHECKPOINT_FLAGS if getattr(args, n) is not None]
@@ -230,7 +283,7 @@ class _Launch:
 
 def launch_flags(argv: list[str], prog: str = "ppo_stack.py") -> _Launch:
     """--preset (checked; default cpu), --resume, --eval and --init-from from argv, the other flags left alone."""
-    known = run_io.one_line_cli(prog, lambda: tyro.cli(_Launch, args=argv, return_unknown_args=True, add_help=False))[0]
+    known = ppo_io.one_line_cli(prog, lambda: tyro.cli(_Launch, args=argv, return_unknown_args=True, add_help=False))[0]
     if known.preset is not None and known.preset not in PRESETS:
         raise ValueError(f"--preset {known.preset!r}: must be one of {', '.join(PRESETS)}")
     return known
@@ -251,8 +304,10 @@ def parse_args(argv: Optional[list[str]] = None) -> Args:
     if checkpoint is not None and known.preset is not None:
         raise ValueError(f"--preset cannot be combined with {flag}: the checkpoint's settings are the defaults")
     if checkpoint is not None:
-        ckpt = run_io.load_checkpoint(checkpoint, flag)  # --resume refuses a policy-only export there
+        ckpt = ppo_io.load_checkpoint(checkpoint, flag)  # --resume refuses a policy-only export there
         saved = ckpt["args"]
+        if "reward_scale" in saved:  # the 0.01 multiplier's name before it was reward_multiplier
+            saved = {**saved, "reward_multiplier": saved["reward_scale"]}
         saved = {k: v for k, v in saved.items() if k in {f.name for f in dataclasses.fields(Args)}}
         # a checkpoint from before a field existed trained with the value that field now names
         saved = {**{k: v for k, v in {**RELEASE_VALUES, **LEGACY_VALUES}.items() if k not in saved}, **saved}
@@ -274,10 +329,14 @@ def parse_args(argv: Optional[list[str]] = None) -> Args:
         defaults = Args(**saved)
     else:
         defaults = PRESETS[known.preset or "cpu"]
-    args = run_io.one_line_cli("ppo_stack.py", lambda: tyro.cli(Args, default=defaults, args=argv,
-                                                                 description=P.__doc__.split("\n\n")[0] + " " +
-                                                                 EXIT_STATUS))
+    flags = ppo_io.one_line_cli("ppo_stack.py", lambda: tyro.cli(grouped_type(defaults), args=argv,
+                                                                  description=P.__doc__.split("\n\n")[0] + " " +
+                                                                  EXIT_STATUS))
+    args = flatten(flags)
     given_start = any(a.split("=")[0] in ("--start-stage", "--start_stage") for a in argv)
+    if known.eval and not any(a.split("=")[0] in ("--num-envs", "--num_envs") for a in argv):
+        args = dataclasses.replace(args, num_envs=args.episodes)  # an evaluation runs one environment per episode
+        defaults = dataclasses.replace(defaults, num_envs=args.episodes)
     if known.init_from and args.curriculum not in STAGED_CURRICULA and not given_start:
         args = dataclasses.replace(args, start_stage=None)  # the checkpoint's stage means nothing to this curriculum
     if checkpoint is not None:
@@ -329,13 +388,13 @@ def check_checkpoint(args: Args) -> None:
     if given is None:
         return
     path, flag = getattr(args, given), "--" + given.replace("_", "-")
-    ckpt = run_io.load_checkpoint(path, flag)
+    ckpt = ppo_io.load_checkpoint(path, flag)
     shape = dataclasses.replace(args, backend="cpu", device="cpu", compile_env=False, num_envs=1, resume=None,
                                 init_from=None, eval=None)
     agent = P.make_agent(args, P.make_env(shape, num_envs=1, seed=0, device="cpu", nthread=1))
-    problem = run_io.fit_problem(agent, ckpt["agent"])
+    problem = ppo_io.fit_problem(agent, ckpt["agent"])
     if problem is None and given == "resume":
-        problem = run_io.optimizer_problem(agent, ckpt["optimizer"])
+        problem = ppo_io.optimizer_problem(agent, ckpt["optimizer"])
     if problem is not None:
         raise ValueError(f"{flag} {path}: {problem}")
 
@@ -344,7 +403,7 @@ def tool_eval_args(checkpoint: str, argv: list[str], stage: Optional[int] = None
     """The --eval settings of a tool that takes a checkpoint as its positional argument (CHECKPOINT) and passes argv,
     its own flags under the trainer's names (--episodes, --seed): a bad file, or a stage the checkpoint's curriculum
     lacks, is told as CHECKPOINT's, not as the --eval or --eval-stages the user never passed; the network checked."""
-    ckpt = run_io.load_checkpoint(checkpoint, "CHECKPOINT")
+    ckpt = ppo_io.load_checkpoint(checkpoint, "CHECKPOINT")
     saved = ckpt["args"]
     curriculum, objects = saved.get("curriculum", "permute"), saved.get("num_objects", 3)
     allowed = range(1, objects + 1) if curriculum in STAGED_CURRICULA else [objects]
@@ -361,7 +420,7 @@ def tool_eval_args(checkpoint: str, argv: list[str], stage: Optional[int] = None
 
 def check_machine(args: Args) -> None:
     """What this machine must have for the run (checked by main before any work): a GPU, the Warp extra."""
-    if run_io.resolve_device(args, 0).startswith("cuda") and not torch.cuda.is_available():
+    if ppo_io.resolve_device(args, 0).startswith("cuda") and not torch.cuda.is_available():
         raise ValueError(f"--device {args.device} with --backend {args.backend}: no CUDA GPU is visible to torch "
                          f"(--preset paper needs one); on a CPU use the default preset")
     if args.backend == "warp":
@@ -376,10 +435,10 @@ def export_policy(checkpoint: str, out: str) -> Path:
     new file."""
     if Path(out).exists():
         raise ValueError(f"export to {out}: exists; give a new file name (an export does not overwrite files)")
-    ckpt = run_io.load_checkpoint(checkpoint, "export")
+    ckpt = ppo_io.load_checkpoint(checkpoint, "export")
     cur = ckpt["curriculum"]
     window = sum(cur["successes"]) / len(cur["successes"]) if cur.get("successes") else float("nan")
-    run_io.save_atomic(run_io.policy_export(ckpt["args"], ckpt["agent"], int(cur["stage"]), ckpt["global_step"],
+    ppo_io.save_atomic(ppo_io.policy_export(ckpt["args"], ckpt["agent"], int(cur["stage"]), ckpt["global_step"],
                               ckpt.get("elapsed", float("nan")), ckpt.get("success_window", window)), Path(out))
     return Path(out)
 
@@ -403,10 +462,10 @@ def main(argv: Optional[list[str]] = None) -> None:
             check_machine(args)  # before any work
         if args.plot is None and args.eval is None:
             if not args.resume and args.run_name is None:  # named now, so that a start that fails knows its folder
-                args = dataclasses.replace(args, run_name=run_io.auto_run_name(args))
-            run_io.check_run_dir(args)
+                args = dataclasses.replace(args, run_name=ppo_io.auto_run_name(args))
+            ppo_io.check_run_dir(args)
         check_checkpoint(args)
-        tool = P.load_tool("plot", "--plot") if args.plot else P.load_tool("eval_policy", "--eval") if args.eval else None
+        tool = ppo_plot if args.plot else ppo_eval if args.eval else None
     except ValueError as e:
         raise SystemExit(f"ppo_stack.py: error: {e}")
     except KeyboardInterrupt:
@@ -422,29 +481,29 @@ def main(argv: Optional[list[str]] = None) -> None:
         _interrupted("; nothing was written")
     if args.plot is None and args.eval is None:
         run_training(args)
-    if run_io.dist_on():
-        run_io.dist.destroy_process_group()
+    if ppo_io.dist_on():
+        ppo_io.dist.destroy_process_group()
 
 
 def run_training(args: Args) -> None:
     """ppo_stack.train for the command line: a start that fails (a refusal inside, a divergence, an interrupt) leaves
-    either a resumable run or nothing (run_io.StartRecord) and one line; a run stopped by Ctrl-C exits 130."""
-    record = run_io.StartRecord(run_io.run_dir_for(args)) if int(os.environ.get("RANK", "0")) == 0 else None
+    either a resumable run or nothing (ppo_io.StartRecord) and one line; a run stopped by Ctrl-C exits 130."""
+    record = ppo_io.StartRecord(ppo_io.run_dir_for(args)) if int(os.environ.get("RANK", "0")) == 0 else None
     left = (lambda: record.discard()) if record is not None else (lambda: "")
-    run_io.GracefulStop.latest = None
+    ppo_io.GracefulStop.latest = None
     try:
         P.train(args)
-    except (ValueError, run_io.TrainingDiverged) as e:
+    except (ValueError, ppo_io.TrainingDiverged) as e:
         raise SystemExit(f"ppo_stack.py: error: {e}{left()}") from None
     except KeyboardInterrupt:
         _interrupted(left())
     except BaseException:
         left()
         raise
-    stop = run_io.GracefulStop.latest
+    stop = ppo_io.GracefulStop.latest
     if stop is not None and stop.requested:  # stopped on request after saving last.pt: not finished
-        if run_io.dist_on():
-            run_io.dist.destroy_process_group()
+        if ppo_io.dist_on():
+            ppo_io.dist.destroy_process_group()
         raise SystemExit(130)
 
 

@@ -8,6 +8,7 @@ calls evaluate() here; tools/success_by_height.py reuses load_policy() and run_e
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 import sys
 from pathlib import Path
@@ -16,16 +17,15 @@ from typing import Callable, Optional
 import numpy as np
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the trainer beside this folder
-import ppo_stack as P  # noqa: E402
-from ppo_stack import Agent, Args, EnvFn  # noqa: E402
+import ppo_stack as P
+from ppo_stack import Agent, Args, EnvFn
 
 
 def evaluate(args: Args, env_fn: EnvFn = P.make_env) -> dict[int, tuple[int, int, float, float]]:
     """Success and mean episode length of the deterministic policy at every number of active objects.
     Returns {S: (successes, episodes, mean_length, mean final end-effector distance)}; the last printed line is for the checkpoint's stage."""
     P.validate(args)
-    torch.set_num_threads(P.run_io.cpu_share(args.torch_threads))
+    torch.set_num_threads(P.ppo_io.cpu_share(args.torch_threads))
     if args.video is not None:
         os.environ.setdefault("MUJOCO_GL", "egl")  # offscreen rendering on a headless machine
     agent, env, trained_stage = load_policy(args, env_fn)
@@ -44,9 +44,12 @@ def evaluate(args: Args, env_fn: EnvFn = P.make_env) -> dict[int, tuple[int, int
     results = {}
     print(f"[eval] {args.eval}: {args.episodes} episodes per stage, trained up to stage {trained_stage}")
     print(f"{'objects':>8}  {'success':>16}  {'mean_length':>11}  {'ee_to_object':>12}")
+    batches = math.ceil(args.episodes / env.num_envs)  # --num-envs below --episodes: the episodes in batches
     for stage in stages:
-        r = run_episodes(agent, env, args, stage, frames, render)
-        results[stage] = s, n, length, ee_dist = (int(r["success"].sum()), env.num_envs, float(r["length"].mean()),
+        parts = [run_episodes(agent, env, args, stage, frames if b == 0 else [], render if b == 0 else None, batch=b)
+                 for b in range(batches)]
+        r = {k: torch.cat([p[k] for p in parts])[:args.episodes] for k in ("success", "length", "ee_to_object")}
+        results[stage] = s, n, length, ee_dist = (int(r["success"].sum()), args.episodes, float(r["length"].mean()),
                                                   float(r["ee_to_object"].nanmean()))
         print(f"{stage:>8}  {s / n:>6.2f} ({s:>3}/{n:<3})  {length:>11.1f}  {ee_dist:>10.3f} m")
     if args.video is not None:
@@ -65,12 +68,12 @@ def evaluate(args: Args, env_fn: EnvFn = P.make_env) -> dict[int, tuple[int, int
 def load_policy(args: Args, env_fn: EnvFn = P.make_env) -> tuple[Agent, object, int]:
     """The --eval checkpoint's deterministic policy, an environment per episode built from its settings, and the
     stage it trained up to."""
-    ckpt = P.run_io.load_checkpoint(args.eval, "--eval")
+    ckpt = P.ppo_io.load_checkpoint(args.eval, "--eval")
     normal = dataclasses.replace(args, start_snapshots=0.0, start_placed=0.0)  # an evaluation counts normal starts only
-    env = env_fn(normal, num_envs=args.episodes, seed=args.seed, device=P.run_io.resolve_device(args, 0),
-                 nthread=P.run_io.cpu_share(args.env_threads))
+    env = env_fn(normal, num_envs=min(args.num_envs, args.episodes), seed=args.seed, device=P.ppo_io.resolve_device(args, 0),
+                 nthread=P.ppo_io.cpu_share(args.env_threads))
     agent = P.make_agent(args, env).to(torch.device(env.device))
-    if (problem := P.run_io.fit_problem(agent, ckpt["agent"])) is not None:  # a damaged or hand-made file
+    if (problem := P.ppo_io.fit_problem(agent, ckpt["agent"])) is not None:  # a damaged or hand-made file
         raise ValueError(f"--eval {args.eval}: {problem}")
     agent.load_state_dict(ckpt["agent"])
     return agent.eval(), env, int(ckpt["curriculum"]["stage"])
@@ -78,18 +81,18 @@ def load_policy(args: Args, env_fn: EnvFn = P.make_env) -> tuple[Agent, object, 
 
 @torch.no_grad()
 def run_episodes(agent: Agent, env, args: Args, stage: int, frames: list,
-                 render: Optional[Callable[[int], np.ndarray]] = None,
+                 render: Optional[Callable[[int], np.ndarray]] = None, batch: int = 0,
                  watch: Optional[Callable[[object, torch.Tensor], None]] = None,
                  steer: Optional[Callable[[object, torch.Tensor, torch.Tensor], torch.Tensor]] = None
                  ) -> dict[str, torch.Tensor]:
-    """One episode per env at `stage` active objects, reset with seed args.seed + stage. Per env: success, length, the end-effector's distance to
+    """One episode per env at `stage` active objects, reset with seed args.seed + stage (+ 100003 per earlier batch). Per env: success, length, the end-effector's distance to
     the current object and that object's height over its resting height at the episode's end, and the goal.
     With `render`, frames of the first (up to 4) envs, tiled 2 x 2, are appended until their episodes end
     (an env that finished first shows its last frame). `watch(env, done)` is called before every step (tools that
     follow the episodes, e.g. tools/success_by_height.py); `steer(env, action, done)` may replace the policy's
     actions before they are stepped (tools/stage2_probe.py's scripted release)."""
     P.set_stage(env, args, stage)
-    obs, _ = env.reset(seed=args.seed + stage)
+    obs, _ = env.reset(seed=args.seed + stage + 100_003 * batch)  # batch b > 0: its own starts
     goal = env.goal.clone()
     n = env.num_envs
     done = torch.zeros(n, dtype=torch.bool, device=obs.device)
@@ -125,5 +128,5 @@ def tile(images: list[np.ndarray]) -> np.ndarray:
 
 
 if __name__ == "__main__":
-    raise SystemExit("eval_policy.py: error: this file is the evaluation behind the trainer's command line; run "
+    raise SystemExit("ppo_eval.py: error: this file is the evaluation behind the trainer's command line; run "
                      "python ppo_stack.py --eval CHECKPOINT [--episodes N] [--video FILE]")

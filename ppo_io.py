@@ -1,6 +1,6 @@
 """What ppo_stack.train uses around the PPO, and a reader of the PPO can skip: processes and devices, checkpoints
 and run directories, progress and TensorBoard. ppo_stack.py loads this file when it is imported (a checkout's
-copy, or the one a wheel installs) and calls it as `run_io`; it imports nothing from ppo_stack.
+copy, or the one a wheel installs) and calls it as `ppo_io`; it imports nothing from ppo_stack.
 """
 
 from __future__ import annotations
@@ -615,5 +615,5 @@ def log_update(writer, record: dict, step: int) -> None:
 
 
 if __name__ == "__main__":
-    raise SystemExit("run_io.py: error: this file is what the trainer uses around the PPO, not a command of its own; run python "
+    raise SystemExit("ppo_io.py: error: this file is what the trainer uses around the PPO, not a command of its own; run python "
                      "ppo_stack.py --help")

@@ -4,7 +4,7 @@ environment steps and wall time; stage changes are marked, and so are the settin
 continued with `--resume ... --box-to-goal-scale 25` has them in its later events). Reads only the run's
 TensorBoard events.
 
-    python tools/plot.py runs/<run>             # writes runs/<run>/curves.png
+    python ppo_plot.py runs/<run>             # writes runs/<run>/curves.png
     python ppo_stack.py --plot runs/<run>       # the same, from the trainer's command line
 """
 
@@ -152,17 +152,17 @@ def plot_run(run_dir: str, out: Optional[str] = None) -> Path:
 
 if __name__ == "__main__":  # exit status: 0 written, 1 refused (one line), 130 interrupted
     if sys.argv[1:] in (["-h"], ["--help"]):
-        print(__doc__.split("\n\n")[0] + "\n\nusage: python tools/plot.py RUN_DIR   (writes RUN_DIR/curves.png)")
+        print(__doc__.split("\n\n")[0] + "\n\nusage: python ppo_plot.py RUN_DIR   (writes RUN_DIR/curves.png)")
         raise SystemExit(0)
     if len(sys.argv) != 2 or sys.argv[1].startswith("-"):
-        raise SystemExit(f"plot.py: error: usage: python tools/plot.py RUN_DIR (a run's folder of TensorBoard events); "
+        raise SystemExit(f"ppo_plot.py: error: usage: python ppo_plot.py RUN_DIR (a run's folder of TensorBoard events); "
                          f"got {sys.argv[1:]}")
     if not (Path(sys.argv[1]).is_dir() and any(Path(sys.argv[1]).glob("events.out.tfevents*"))):
-        raise SystemExit(f"plot.py: error: {sys.argv[1]}: not a run directory (no TensorBoard events in it)")
+        raise SystemExit(f"ppo_plot.py: error: {sys.argv[1]}: not a run directory (no TensorBoard events in it)")
     try:
         print(f"wrote {plot_run(sys.argv[1])}")
     except ValueError as e:
-        raise SystemExit(f"plot.py: error: {e}")
+        raise SystemExit(f"ppo_plot.py: error: {e}")
     except KeyboardInterrupt:
-        print("plot.py: interrupted", file=sys.stderr)
+        print("ppo_plot.py: interrupted", file=sys.stderr)
         raise SystemExit(130)
