@@ -36,11 +36,13 @@ CHECKPOINT_FLAGS = ("resume", "eval", "init_from")
 LEGACY_VALUES = dict(heights="resting", current_object="first_pending", clip_observations=None, separate_critic=False,
                      switch_at=None, switch={})
 # What may differ from the checkpoint's settings when a run is resumed or evaluated (the rest is the run's).
-# A flagged lambda, or the discount, may change on resume: the return from then on is the new one (README, Learning
-# on a CPU); the value normaliser and the critic adapt to it as they do to any change of the return. So may the
-# learning rate and its schedule (a change restarts the optimiser's rate at --learning-rate; make_run), and the entropy
-# coefficient (a weight of the loss, like the KL target one of the step size), the switch (a set of those changes at a
-# success level), and how the update cuts each rollout (minibatches, epochs): no state depends on them. A new success window keeps the last --stage-window recorded episodes.
+# A flagged lambda, or the discount, may change on resume: the return from then on is the new one
+# (docs/cpu_learning.md); the value normaliser and the critic adapt to it as they do to any change of the return. So
+# may the learning rate and its schedule (a change restarts the optimiser's rate at --learning-rate; make_run), the
+# entropy coefficient (a weight of the loss, like the KL target one of the step size), the switch (a set of those
+# changes at a success level), how the update cuts each rollout (minibatches, epochs), and the start states' fractions
+# (where the next episodes begin): no state depends on them. A new success window keeps the last --stage-window
+# recorded episodes.
 # Whether the environment runs compiled changes its results only by float rounding.
 RESUME_MAY_CHANGE = ("total_timesteps", "save_interval", "torch_threads", "env_threads", "rollout_torch_threads",
                      "compile_env", "gamma", "learning_rate", "lr_schedule", "kl_threshold", "ent_coef", "switch_at",

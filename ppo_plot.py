@@ -1,4 +1,4 @@
-"""The learning curves of a training run, for the README: success per stage and of the curriculum window, the
+"""The learning curves of a training run: success per stage and of the curriculum window, the
 stage, the end-effector to object distance, the return and the grasp, grip and touching-table terms, against
 environment steps and wall time; stage changes are marked, and so are the settings a resume changed (a run
 continued with `--resume ... --box-to-goal-scale 25` has them in its later events). Reads only the run's
@@ -59,7 +59,7 @@ def switch_marks(steps, switched) -> list[tuple[int, str]]:
 
 
 def plot_run(run_dir: str, out: Optional[str] = None) -> Path:
-    """The learning curves of a run (for the README), against environment steps and wall time: success per
+    """The learning curves of a run, against environment steps and wall time: success per
     stage and of the curriculum window, the stage, the end-effector to object distance, the return, the grasp,
     grip and touching-table terms; the stage changes are marked."""
     import matplotlib

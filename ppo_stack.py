@@ -235,7 +235,7 @@ class Args:
 
 
 # Where the CPU preset (the Args defaults) departs from the release's configuration; each departure was
-# measured at CPU scale (README, Training: the CPU-default table). The paper preset puts the release's values back.
+# measured at CPU scale (README, "CPU preset vs the paper"; docs/training.md). The paper preset puts the release's values back.
 RELEASE_VALUES = dict(gamma=0.99, grasp_scale=None, touching_table_scale=None, grip_scale=None,  # None: the paper's
                       lr_schedule="fixed", kl_threshold=0.008, update_epochs=8, stage_window=None, hidden=None,
                       ent_coef=0.0)
@@ -683,7 +683,7 @@ def switched(args: Args, best_score: tuple, stage: int) -> bool:
     """Whether the run's best full window (stage, success), which checkpoints keep, has reached (first stage,
     --switch-at), or the curriculum has moved past the first stage (a --switch-at above --stage-threshold). A use: the
     entropy bonus and the paper's success lambda while the hand learns to pinch and lift, then no bonus and a larger
-    lambda once it lifts (README, Learning on a CPU: "Levers once the hand lifts")."""
+    lambda once it lifts (docs/cpu_learning.md, "Levers once the hand lifts")."""
     first = first_stage(args)
     return args.switch_at is not None and (tuple(best_score) >= (first, args.switch_at) or stage > first)
 

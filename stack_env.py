@@ -53,7 +53,7 @@ SUCCESS_TOL = 0.03  # per axis (docs/reference.md "success of an object")
 TOUCH_TABLE_MARGIN = 0.08  # release: penalty when finger midpoint z <= table top + 0.08
 GRASP_TOL = 0.03  # grasp indicator: hand within 0.03 per axis of the current object
 GRIP_TOL = 0.004  # grip term: finger gap within 4 mm of the object's width ...
-GRIP_RADIUS = 0.02  # ... and the pads' centre within 2 cm of the object's centre (README: pinches that hold)
+GRIP_RADIUS = 0.02  # ... and the pads' centre within 2 cm of the object's centre (docs/cpu_learning.md: pinches that hold)
 PLACED_CLEARANCE = 0.09  # start_placed: objects left on the table sit at least this far (m, xy) from the goal
 GRASP_DROP = 0.04  # release (Tetris task): the grasp test uses the finger midpoint lowered by 4 cm
 TETROMINO_UNIT = CUBE_SIZE / 4 ** (1 / 3)  # 4 unit cubes with the volume of one 6 cm cube
@@ -430,7 +430,7 @@ class StackEnv:
         # fraction start_placed begins with the first 1 to S - 1 objects of the order resting in their tower slots.
         self.start_snapshots, self.start_placed = float(start_snapshots), float(start_placed)
         # this episode began from a snapshot or with objects placed for it, not normally
-        self.from_snapshot = zeros(N, dtype=torch.bool)
+        self.from_start_state = zeros(N, dtype=torch.bool)
         cap = max(N, 64)
         m = self.model
         self._snap = {"qpos": zeros(cap, m.nq), "qvel": zeros(cap, m.nv), "targets": zeros(cap, 9),
@@ -439,7 +439,7 @@ class StackEnv:
                       "t": zeros(cap, dtype=torch.long), "active_objects": zeros(cap, dtype=torch.long)}
         self._snap_meta = zeros(2, dtype=torch.long)  # [how many are stored, where the next goes]
         # The torch work after each physics step (state read-out, reward, observation) is a few hundred small ops;
-        # torch.compile fuses them into a few C++ loops (README, Speed), after a first call of ~20-40 s.
+        # torch.compile fuses them into a few C++ loops (docs/environment.md, Speed), after a first call of ~20-40 s.
         if compile:
             self._measure, self._observe_now = (torch.compile(f, dynamic=False)
                                                 for f in (self._measure, self._observe_now))
@@ -714,7 +714,7 @@ class StackEnv:
         self.physics.reset(ids, qpos, qvel, torch.cat((targets, torch.zeros(n, self.model.nu - 9, device=self.device)), 1))
         self.targets[ids], self.q_initial[ids], self.goal[ids] = targets, q_initial, goal
         self.ever_placed[ids], self.t[ids], self._episode_return[ids], self._episode_terms[ids] = ever_placed, t, 0, 0
-        self.from_snapshot[ids] = use | (placed.any(1) if placed is not None else False)
+        self.from_start_state[ids] = use | (placed.any(1) if placed is not None else False)
 
     # -- start states: snapshots of the states the policy reached at its sub-goals ----------------------
     def _store_snapshots(self, ids: torch.Tensor) -> None:
@@ -786,7 +786,7 @@ class StackEnv:
         placed_before = self.ever_placed.clone() if self.start_snapshots else None
         obs, reward, term_matrix, terminated, truncated, sim_resets, episode, terms = self._measure(a, unstable)
         episode.update(zip((f"reward/{k}" for k in self.reward_scales), terms.unbind(1)))
-        episode["normal_start"] = (~self.from_snapshot).float()
+        episode["normal_start"] = (~self.from_start_state).float()
         done = terminated | truncated
         if placed_before is not None:  # a sub-goal achieved on this step, the episode going on: a start state
             self._store_snapshots(((self.ever_placed & ~placed_before).any(1) & ~done).nonzero().squeeze(1))
@@ -825,7 +825,7 @@ class StackEnv:
     def state_dict(self) -> dict:
         return {"physics": self.physics.state_dict(), "rng": self._rng.get_state(),
                 "episode_length": self.episode_length,
-                "episode_terms": self._episode_terms.clone(), "from_snapshot": self.from_snapshot.clone(),
+                "episode_terms": self._episode_terms.clone(), "from_start_state": self.from_start_state.clone(),
                 "start_state_ring": {k: v.clone() for k, v in self._snap.items()}, "start_state_meta": self._snap_meta.clone(),
                 **{k: getattr(self, k).clone() for k in self._STATE}}
 
@@ -837,8 +837,8 @@ class StackEnv:
             setattr(self, k, state[k].to(self.device).clone())
         terms = state["episode_terms"].to(self.device)  # a state saved before the last terms existed lacks them
         self._episode_terms = torch.cat((terms, terms.new_zeros(len(terms), len(self.reward_scales) - terms.shape[1])), 1)
-        if "from_snapshot" in state:  # states saved before start states existed: every episode began normally
-            self.from_snapshot = state["from_snapshot"].to(self.device).clone()
+        if "from_start_state" in state:  # states saved before start states existed: every episode began normally
+            self.from_start_state = state["from_start_state"].to(self.device).clone()
             if len(state["start_state_ring"]["t"]) == len(self._snap["t"]):
                 self._snap = {k: v.to(self.device).clone() for k, v in state["start_state_ring"].items()}
                 self._snap_meta = state["start_state_meta"].to(self.device).clone()

@@ -972,7 +972,7 @@ POLICY = str(REPO / "checkpoints" / "stage1_seed1.pt")
     (["ppo_stack.py", "--eval", __file__], "not a readable checkpoint"),
     (["ppo_stack.py", "--eval", POLICY, "--num-objects", "2"], "--num-objects 2: --eval"),
     (["ppo_stack.py", "--eval", POLICY, "--video", "clip.avi"], "--video clip.avi: must end in .mp4 or .gif"),
-    (["ppo_stack.py", "--eval", POLICY, "--video", str(REPO / "docs" / "figures" / "cpu_e4_s1_policy.gif")], "exists; give a new"),
+    (["ppo_stack.py", "--eval", POLICY, "--video", str(REPO / "docs" / "figures" / "stage1_policy.gif")], "exists; give a new"),
     (["ppo_stack.py", "--resume", POLICY], "policy-only export"),
     (["ppo_stack.py", "--plot", "/"], "--plot /: not a run directory"),
     (["ppo_stack.py", "--runs-dir", __file__], "is not a writable directory"),

@@ -71,7 +71,7 @@ def test_start_snapshots_restart_a_stored_sub_goal_state_with_its_bonus_collecte
     env.t[1:] = env.episode_length - 1  # envs 1 (stage 2) and 2 (stage 1) end on the next step and restart
     obs, _, _, truncated, infos = env.step(torch.zeros(3, 9))
     assert truncated[1:].all() and infos["episode"]["normal_start"][1:].tolist() == [1.0, 1.0]
-    assert env.from_snapshot.tolist() == [False, True, False]  # a stage-1 episode always starts normally
+    assert env.from_start_state.tolist() == [False, True, False]  # a stage-1 episode always starts normally
     np.testing.assert_allclose(env.physics._qpos[1], stored["qpos"], atol=1e-6)  # float32 copies of the state
     assert torch.equal(env.goal[1], stored["goal"]) and torch.equal(env.order[1], stored["order"])
     assert torch.equal(env.targets[1], stored["targets"]) and env.t[1] == 1
@@ -86,7 +86,7 @@ def test_start_snapshots_restart_a_stored_sub_goal_state_with_its_bonus_collecte
     state = env.state_dict()
     other = StackEnv(3, 3, seed=6, start_snapshots=0.999, episode_length=20)
     other.load_state_dict(state)
-    assert torch.equal(other.from_snapshot, env.from_snapshot) and int(other._snap_meta[0]) == 1
+    assert torch.equal(other.from_start_state, env.from_start_state) and int(other._snap_meta[0]) == 1
 
 
 @pytest.mark.parametrize("bad", [1.0, -0.1, float("nan")])
@@ -137,6 +137,6 @@ def test_start_placed_towers_rest_in_their_slots_touch_nothing_else_and_are_not_
             if pair & {m.body(f"object{j}").id for j in tower}:  # a tower object touches the table or the one below
                 other = pair - {m.body(f"object{j}").id for j in tower}
                 assert not (other & bodies), (i, pair)
-        assert infos["episode"]["normal_start"][i] == 0.0 or not env.from_snapshot[i]
-    assert env.from_snapshot[:47].all() and not env.from_snapshot[47]
+        assert infos["episode"]["normal_start"][i] == 0.0 or not env.from_start_state[i]
+    assert env.from_start_state[:47].all() and not env.from_start_state[47]
     assert (env.physics._qpos[:, [m.joint("joint1").qposadr[0]]] != 0).all()  # the arm at its start pose

@@ -326,7 +326,7 @@ class Demo:
     num_objects: int = 3
     num_envs: int = 25
     episode_length: int = 400
-    """the stacker builds a 3-cube tower in ~300 steps; within the paper's 150 it builds none (README, "How fast
+    """the stacker builds a 3-cube tower in ~300 steps; within the paper's 150 it builds none (docs/environment.md, "How fast
     could any controller be here?")"""
     shapes: Literal["cubes", "tetrominoes"] = "cubes"
     """object shapes (the trainer's --shapes)"""
