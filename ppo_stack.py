@@ -136,7 +136,7 @@ class Args:
     """the orientation term: the hand against pointing down (the release), or against its orientation at the
     episode's start pose (the paper's text)"""
     heights: Literal["release", "resting"] = "release"
-    """goal and spawn heights: the release's z = 0.193, or centred on a resting object """
+    """goal and spawn heights: the release's z = 0.193, or centred on a resting object"""
     current_object: Literal["release", "first_pending"] = "release"
     """current object: the number of sub-goals achieved (the release), or the first active one not yet placed"""
     clip_observations: Optional[float] = 5.0
