@@ -28,7 +28,8 @@ from stack_env import TABLE_TOP  # noqa: E402
 from stacker import ScriptedStacker  # noqa: E402
 
 AFTER = (0, 5, 10, 20, 40, 60)  # steps after the first placement at which the trace is read
-COLUMNS = ("hand to 2nd object (m)", "1st object to its slot (m)", "finger gap (m)", "hand over table (m)")
+COLUMNS = ("hand to 2nd object (m)", "1st object to its slot (m)", "finger gap (m)", "hand over table (m)",
+           "finger targets' gap (m)")  # the targets below the gap: how far the fingers squeeze
 
 
 @dataclasses.dataclass
@@ -65,7 +66,8 @@ class Release:
         rows = torch.arange(env.num_envs)
         first, second = (st["obj_pos"][rows, env.order[:, k]] for k in (0, 1))
         row = torch.stack(((st["ee"] - second).norm(dim=1), (first - env.goal).norm(dim=1),
-                           st["q"][:, 7] + st["q"][:, 8], st["ee"][:, 2] - TABLE_TOP), 1)
+                           st["q"][:, 7] + st["q"][:, 8], st["ee"][:, 2] - TABLE_TOP,
+                           env.targets[:, 7] + env.targets[:, 8]), 1)
         for k in AFTER:
             self.trace[k].append(row[(self.after == k) & ~done])
         self.t += 1
