@@ -47,7 +47,8 @@ LEGACY_VALUES = dict(heights="resting", current_object="first_pending", clip_obs
 RESUME_MAY_CHANGE = ("total_timesteps", "save_interval", "torch_threads", "env_threads", "rollout_torch_threads",
                      "compile_env", "gamma", "learning_rate", "lr_schedule", "kl_threshold", "ent_coef", "switch_at",
                      "switch", "num_minibatches",
-                     "minibatch_size", "update_epochs", "stage_window", "start_snapshots", "start_placed", *LAMBDA_FLAGS.values())
+                     "minibatch_size", "update_epochs", "stage_window", "start_snapshots", "start_placed", "relax_snapshot_grip",
+                     *LAMBDA_FLAGS.values())
 # What --init-from must keep: what the network's shape (and its normalisers') depends on.
 INIT_MUST_KEEP = ("num_objects", "shapes", "random_orientation", "hidden", "normalize_obs", "normalize_value",
                   "separate_critic")
@@ -125,6 +126,8 @@ def validate(args: Args) -> None:
         value = getattr(args, name)
         if not (math.isfinite(value) and 0 <= value < 1):
             raise ValueError(f"--{name.replace('_', '-')} {value}: must be a fraction >= 0 and < 1 (0: normal starts only)")
+    if args.relax_snapshot_grip and not args.start_snapshots:
+        raise ValueError("--relax-snapshot-grip needs --start-snapshots F > 0 (it relaxes the restarted states' grip)")
     if args.start_snapshots + args.start_placed >= 1:
         raise ValueError(f"--start-snapshots {args.start_snapshots} and --start-placed {args.start_placed}: their sum "
                          "must stay below 1 (the rest of the episodes start normally)")
@@ -228,7 +231,8 @@ HELP_GROUPS = {
     "reward": ("grasp_scale", "touching_table_scale", "grip_scale", "action_penalty_scale", "box_to_goal_scale",
                "goal_achieved_scale", "reward_scales", "reward_multiplier"),
     "curriculum": ("curriculum", "start_stage", "max_stage", "stage_threshold", "stage_window", "start_placed",
-                   "start_snapshots", "switch_at", "switch", "horizon", "horizon_curriculum", "fixed_episode_length"),
+                   "start_snapshots", "relax_snapshot_grip", "switch_at", "switch", "horizon", "horizon_curriculum",
+                   "fixed_episode_length"),
     "ppo": ("hidden", "learning_rate", "lr_schedule", "kl_threshold", "num_minibatches", "minibatch_size",
             "update_epochs", "gamma", "gae_lambda", "clip_coef", "clip_vloss", "vf_coef", "ent_coef", "init_logstd",
             "separate_critic", "bounds_loss_coef", "max_grad_norm", "norm_adv", "normalize_obs", "normalize_value"),

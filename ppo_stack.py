@@ -174,6 +174,9 @@ class Args:
     """beyond the paper: at stage >= 2, this fraction of the episodes starts from a state an earlier episode reached on
     the step it achieved a sub-goal (its bonus counted as collected); the stage window and the logged success count
     only the episodes that began normally (0: every episode begins normally, the paper's)"""
+    relax_snapshot_grip: bool = False
+    """with --start-snapshots: a restarted state's finger targets are set to the fingers' positions (the squeeze of
+    a pinch relaxed, the physical state unchanged), so that opening the hand is one step away"""
     start_placed: float = 0.0
     """beyond the paper: at stage S >= 2, this fraction of the episodes begins with the first 1 to S - 1 objects of the
     order resting in their tower slots (their bonus counted as collected), the hand at its start pose, the other objects
@@ -535,7 +538,8 @@ def make_env(args: Args, num_envs: int, seed: int, device: str, nthread: int):
                     table_threshold=args.table_threshold, orientation_ref=args.orientation_ref,
                     heights=args.heights, current_object=args.current_object, obs_clip=args.clip_observations,
                     backend=args.backend, device=device, nthread=nthread, compile=args.compile_env,
-                    start_snapshots=args.start_snapshots, start_placed=args.start_placed, **CURRICULA[args.curriculum])
+                    start_snapshots=args.start_snapshots, start_placed=args.start_placed,
+                    relax_snapshot_grip=args.relax_snapshot_grip, **CURRICULA[args.curriculum])
 
 
 def set_stage(env, args: Args, stage: int) -> None:

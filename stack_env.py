@@ -371,7 +371,8 @@ class StackEnv:
                  nthread: int = 0, active_objects: int | None = None, reward_scales: dict | None = None,
                  heights: Literal["release", "resting"] = "release",
                  current_object: Literal["release", "first_pending"] = "release", obs_clip: float | None = 5.0,
-                 compile: bool = False, start_snapshots: float = 0.0, start_placed: float = 0.0):
+                 compile: bool = False, start_snapshots: float = 0.0, start_placed: float = 0.0,
+                 relax_snapshot_grip: bool = False):
         for name, value, least in (("num_envs", num_envs, 1), ("episode_length", episode_length, 1),
                                    ("substeps", substeps, 1), ("nthread", nthread, 0)):  # nthread 0: all cores
             if not isinstance(value, (int, np.integer)) or value < least:
@@ -429,6 +430,7 @@ class StackEnv:
         # state an earlier episode reached on the step it achieved a sub-goal (a ring of the last `cap` such states), a
         # fraction start_placed begins with the first 1 to S - 1 objects of the order resting in their tower slots.
         self.start_snapshots, self.start_placed = float(start_snapshots), float(start_placed)
+        self.relax_snapshot_grip = bool(relax_snapshot_grip)  # a restarted state's finger targets at the fingers
         # this episode began from a snapshot or with objects placed for it, not normally
         self.from_start_state = zeros(N, dtype=torch.bool)
         cap = max(N, 64)
@@ -710,6 +712,9 @@ class StackEnv:
             qpos, qvel, targets, goal = pick(qpos, "qpos"), pick(qvel, "qvel"), pick(targets, "targets"), pick(goal, "goal")
             order, ever_placed, q_initial, t = (pick(order, "order"), pick(ever_placed, "ever_placed"),
                                                 pick(q_initial, "q_initial"), pick(t, "t"))
+            if self.relax_snapshot_grip:  # the squeeze relaxed: the finger targets where the fingers are
+                fingers = qpos[:, self._q_adr[7:]]
+                targets = torch.cat((targets[:, :7], torch.where(use[:, None], fingers, targets[:, 7:])), 1)
         self.order[ids] = order
         self.physics.reset(ids, qpos, qvel, torch.cat((targets, torch.zeros(n, self.model.nu - 9, device=self.device)), 1))
         self.targets[ids], self.q_initial[ids], self.goal[ids] = targets, q_initial, goal

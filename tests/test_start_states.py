@@ -140,3 +140,29 @@ def test_start_placed_towers_rest_in_their_slots_touch_nothing_else_and_are_not_
         assert infos["episode"]["normal_start"][i] == 0.0 or not env.from_start_state[i]
     assert env.from_start_state[:47].all() and not env.from_start_state[47]
     assert (env.physics._qpos[:, [m.joint("joint1").qposadr[0]]] != 0).all()  # the arm at its start pose
+
+
+def test_relax_snapshot_grip_puts_a_restarted_state_s_finger_targets_at_its_fingers():
+    """With relax_snapshot_grip the restarted episode's finger targets equal the fingers' positions in the stored state
+    (MuJoCo's qpos), the arm's targets and the physical state are the stored ones; without it the stored targets."""
+    for relax in (False, True):
+        env = StackEnv(2, 3, seed=5, start_snapshots=0.999, episode_length=20, relax_snapshot_grip=relax)
+        env.set_active_objects(2)
+        env.reset()
+        first = env.order[0, 0].item()
+        env.goal[0] = torch.tensor((0.45, -0.2, TABLE_TOP + HALF))
+        env.targets[0, 7:] = 0.0  # a squeeze: the finger targets closed far inside whatever the fingers hold
+        put(env, 0, {first: (0.45, -0.2, TABLE_TOP + HALF)})
+        env.step(torch.zeros(2, 9))
+        m = env.model
+        fingers = [int(m.joint(n).qposadr[0]) for n in ("finger_joint1", "finger_joint2")]
+        stored_q, stored_targets = env.physics._qpos[0].copy(), env.targets[0].clone()
+        env.t[1] = env.episode_length - 1
+        env.step(torch.zeros(2, 9))
+        assert env.from_start_state[1]
+        np.testing.assert_allclose(env.physics._qpos[1], stored_q, atol=1e-6)
+        assert torch.equal(env.targets[1, :7], stored_targets[:7])
+        expected = torch.tensor(stored_q[fingers], dtype=torch.float32) if relax else stored_targets[7:]
+        torch.testing.assert_close(env.targets[1, 7:], expected, atol=1e-6, rtol=0)
+        # the fingers were still closing on the targets when the state was stored: relaxing moved the targets
+        assert not relax or float((expected - stored_targets[7:]).abs().max()) > 0.005
