@@ -200,7 +200,7 @@ def validate(args: Args) -> None:
         raise ValueError(f"--plot {args.plot}: not a run directory (no TensorBoard events in it)")
 
 
-ENV_BYTES = 250_000  # memory of one CPU environment (MuJoCo's data and the env's tensors), measured at 512 envs
+from stack_env import ENV_BYTES  # noqa: E402  (the environment's memory, also the demo's check)
 
 
 def memory_check(args: Args) -> None:

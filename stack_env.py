@@ -144,6 +144,7 @@ def build_model(num_objects: int = 3, shape: str = "cubes") -> mujoco.MjModel:
 # === 3. The physics seam ============================================================================================
 # Everything backend-specific sits behind Physics; CpuPhysics below and WarpPhysics (warp_backend.py) implement it
 # (a test checks both). State is float32 torch on `device`.
+ENV_BYTES = 250_000  # memory of one CPU environment (MuJoCo's data and the env's tensors), measured at 512 envs
 MAX_QVEL = 1e3  # a joint or object faster than this (rad/s or m/s) has diverged (the Panda tops out ~2.6 rad/s)
 STATE_FIELDS = ("time", "qpos", "qvel", "ctrl", "qacc_warmstart")  # all the next step depends on (warm start too)
 
@@ -439,7 +440,7 @@ class StackEnv:
                       "goal": zeros(cap, 3), "order": zeros(cap, K, dtype=torch.long),
                       "ever_placed": zeros(cap, K, dtype=torch.bool), "q_initial": zeros(cap, 9),
                       "t": zeros(cap, dtype=torch.long), "active_objects": zeros(cap, dtype=torch.long)}
-        self._snap_meta = zeros(2, dtype=torch.long)  # [how many are stored, where the next goes]
+        self._snap_count, self._snap_next = 0, 0  # how many are stored, where the next goes
         # The torch work after each physics step (state read-out, reward, observation) is a few hundred small ops;
         # torch.compile fuses them into a few C++ loops (docs/environment.md, Speed), after a first call of ~20-40 s.
         if compile:
@@ -581,7 +582,8 @@ class StackEnv:
         obs = torch.where(ok[:, None], obs, self._obs)
         term_matrix = torch.where(ok[:, None], term_matrix, 0.0)
         reward = term_matrix.sum(1)
-        self.ever_placed |= new_sub_goals & ok[:, None]
+        new_sub_goals = new_sub_goals & ok[:, None]
+        self.ever_placed |= new_sub_goals
         self._episode_return += reward
         self._episode_terms += term_matrix
         self.t += 1
@@ -592,7 +594,8 @@ class StackEnv:
         episode = {"r": self._episode_return.clone(), "l": self.t.float(), "success": terminated.float(),
                    "stage": self.active_objects.float(), "ee_to_object": unknown((st["ee"] - current).norm(dim=-1)),
                    "object_lift": unknown(current[:, 2] - (TABLE_TOP + self._h))}
-        return obs, reward, term_matrix, terminated, truncated, unstable.sum(), episode, self._episode_terms.clone()
+        return (obs, reward, term_matrix, terminated, truncated, unstable.sum(), episode, self._episode_terms.clone(),
+                new_sub_goals.any(1))
 
     # -- the reward: every term of the paper's Table "Reward function set", named, gated or absolute ----
     def compute_reward(self, st: dict, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -603,16 +606,17 @@ class StackEnv:
         ordered = st["obj_pos"].gather(1, self.order[..., None].expand(N, K, 3))  # object at tower position k
         slots = self._slots()
         active = self._active_mask()
+        grasp_point = st["ee"] - st["ee"].new_tensor([0.0, 0.0, GRASP_DROP])
         if self.reward_mode == "absolute":
             # Release: slot k counts as filled by any object; distances over all objects to the goal.
             err = (st["obj_pos"][:, None, :, :] - slots[:, :, None, :]).abs()  # [N, slot, object, 3]
-            placed = in_place = self._in_slot(err, slots[:, :, None, 2], st["obj_pos"][:, None, :, 2]).any(2)
+            in_slot = self._in_slot(err, slots[:, :, None, 2], st["obj_pos"][:, None, :, 2])  # [N, slot, object]
+            placed = in_place = in_slot.any(2)
             box_to_goal = self._dist(st["obj_pos"] - self.goal[:, None]).mean(1)
             ee_to_box = self._dist(st["obj_pos"] - st["ee"][:, None]).mean(1)
             near_current = pads_on = torch.zeros(N, dtype=torch.bool, device=self.device)
-            grasp_point = st["ee"] - st["ee"].new_tensor([0.0, 0.0, GRASP_DROP])
             let_go = ((grasp_point[:, None] - st["obj_pos"]).abs() > GRASP_TOL).all(-1)  # [N, object]
-            released = (self._in_slot(err, slots[:, :, None, 2], st["obj_pos"][:, None, :, 2]).any(1) & let_go).sum(1)
+            released = (in_slot.any(1) & let_go).sum(1)
         else:
             in_place = (self._in_slot((ordered - slots).abs(), slots[..., 2], ordered[..., 2])
                         if self.shape == "cubes" else self._tetrominoes_in_place(ordered))
@@ -620,7 +624,6 @@ class StackEnv:
             c = self._current_position(active)  # before this step's sub-goals, as in the release
             box_to_goal = self._dist(ordered[rows, c] - slots[rows, c])
             ee_to_box = self._dist(st["ee"] - ordered[rows, c])
-            grasp_point = st["ee"] - st["ee"].new_tensor([0.0, 0.0, GRASP_DROP])
             near_current = ((grasp_point - ordered[rows, c]).abs() <= GRASP_TOL).all(-1)
             pads_on = (st["grip"] - ordered[rows, c]).norm(dim=-1) <= GRIP_RADIUS
             # the release's achieved_and_released: a placed object with the grasp point more than GRASP_TOL from it
@@ -730,14 +733,13 @@ class StackEnv:
         k = len(ids)
         if not k:
             return
-        count, nxt = self._snap_meta.tolist()
-        rows = (nxt + torch.arange(k, device=self.device)) % cap
+        rows = (self._snap_next + torch.arange(k, device=self.device)) % cap
         values = {"qpos": self.physics.qpos[ids], "qvel": self.physics.qvel[ids], "targets": self.targets[ids],
                   "goal": self.goal[ids], "order": self.order[ids], "ever_placed": self.ever_placed[ids],
                   "q_initial": self.q_initial[ids], "t": self.t[ids], "active_objects": self.active_objects[ids]}
         for name, v in values.items():
-            self._snap[name][rows] = v.to(self.device)
-        self._snap_meta[0], self._snap_meta[1] = min(count + k, cap), (nxt + k) % cap
+            self._snap[name][rows] = v
+        self._snap_count, self._snap_next = min(self._snap_count + k, cap), (self._snap_next + k) % cap
 
     def _place_tower_start(self, ids, order, obj_xy, obj_z, goal) -> torch.Tensor:
         """For the envs being reset at stage S >= 2, with probability start_placed: the first j (1 to S - 1, uniform)
@@ -764,7 +766,7 @@ class StackEnv:
     def _pick_snapshots(self, ids: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """For the envs being reset: which start from a stored state (stage >= 2, with probability start_snapshots,
         a state of the same stage drawn at random), and the row of each."""
-        n, count = len(ids), int(self._snap_meta[0])
+        n, count = len(ids), self._snap_count
         use = torch.zeros(n, dtype=torch.bool, device=self.device)
         rows = torch.zeros(n, dtype=torch.long, device=self.device)
         if not self.start_snapshots or not count:
@@ -788,13 +790,12 @@ class StackEnv:
             raise ValueError(f"actions have shape {tuple(a.shape)}; expected ({self.num_envs}, 9)")
         a, self.targets, bad_actions = self._act(a)
         unstable = self.physics.step(self.targets)
-        placed_before = self.ever_placed.clone() if self.start_snapshots else None
-        obs, reward, term_matrix, terminated, truncated, sim_resets, episode, terms = self._measure(a, unstable)
+        obs, reward, term_matrix, terminated, truncated, sim_resets, episode, terms, sub_goal = self._measure(a, unstable)
         episode.update(zip((f"reward/{k}" for k in self.reward_scales), terms.unbind(1)))
         episode["normal_start"] = (~self.from_start_state).float()
         done = terminated | truncated
-        if placed_before is not None:  # a sub-goal achieved on this step, the episode going on: a start state
-            self._store_snapshots(((self.ever_placed & ~placed_before).any(1) & ~done).nonzero().squeeze(1))
+        if self.start_snapshots:  # a sub-goal achieved on this step, the episode going on: a start state
+            self._store_snapshots((sub_goal & ~done).nonzero().squeeze(1))
         infos = {"_final_obs": done, "episode": episode, "_episode": done, "sim_resets": int(sim_resets),
                  "reward_terms": dict(zip(self.reward_scales, term_matrix.unbind(1))), "final_obs": obs,
                  "nan_actions": int(bad_actions)}
@@ -831,7 +832,7 @@ class StackEnv:
         return {"physics": self.physics.state_dict(), "rng": self._rng.get_state(),
                 "episode_length": self.episode_length,
                 "episode_terms": self._episode_terms.clone(), "from_start_state": self.from_start_state.clone(),
-                "start_state_ring": {k: v.clone() for k, v in self._snap.items()}, "start_state_meta": self._snap_meta.clone(),
+                "start_state_ring": {k: v.clone() for k, v in self._snap.items()}, "start_state_meta": (self._snap_count, self._snap_next),
                 **{k: getattr(self, k).clone() for k in self._STATE}}
 
     def load_state_dict(self, state: dict) -> None:
@@ -844,9 +845,8 @@ class StackEnv:
         self._episode_terms = torch.cat((terms, terms.new_zeros(len(terms), len(self.reward_scales) - terms.shape[1])), 1)
         if "from_start_state" in state:  # states saved before start states existed: every episode began normally
             self.from_start_state = state["from_start_state"].to(self.device).clone()
-            if len(state["start_state_ring"]["t"]) == len(self._snap["t"]):
-                self._snap = {k: v.to(self.device).clone() for k, v in state["start_state_ring"].items()}
-                self._snap_meta = state["start_state_meta"].to(self.device).clone()
+            self._snap = {k: v.to(self.device).clone() for k, v in state["start_state_ring"].items()}
+            self._snap_count, self._snap_next = state["start_state_meta"]
         self.episode_length = state["episode_length"]
         self._rng.set_state(state["rng"])
         self.physics.load_state_dict(state["physics"])

@@ -65,7 +65,7 @@ def test_start_snapshots_restart_a_stored_sub_goal_state_with_its_bonus_collecte
     env.goal[0] = torch.tensor((0.45, -0.2, TABLE_TOP + HALF))
     put(env, 0, {first: (0.45, -0.2, TABLE_TOP + HALF)})
     _, _, _, _, infos = env.step(torch.zeros(3, 9))
-    assert infos["reward_terms"]["sub_goal_bonus"][0] == 150.0 and int(env._snap_meta[0]) == 1  # stored
+    assert infos["reward_terms"]["sub_goal_bonus"][0] == 150.0 and env._snap_count == 1  # stored
     stored = {"qpos": env.physics._qpos[0].copy(), "goal": env.goal[0].clone(), "order": env.order[0].clone(),
               "targets": env.targets[0].clone()}
     env.t[1:] = env.episode_length - 1  # envs 1 (stage 2) and 2 (stage 1) end on the next step and restart
@@ -86,7 +86,7 @@ def test_start_snapshots_restart_a_stored_sub_goal_state_with_its_bonus_collecte
     state = env.state_dict()
     other = StackEnv(3, 3, seed=6, start_snapshots=0.999, episode_length=20)
     other.load_state_dict(state)
-    assert torch.equal(other.from_start_state, env.from_start_state) and int(other._snap_meta[0]) == 1
+    assert torch.equal(other.from_start_state, env.from_start_state) and other._snap_count == 1
 
 
 @pytest.mark.parametrize("bad", [1.0, -0.1, float("nan")])

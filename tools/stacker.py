@@ -25,7 +25,7 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the environment beside this folder
-from stack_env import (ACTION_SCALE, CONTROL_DT, TABLE_TOP, TETROMINO_UNIT, StackEnv, quat_rotate,  # noqa: E402
+from stack_env import (ACTION_SCALE, CONTROL_DT, ENV_BYTES, TABLE_TOP, TETROMINO_UNIT, StackEnv, quat_rotate,  # noqa: E402
                        tetromino_of)
 
 
@@ -375,8 +375,8 @@ def _check_cli(args) -> None:
         total = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
     except (ValueError, OSError, AttributeError):
         total = math.inf
-    if getattr(args, "backend", "cpu") == "cpu" and envs * 250_000 > total:  # ~250 kB per CPU environment
-        raise ValueError(f"--num-envs {envs:,}: needs about {envs * 250_000 / 2**30:,.0f} GiB of memory (about 250 kB "
+    if getattr(args, "backend", "cpu") == "cpu" and envs * ENV_BYTES > total:
+        raise ValueError(f"--num-envs {envs:,}: needs about {envs * ENV_BYTES / 2**30:,.0f} GiB of memory (about 250 kB "
                          f"per environment); this machine has {total / 2**30:,.0f} GiB")
     seed = getattr(args, "seed", 0)
     if not 0 <= seed <= 2**32 - 1:
