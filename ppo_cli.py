@@ -126,6 +126,12 @@ def validate(args: Args) -> None:
         value = getattr(args, name)
         if not (math.isfinite(value) and 0 <= value < 1):
             raise ValueError(f"--{name.replace('_', '-')} {value}: must be a fraction >= 0 and < 1 (0: normal starts only)")
+    if not (math.isfinite(args.review_stages) and 0 <= args.review_stages < 1):
+        raise ValueError(f"--review-stages {args.review_stages}: must be a fraction >= 0 and < 1 (0: every env at the "
+                         "current stage)")
+    if args.review_stages and args.curriculum in ("absolute", "staggered"):
+        raise ValueError(f"--review-stages {args.review_stages} with --curriculum {args.curriculum}: that curriculum "
+                         "has no stages (every object active); use 0, or a staged curriculum")
     if args.relax_snapshot_grip and not args.start_snapshots:
         raise ValueError("--relax-snapshot-grip needs --start-snapshots F > 0 (it relaxes the restarted states' grip)")
     if args.start_snapshots + args.start_placed >= 1:
@@ -161,6 +167,9 @@ def validate(args: Args) -> None:
     for name, value in args.reward_scales.items():
         if (problem := reward_scale_problem(name, value)) is not None:
             raise ValueError(f"--reward-scales {name} {value}: {problem}")
+    if args.reward_scales.get("let_go") and args.curriculum == "absolute":
+        raise ValueError(f"--reward-scales let_go {args.reward_scales['let_go']} with --curriculum absolute: its reward "
+                         "has no current object, so nothing is let go after a sub-goal; use a staged curriculum")
     if args.backend == "cpu" and args.device not in ("auto", "cpu"):
         raise ValueError(f"--device {args.device} with --backend cpu: C MuJoCo's environment lives on the CPU; use "
                          "--device cpu (or auto), or --backend warp for a GPU")
@@ -229,10 +238,10 @@ HELP_GROUPS = {
                     "start_noise", "joint_penalty", "air_goal_single", "table_threshold", "orientation_ref", "heights",
                     "current_object", "clip_observations"),
     "reward": ("grasp_scale", "touching_table_scale", "grip_scale", "action_penalty_scale", "box_to_goal_scale",
-               "goal_achieved_scale", "reward_scales", "reward_multiplier"),
+               "goal_achieved_scale", "reward_scales", "reward_multiplier", "dense_terms"),
     "curriculum": ("curriculum", "start_stage", "max_stage", "stage_threshold", "stage_window", "start_placed",
-                   "start_snapshots", "relax_snapshot_grip", "switch_at", "switch", "horizon", "horizon_curriculum",
-                   "fixed_episode_length"),
+                   "start_snapshots", "relax_snapshot_grip", "review_stages", "switch_at", "switch", "horizon",
+                   "horizon_curriculum", "fixed_episode_length"),
     "ppo": ("hidden", "learning_rate", "lr_schedule", "kl_threshold", "num_minibatches", "minibatch_size",
             "update_epochs", "gamma", "gae_lambda", "clip_coef", "clip_vloss", "vf_coef", "ent_coef", "init_logstd",
             "separate_critic", "bounds_loss_coef", "max_grad_norm", "norm_adv", "normalize_obs", "normalize_value"),

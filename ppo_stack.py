@@ -120,6 +120,10 @@ class Args:
     """lambda of the goal-achieved term, paid on the step that ends the episode in success (None: the paper's 150)"""
     reward_scales: dict[str, float] = dataclasses.field(default_factory=dict)
     """other reward lambdas by term name, e.g. --reward-scales ee_to_box 10 released 5 (a term not named keeps the paper's)"""
+    dense_terms: Literal["level", "progress"] = "level"
+    """beyond the paper: level (the paper's: the distance, grasp, grip and let_go terms paid at their value every step)
+    or progress (potential-based shaping: gamma * value(s') - value(s), so that the switch of the current object at a
+    sub-goal costs its drop once, not every step after it)"""
     distance: Literal["l1", "l2sq"] = "l1"
     """distance in the dense terms: l1 (the release) or l2sq (the paper's text)"""
     start_noise: Literal["release", "paper"] = "release"
@@ -181,6 +185,10 @@ class Args:
     """beyond the paper: at stage S >= 2, this fraction of the episodes begins with the first 1 to S - 1 objects of the
     order resting in their tower slots (their bonus counted as collected), the hand at its start pose, the other objects
     on cells at least 9 cm from the goal; counted apart as --start-snapshots' are"""
+    review_stages: float = 0.0
+    """beyond the paper: at stage S >= 2, this fraction of the envs runs episodes of the stages before it (1 to S - 1,
+    an equal share each), so that what they taught stays trained; the window counts stage S only, and each stage's
+    success is logged apart (0: every env at stage S, the paper's)"""
     horizon: int = 150
     """horizon length H: rollout steps per env per update (paper Table A2: 150)"""
     episode_length: int = 150
@@ -539,13 +547,18 @@ def make_env(args: Args, num_envs: int, seed: int, device: str, nthread: int):
                     heights=args.heights, current_object=args.current_object, obs_clip=args.clip_observations,
                     backend=args.backend, device=device, nthread=nthread, compile=args.compile_env,
                     start_snapshots=args.start_snapshots, start_placed=args.start_placed,
-                    relax_snapshot_grip=args.relax_snapshot_grip, **CURRICULA[args.curriculum])
+                    relax_snapshot_grip=args.relax_snapshot_grip, dense_terms=args.dense_terms, gamma=args.gamma,
+                    **CURRICULA[args.curriculum])
 
 
-def set_stage(env, args: Args, stage: int) -> None:
+def set_stage(env, args: Args, stage: int, review: bool = False) -> None:
     """Stage S: S active objects from each env's next reset, and the stage's episode length from the next step, the
-    running episodes' too (docs/interface.md)."""
-    env.set_active_objects(stage)
+    running episodes' too (docs/interface.md). With `review` (the trainer) the first --review-stages of the envs run
+    the stages 1 to S - 1 in turn."""
+    per_env = torch.full((env.num_envs,), stage, dtype=torch.long)
+    lower = round(args.review_stages * env.num_envs) if review and stage > 1 else 0
+    per_env[:lower] = 1 + torch.arange(lower) % (stage - 1)
+    env.set_active_objects(per_env)
     env.episode_length = episode_length_for(args, stage)
 
 
@@ -654,7 +667,7 @@ def make_run(args: Args, env_fn: EnvFn, rank: int, world: int, local_rank: int) 
         if agent.continuous and args.init_logstd != source["args"].get("init_logstd", Args.init_logstd):
             with torch.no_grad():  # a start noise asked for on the command line replaces the policy's learned one
                 agent.actor_logstd.fill_(args.init_logstd)
-    set_stage(env, args, curriculum.stage)
+    set_stage(env, args, curriculum.stage, review=True)
     obs = ppo_io.restore_rank_state(ckpt, rank, world, env, device) if ckpt is not None else None
     run.obs = obs if obs is not None else env.reset(seed=env_seed + run.global_step)[0]
     return run
@@ -718,7 +731,7 @@ def episode_stats(run: Run, roll: dict) -> dict:
 def advance_curriculum(run: Run) -> int:
     """Next stage if the window says so; the env gets it at each env's next reset (docs/interface.md)."""
     if run.curriculum.maybe_advance():
-        set_stage(run.env, run.args, run.curriculum.stage)
+        set_stage(run.env, run.args, run.curriculum.stage, review=True)
     return run.curriculum.stage
 
 
@@ -757,6 +770,7 @@ def train(args: Args, env_fn: EnvFn = make_env) -> dict:
             if live is args and switched(args, run.best_score, run.curriculum.stage):
                 live = dataclasses.replace(args, **args.switch)
                 run.env.set_reward_scales(reward_overrides(live))
+                run.env.gamma = live.gamma  # the progress form's discount follows the trainer's
                 if rank == 0:
                     print(f"[ppo] success window {run.best_score[1]:.3f} at stage {run.best_score[0]}: --switch "
                           + " ".join(f"{k} {v:g}" for k, v in args.switch.items()), flush=True)

@@ -76,7 +76,13 @@ REWARD_SCALES = {
     "grasp": 0.0,
     "grip": 0.0,
     "released": 0.0,  # the release's achieved_and_released (written there, not used): placed and let go
+    "let_go": 0.0,  # beyond the paper: the hand opened after a sub-goal (docs/cpu_learning.md, "Stage 2")
 }
+
+# --dense-terms progress (beyond the paper): these terms are paid as potential-based shaping, gamma * phi(s') - phi(s)
+# with phi the term's value (Ng et al. 1999: the optimal policy of the rest of the reward is unchanged), so that the
+# switch of the current object at a sub-goal costs its drop once instead of every step after it.
+PROGRESS_TERMS = ("box_to_goal", "ee_to_box", "grasp", "grip", "let_go")
 
 ARM_JOINTS = tuple(f"joint{i}" for i in range(1, 8))
 FINGER_JOINTS = ("finger_joint1", "finger_joint2")
@@ -373,7 +379,8 @@ class StackEnv:
                  heights: Literal["release", "resting"] = "release",
                  current_object: Literal["release", "first_pending"] = "release", obs_clip: float | None = 5.0,
                  compile: bool = False, start_snapshots: float = 0.0, start_placed: float = 0.0,
-                 relax_snapshot_grip: bool = False):
+                 relax_snapshot_grip: bool = False, dense_terms: Literal["level", "progress"] = "level",
+                 gamma: float = 0.99):
         for name, value, least in (("num_envs", num_envs, 1), ("episode_length", episode_length, 1),
                                    ("substeps", substeps, 1), ("nthread", nthread, 0)):  # nthread 0: all cores
             if not isinstance(value, (int, np.integer)) or value < least:
@@ -384,6 +391,8 @@ class StackEnv:
         if start_snapshots + start_placed >= 1.0:
             raise ValueError(f"start_snapshots={start_snapshots!r} and start_placed={start_placed!r} are not allowed "
                              "together; their sum must stay below 1 (the rest start normally)")
+        if not (isinstance(gamma, (int, float)) and 0.0 < gamma <= 1.0):
+            raise ValueError(f"gamma={gamma!r} is not allowed; use a discount > 0 and <= 1")
         if obs_clip is not None and not (math.isfinite(obs_clip) and obs_clip > 0):
             raise ValueError(f"obs_clip={obs_clip!r} is not allowed; use a finite value > 0, or None (no clip)")
         for name, kind in typing.get_type_hints(StackEnv.__init__).items():  # the choices, from the Literal types
@@ -400,6 +409,7 @@ class StackEnv:
         self.distance, self.start_noise, self.joint_penalty = distance, start_noise, joint_penalty
         self.air_goal_single, self.heights, self.current_object = air_goal_single, heights, current_object
         self.table_threshold, self.orientation_ref = table_threshold, orientation_ref
+        self.dense_terms, self.gamma = dense_terms, float(gamma)  # gamma: the progress form's discount (the trainer's)
         self.physics = make_physics(backend, self.model, self.num_envs, substeps, nthread, device)
         self.device = dev = self.physics.device
         self._scales = torch.zeros(len(REWARD_SCALES), device=dev)  # columns of compute_reward
@@ -427,6 +437,11 @@ class StackEnv:
         self._episode_return = zeros(N)
         self._episode_terms = zeros(N, len(self.reward_scales))  # per-term sums, columns as reward_scales
         self._obs = zeros(N, self.obs_dim)
+        # dense_terms="progress": each progress term's weighted value on the last step (its potential), and whether
+        # the episode has had no step yet (its first step pays 0: the start state's potential is not measured)
+        self._progress = torch.tensor([k in PROGRESS_TERMS for k in REWARD_SCALES], device=dev)
+        self._potential = zeros(N, len(REWARD_SCALES))
+        self._fresh = torch.ones(N, dtype=torch.bool, device=dev)
         # Start states (options beyond the paper), at stage S >= 2: a fraction start_snapshots of the resets restarts a
         # state an earlier episode reached on the step it achieved a sub-goal (a ring of the last `cap` such states), a
         # fraction start_placed begins with the first 1 to S - 1 objects of the order resting in their tower slots.
@@ -465,6 +480,7 @@ class StackEnv:
         self._cells = torch.cartesian_prod(*(torch.linspace(*r, 5, device=dev) for r in (GRID_X, GRID_Y)))  # [25, 2]
         self._h = object_half_height(self.shape)
         self._slot_height = 2 * self._h
+        self._open_margin = float(self.q_high[7] + self.q_high[8]) - 2 * self._h  # fully open minus the object's width
         rest = TABLE_TOP + self._h  # a resting object's centre
         self._goal_z = RELEASE_HEIGHT if self.heights == "release" else rest  # the first slot's centre
         self._spawn_z = RELEASE_HEIGHT if self.heights == "release" else rest + 1e-3
@@ -493,6 +509,9 @@ class StackEnv:
             if (problem := reward_scale_problem(name, value)) is not None:
                 raise ValueError(f"reward_scales[{name!r}]={value!r} is not allowed: {problem}")
             scales[name] = float(value)
+        if scales["let_go"] and self.reward_mode == "absolute":
+            raise ValueError(f"reward_scales['let_go']={scales['let_go']!r} is not allowed with the absolute reward "
+                             "(it has no current object): use 0, or the gated reward")
         self.reward_scales = types.MappingProxyType(scales)  # read-only: change them through this method
         self._scales.copy_(torch.tensor(list(scales.values())))  # in place: the compiled step reads this tensor
 
@@ -576,6 +595,13 @@ class StackEnv:
         restarts, and the step counts as a truncation so the trainer bootstraps rather than learns a crash."""
         st = self._read_state()
         term_matrix, new_sub_goals, success = self.compute_reward(st, action)
+        if self.dense_terms == "progress":  # gamma * phi(s') - phi(s); a terminal state's potential is 0
+            phi = torch.where(self._progress, term_matrix, 0.0)
+            paid = torch.where(success[:, None], 0.0, self.gamma * phi) - self._potential
+            paid = torch.where(self._fresh[:, None], 0.0, paid)
+            term_matrix = torch.where(self._progress, paid, term_matrix)
+            self._potential.copy_(torch.nan_to_num(phi))  # a diverged env restarts (fresh) before it is read
+            self._fresh.zero_()
         obs = self._observe(st)
         unstable = unstable | ~(obs.abs().amax(1) + term_matrix.sum(1).abs() < math.inf)  # NaN compares false
         ok = ~unstable
@@ -615,8 +641,9 @@ class StackEnv:
             box_to_goal = self._dist(st["obj_pos"] - self.goal[:, None]).mean(1)
             ee_to_box = self._dist(st["obj_pos"] - st["ee"][:, None]).mean(1)
             near_current = pads_on = torch.zeros(N, dtype=torch.bool, device=self.device)
-            let_go = ((grasp_point[:, None] - st["obj_pos"]).abs() > GRASP_TOL).all(-1)  # [N, object]
-            released = (in_slot.any(1) & let_go).sum(1)
+            away = ((grasp_point[:, None] - st["obj_pos"]).abs() > GRASP_TOL).all(-1)  # [N, object]
+            released = (in_slot.any(1) & away).sum(1)
+            after_sub_goal = near_current  # no current object, no "last placed" one: the let_go term is 0
         else:
             in_place = (self._in_slot((ordered - slots).abs(), slots[..., 2], ordered[..., 2])
                         if self.shape == "cubes" else self._tetrominoes_in_place(ordered))
@@ -629,6 +656,8 @@ class StackEnv:
             # the release's achieved_and_released: a placed object with the grasp point more than GRASP_TOL from it
             # on every axis (the hand has let it go)
             released = (placed & ((grasp_point[:, None] - ordered).abs() > GRASP_TOL).all(-1)).sum(1)
+            # let_go: the object of the last sub-goal rests in its slot and the hand is not at the current object
+            after_sub_goal = (c > 0) & placed[rows, (c - 1).clamp(min=0)] & ~near_current
         new_sub_goals = placed & ~self.ever_placed
         if self.stop_on == "all":
             success = in_place.all(1)
@@ -649,6 +678,9 @@ class StackEnv:
             "grasp": near_current.float(),
             "grip": (pads_on & ((q[:, 7] + q[:, 8] - 2 * self._h).abs() <= GRIP_TOL)).float(),
             "released": released.float(),
+            # how far the finger targets stand open beyond the object's width, 0 (squeezing) to 1 (fully open): the
+            # targets, not the fingers, whose gap reads up to 4 mm over the width while they squeeze
+            "let_go": after_sub_goal * ((self.targets[:, 7:].sum(1) - 2 * self._h) / self._open_margin).clamp(0, 1),
         }
         return torch.stack(tuple(raw.values()), 1) * self._scales, new_sub_goals, success
 
@@ -723,6 +755,7 @@ class StackEnv:
         self.targets[ids], self.q_initial[ids], self.goal[ids] = targets, q_initial, goal
         self.ever_placed[ids], self.t[ids], self._episode_return[ids], self._episode_terms[ids] = ever_placed, t, 0, 0
         self.from_start_state[ids] = use | (placed.any(1) if placed is not None else False)
+        self._fresh[ids] = True
 
     # -- start states: snapshots of the states the policy reached at its sub-goals ----------------------
     def _store_snapshots(self, ids: torch.Tensor) -> None:
@@ -833,6 +866,7 @@ class StackEnv:
                 "episode_length": self.episode_length,
                 "episode_terms": self._episode_terms.clone(), "from_start_state": self.from_start_state.clone(),
                 "start_state_ring": {k: v.clone() for k, v in self._snap.items()}, "start_state_meta": (self._snap_count, self._snap_next),
+                "potential": self._potential.clone(), "fresh": self._fresh.clone(),
                 **{k: getattr(self, k).clone() for k in self._STATE}}
 
     def load_state_dict(self, state: dict) -> None:
@@ -847,6 +881,9 @@ class StackEnv:
             self.from_start_state = state["from_start_state"].to(self.device).clone()
             self._snap = {k: v.to(self.device).clone() for k, v in state["start_state_ring"].items()}
             self._snap_count, self._snap_next = state["start_state_meta"]
+        if "potential" in state:  # states saved before the progress form existed: every episode pays 0 first
+            self._potential = state["potential"].to(self.device).clone()
+            self._fresh = state["fresh"].to(self.device).clone()
         self.episode_length = state["episode_length"]
         self._rng.set_state(state["rng"])
         self.physics.load_state_dict(state["physics"])

@@ -1141,8 +1141,11 @@ def test_default_minibatches_in_a_training_run(tmp_path):
     (dict(eval=__file__, eval_stages=(4,)), "--eval-stages 4: needs --eval PATH and numbers of active objects"),
     (dict(eval=__file__, video="clip.avi"), "--video clip.avi: must end in .mp4 or .gif"),
     (dict(eval=__file__, video="/no/such/dir/clip.mp4"), "in a folder that exists"),
+    (dict(review_stages=-0.1), "--review-stages -0.1: must be a fraction"),
+    (dict(review_stages=0.5, curriculum="absolute"), "--review-stages 0.5 with --curriculum absolute"),
+    (dict(reward_scales={"let_go": 2.0}, curriculum="absolute"), "--reward-scales let_go 2.0 with --curriculum abs"),
 ])
-def test_eval_flags_are_checked_before_work(fields, message):
+def test_eval_and_curriculum_flags_are_checked_before_work(fields, message):
     with pytest.raises(ValueError, match=message.replace(".", r"\.")):
         ppo_stack.validate(dataclasses.replace(Args(), **fields))
 

@@ -166,3 +166,84 @@ def test_relax_snapshot_grip_puts_a_restarted_state_s_finger_targets_at_its_fing
         torch.testing.assert_close(env.targets[1, 7:], expected, atol=1e-6, rtol=0)
         # the fingers were still closing on the targets when the state was stored: relaxing moved the targets
         assert not relax or float((expected - stored_targets[7:]).abs().max()) > 0.005
+
+
+def test_let_go_pays_the_targets_opening_beyond_the_width_while_the_last_placed_object_rests_in_its_slot():
+    """Stage 2, the first object's sub-goal achieved in envs 0-2. env 0: it rests in its slot, the hand away, the
+    finger targets open at 3.5 cm each: paid lambda * (0.07 - 0.06) / (fully open 0.08 - 0.06) = lambda / 2.
+    env 1: the same with the object moved off its slot: 0. env 2: in its slot, but the second object at the grasp
+    point (the hand at the current object): 0. env 3: no sub-goal achieved: 0. The absolute reward refuses it."""
+    env = StackEnv(4, 3, seed=4, active_objects=2, reward_scales={"let_go": 2.0})
+    env.reset()
+    m = env.model
+    fingers = [int(m.joint(n).qposadr[0]) for n in ("finger_joint1", "finger_joint2")]
+    slot = (0.45, -0.2, TABLE_TOP + HALF)
+    for i in range(4):
+        env.goal[i] = torch.tensor(slot)
+        env.targets[i, 7:] = 0.035  # the fingers held open at 3.5 cm each: a gap of 7 cm
+        order = env.order[i].tolist()
+        second = tuple(grasp_point(env, i)) if i == 2 else (0.72, 0.28, TABLE_TOP + HALF + 1e-3)
+        put(env, i, {order[0]: slot if i != 1 else (0.40, 0.28, TABLE_TOP + HALF + 1e-3), order[1]: second,
+                     order[2]: (0.72, -0.28, TABLE_TOP + HALF + 1e-3)})
+        qpos = env.physics._qpos[i].copy()
+        qpos[fingers] = 0.035
+        env.physics.reset(torch.tensor([i]), torch.from_numpy(qpos[None]), torch.zeros(1, m.nv, dtype=torch.float64),
+                          env.targets[i:i + 1].double())
+    env.ever_placed[:3, 0] = True
+    _, _, _, _, infos = env.step(torch.zeros(4, 9))
+    gap = sum(env.physics.mjdata(0).qpos[f] for f in fingers)
+    assert 0.065 < gap < 0.075, "test set-up: the fingers stay open"
+    paid = infos["reward_terms"]["let_go"]
+    assert abs(paid[0].item() - 1.0) < 1e-4
+    assert paid[1:].tolist() == [0.0, 0.0, 0.0]
+    assert StackEnv(1, 3).reward_scales["let_go"] == 0.0  # not a term of the paper's reward: off unless set
+    with pytest.raises(ValueError, match="let_go"):
+        StackEnv(1, 3, reward_mode="absolute", reward_scales={"let_go": 1.0})
+
+
+def test_review_stages_put_a_fraction_of_the_envs_at_the_stages_before_and_never_in_evaluation():
+    """--review-stages 0.25 at stage 3 with 16 envs: 4 envs at stages 1 and 2 in turn, 12 at stage 3; at stage 1 and
+    without review (as --eval sets it) every env at the stage; a fraction of 1 or more is refused."""
+    env = StackEnv(16, 3)
+    args = ppo_stack.Args(review_stages=0.25)
+    ppo_stack.set_stage(env, args, 3, review=True)
+    assert env._pending_active.tolist() == [1, 2, 1, 2] + [3] * 12
+    ppo_stack.set_stage(env, args, 1, review=True)
+    assert env._pending_active.tolist() == [1] * 16
+    ppo_stack.set_stage(env, args, 3)
+    assert env._pending_active.tolist() == [3] * 16
+    with pytest.raises(ValueError, match="--review-stages 1.0"):
+        ppo_stack.validate(ppo_stack.Args(review_stages=1.0))
+
+
+def test_progress_terms_pay_gamma_times_the_new_value_minus_the_old_and_the_rest_stay_as_they_are():
+    """Two copies of the same episodes, dense_terms level and progress, the same actions: on every step after the
+    first the progress env pays gamma * level(t) - level(t - 1) in the distance, grasp, grip and let_go terms and
+    exactly the level env's other terms; its first step pays 0 there; a step that ends in success pays
+    -level(t - 1) (a terminal state's potential is 0)."""
+    from stack_env import PROGRESS_TERMS
+    kw = dict(seed=3, active_objects=1, air_goal_single=False, reward_scales={"grasp": 5.0, "grip": 5.0})
+    level, progress = StackEnv(2, 3, **kw), StackEnv(2, 3, dense_terms="progress", gamma=0.9, **kw)
+    level.reset(), progress.reset()
+    gen = torch.Generator().manual_seed(0)
+    previous = None
+    for t in range(5):
+        a = 2 * torch.rand(2, 9, generator=gen) - 1
+        if t == 4:  # env 0's object put in its slot: success on this step
+            for env in (level, progress):
+                put(env, 0, {env.order[0, 0].item(): env.goal[0].double().numpy()})
+        lv, pr = (env.step(a)[4]["reward_terms"] for env in (level, progress))
+        for name in lv:
+            if name not in PROGRESS_TERMS:
+                assert torch.equal(lv[name], pr[name]), name
+            elif t == 0:
+                assert pr[name].tolist() == [0.0, 0.0], name
+            else:
+                expected = 0.9 * lv[name] - previous[name]
+                if t == 4:
+                    expected[0] = -previous[name][0]
+                torch.testing.assert_close(pr[name], expected, atol=1e-5, rtol=0, msg=name)
+        previous = lv
+    assert lv["goal_achieved"][0] == 150.0 and lv["ee_to_box"].abs().max() > 0  # the set-up: success, terms paid
+    with pytest.raises(ValueError, match="gamma"):
+        StackEnv(1, 3, dense_terms="progress", gamma=0.0)
