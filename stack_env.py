@@ -480,7 +480,7 @@ class StackEnv:
         self._cells = torch.cartesian_prod(*(torch.linspace(*r, 5, device=dev) for r in (GRID_X, GRID_Y)))  # [25, 2]
         self._h = object_half_height(self.shape)
         self._slot_height = 2 * self._h
-        self._open_margin = float(self.q_high[7] + self.q_high[8]) - 2 * self._h  # fully open minus the object's width
+        self._open_gap = float(self.q_high[7] + self.q_high[8])  # the finger joints' gap fully open
         rest = TABLE_TOP + self._h  # a resting object's centre
         self._goal_z = RELEASE_HEIGHT if self.heights == "release" else rest  # the first slot's centre
         self._spawn_z = RELEASE_HEIGHT if self.heights == "release" else rest + 1e-3
@@ -678,9 +678,10 @@ class StackEnv:
             "grasp": near_current.float(),
             "grip": (pads_on & ((q[:, 7] + q[:, 8] - 2 * self._h).abs() <= GRIP_TOL)).float(),
             "released": released.float(),
-            # how far the finger targets stand open beyond the object's width, 0 (squeezing) to 1 (fully open): the
-            # targets, not the fingers, whose gap reads up to 4 mm over the width while they squeeze
-            "let_go": after_sub_goal * ((self.targets[:, 7:].sum(1) - 2 * self._h) / self._open_margin).clamp(0, 1),
+            # how far the finger targets stand open, 0 (closed) to 1 (fully open): the targets, not the fingers (which
+            # stay at the object's width while they squeeze it), and from closed on, so that every step out of a
+            # squeeze pays, not only the last one past the object's faces
+            "let_go": after_sub_goal * (self.targets[:, 7:].sum(1) / self._open_gap),
         }
         return torch.stack(tuple(raw.values()), 1) * self._scales, new_sub_goals, success
 

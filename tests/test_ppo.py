@@ -1377,3 +1377,27 @@ def test_eval_runs_in_batches_of_num_envs_and_the_multiplier_keeps_its_old_name_
     successes, episodes, length, _ = ppo_eval.evaluate(args, env_fn=env_fn)[1]
     assert built == [3] and episodes == 7 and 0 <= successes <= 7 and 1 <= length <= 150
     assert "(" + f"{successes:>3}/7" in capsys.readouterr().out
+
+
+CHAIN = COMMITTED_POLICY.parent / "stage2_let-go_review_seed1_last.pt"
+
+
+def test_the_committed_stage2_run_evaluates_and_resumes_where_it_stopped(tmp_path, capsys):
+    """The unfinished stage-2 run (README, Checkpoints) is a full checkpoint: --eval reads it (its stage 1, kept trained
+    by --review-stages, still succeeds: 0.95 of 500 episodes, so at least 6 of 8 here), and --resume from a copy in a
+    folder of its run's name continues it from its step with its settings (let_go, review stages, start snapshots)."""
+    args = ppo_cli.parse_args(["--eval", str(CHAIN), "--episodes", "8", "--eval-stages", "1", "--seed", "3",
+                               "--torch-threads", "1", "--env-threads", "1", "--no-compile-env"])
+    assert (args.review_stages, args.reward_scales["let_go"], args.start_snapshots) == (0.25, 5.0, 0.5)
+    successes, episodes, _, _ = ppo_eval.evaluate(args)[1]
+    assert episodes == 8 and successes >= 6, successes
+    ckpt = torch.load(CHAIN, weights_only=False)
+    folder = tmp_path / ckpt["args"]["run_name"]
+    folder.mkdir()
+    shutil.copy(CHAIN, folder / "last.pt")
+    step = ckpt["global_step"]
+    out = train(ppo_cli.parse_args(["--resume", str(folder / "last.pt"), "--total-timesteps", str(step + 1),
+                                    "--no-compile-env", "--torch-threads", "1", "--env-threads", "1"]))
+    after = torch.load(folder / "last.pt", weights_only=False)
+    assert after["global_step"] == step + 256 * 150 and after["curriculum"]["stage"] == 2
+    assert out["history"][0]["stage"] == 2

@@ -168,9 +168,9 @@ def test_relax_snapshot_grip_puts_a_restarted_state_s_finger_targets_at_its_fing
         assert not relax or float((expected - stored_targets[7:]).abs().max()) > 0.005
 
 
-def test_let_go_pays_the_targets_opening_beyond_the_width_while_the_last_placed_object_rests_in_its_slot():
+def test_let_go_pays_the_finger_targets_opening_while_the_last_placed_object_rests_in_its_slot():
     """Stage 2, the first object's sub-goal achieved in envs 0-2. env 0: it rests in its slot, the hand away, the
-    finger targets open at 3.5 cm each: paid lambda * (0.07 - 0.06) / (fully open 0.08 - 0.06) = lambda / 2.
+    finger targets at 3.5 cm each: paid lambda * 0.07 / (fully open 0.08).
     env 1: the same with the object moved off its slot: 0. env 2: in its slot, but the second object at the grasp
     point (the hand at the current object): 0. env 3: no sub-goal achieved: 0. The absolute reward refuses it."""
     env = StackEnv(4, 3, seed=4, active_objects=2, reward_scales={"let_go": 2.0})
@@ -194,7 +194,7 @@ def test_let_go_pays_the_targets_opening_beyond_the_width_while_the_last_placed_
     gap = sum(env.physics.mjdata(0).qpos[f] for f in fingers)
     assert 0.065 < gap < 0.075, "test set-up: the fingers stay open"
     paid = infos["reward_terms"]["let_go"]
-    assert abs(paid[0].item() - 1.0) < 1e-4
+    assert abs(paid[0].item() - 2.0 * 0.07 / 0.08) < 1e-4
     assert paid[1:].tolist() == [0.0, 0.0, 0.0]
     assert StackEnv(1, 3).reward_scales["let_go"] == 0.0  # not a term of the paper's reward: off unless set
     with pytest.raises(ValueError, match="let_go"):
