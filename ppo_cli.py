@@ -122,14 +122,12 @@ def validate(args: Args) -> None:
             raise ValueError(f"--switch: {e}") from None
     if args.clip_observations is not None and not (math.isfinite(args.clip_observations) and args.clip_observations > 0):
         raise ValueError(f"--clip-observations {args.clip_observations}: must be finite and > 0, or None (no clip)")
-    for name in ("start_snapshots", "start_placed"):
+    for name, zero in (("start_snapshots", "normal starts only"), ("start_placed", "normal starts only"),
+                       ("review_stages", "every env at the current stage")):
         value = getattr(args, name)
         if not (math.isfinite(value) and 0 <= value < 1):
-            raise ValueError(f"--{name.replace('_', '-')} {value}: must be a fraction >= 0 and < 1 (0: normal starts only)")
-    if not (math.isfinite(args.review_stages) and 0 <= args.review_stages < 1):
-        raise ValueError(f"--review-stages {args.review_stages}: must be a fraction >= 0 and < 1 (0: every env at the "
-                         "current stage)")
-    if args.review_stages and args.curriculum in ("absolute", "staggered"):
+            raise ValueError(f"--{name.replace('_', '-')} {value}: must be a fraction >= 0 and < 1 (0: {zero})")
+    if args.review_stages and args.curriculum not in STAGED_CURRICULA:
         raise ValueError(f"--review-stages {args.review_stages} with --curriculum {args.curriculum}: that curriculum "
                          "has no stages (every object active); use 0, or a staged curriculum")
     if args.relax_snapshot_grip and not args.start_snapshots:
@@ -167,7 +165,7 @@ def validate(args: Args) -> None:
     for name, value in args.reward_scales.items():
         if (problem := reward_scale_problem(name, value)) is not None:
             raise ValueError(f"--reward-scales {name} {value}: {problem}")
-    if args.reward_scales.get("let_go") and args.curriculum == "absolute":
+    if args.reward_scales.get("let_go") and CURRICULA[args.curriculum]["reward_mode"] == "absolute":
         raise ValueError(f"--reward-scales let_go {args.reward_scales['let_go']} with --curriculum absolute: its reward "
                          "has no current object, so nothing is let go after a sub-goal; use a staged curriculum")
     if args.backend == "cpu" and args.device not in ("auto", "cpu"):
@@ -383,10 +381,8 @@ def given_flags(argv: list[str], args: Args) -> None:
     if args.plot is not None:
         return
     if args.eval is None:
-        for field in ("episodes",):
-            if _given(argv, field):
-                raise ValueError(f"--{field} {getattr(args, field)} needs --eval PATH (it sets the evaluation's "
-                                 "episodes)")
+        if _given(argv, "episodes"):
+            raise ValueError(f"--episodes {args.episodes} needs --eval PATH (it sets the evaluation's episodes)")
     if _given(argv, "kl_threshold") and args.lr_schedule != "adaptive":
         raise ValueError(f"--kl-threshold {args.kl_threshold} with --lr-schedule {args.lr_schedule}: only the adaptive "
                          "schedule uses a KL target; pass --lr-schedule adaptive, or leave --kl-threshold out")

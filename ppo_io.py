@@ -1,6 +1,6 @@
 """What ppo_stack.train uses around the PPO, and a reader of the PPO can skip: processes and devices, checkpoints
-and run directories, progress and TensorBoard. ppo_stack.py loads this file when it is imported (a checkout's
-copy, or the one a wheel installs) and calls it as `ppo_io`; it imports nothing from ppo_stack.
+and run directories, progress and TensorBoard. ppo_stack.py imports it as a plain module; it imports nothing from
+ppo_stack.
 """
 
 from __future__ import annotations

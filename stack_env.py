@@ -862,12 +862,15 @@ class StackEnv:
     _STATE = ("targets", "goal", "order", "ever_placed", "q_initial", "t", "active_objects", "_pending_active",
               "_episode_return", "_obs")
 
+    # state added after checkpoints existed, by its key: a state saved before lacks it, and keeps the fresh value
+    _ADDED_STATE = {"from_start_state": "from_start_state", "potential": "_potential", "fresh": "_fresh"}
+
     def state_dict(self) -> dict:
         return {"physics": self.physics.state_dict(), "rng": self._rng.get_state(),
-                "episode_length": self.episode_length,
-                "episode_terms": self._episode_terms.clone(), "from_start_state": self.from_start_state.clone(),
-                "start_state_ring": {k: v.clone() for k, v in self._snap.items()}, "start_state_meta": (self._snap_count, self._snap_next),
-                "potential": self._potential.clone(), "fresh": self._fresh.clone(),
+                "episode_length": self.episode_length, "episode_terms": self._episode_terms.clone(),
+                "start_state_ring": {k: v.clone() for k, v in self._snap.items()},
+                "start_state_meta": (self._snap_count, self._snap_next),
+                **{key: getattr(self, attr).clone() for key, attr in self._ADDED_STATE.items()},
                 **{k: getattr(self, k).clone() for k in self._STATE}}
 
     def load_state_dict(self, state: dict) -> None:
@@ -878,13 +881,12 @@ class StackEnv:
             setattr(self, k, state[k].to(self.device).clone())
         terms = state["episode_terms"].to(self.device)  # a state saved before the last terms existed lacks them
         self._episode_terms = torch.cat((terms, terms.new_zeros(len(terms), len(self.reward_scales) - terms.shape[1])), 1)
-        if "from_start_state" in state:  # states saved before start states existed: every episode began normally
-            self.from_start_state = state["from_start_state"].to(self.device).clone()
+        for key, attr in self._ADDED_STATE.items():  # older states: episodes begun normally, no potential yet
+            if key in state:
+                setattr(self, attr, state[key].to(self.device).clone())
+        if "start_state_ring" in state:  # older states: an empty ring
             self._snap = {k: v.to(self.device).clone() for k, v in state["start_state_ring"].items()}
             self._snap_count, self._snap_next = state["start_state_meta"]
-        if "potential" in state:  # states saved before the progress form existed: every episode pays 0 first
-            self._potential = state["potential"].to(self.device).clone()
-            self._fresh = state["fresh"].to(self.device).clone()
         self.episode_length = state["episode_length"]
         self._rng.set_state(state["rng"])
         self.physics.load_state_dict(state["physics"])
