@@ -48,6 +48,7 @@ RESUME_MAY_CHANGE = ("total_timesteps", "save_interval", "torch_threads", "env_t
                      "compile_env", "gamma", "learning_rate", "lr_schedule", "kl_threshold", "ent_coef", "switch_at",
                      "switch", "num_minibatches",
                      "minibatch_size", "update_epochs", "stage_window", "start_snapshots", "start_placed", "relax_snapshot_grip",
+                     "open_snapshot_hand",
                      *LAMBDA_FLAGS.values())
 # What --init-from must keep: what the network's shape (and its normalisers') depends on.
 INIT_MUST_KEEP = ("num_objects", "shapes", "random_orientation", "hidden", "normalize_obs", "normalize_value",
@@ -132,6 +133,11 @@ def validate(args: Args) -> None:
                          "has no stages (every object active); use 0, or a staged curriculum")
     if args.relax_snapshot_grip and not args.start_snapshots:
         raise ValueError("--relax-snapshot-grip needs --start-snapshots F > 0 (it relaxes the restarted states' grip)")
+    if not (math.isfinite(args.open_snapshot_hand) and 0 <= args.open_snapshot_hand <= 1):
+        raise ValueError(f"--open-snapshot-hand {args.open_snapshot_hand}: must be a fraction from 0 to 1 (0: none)")
+    if args.open_snapshot_hand and not args.start_snapshots:
+        raise ValueError(f"--open-snapshot-hand {args.open_snapshot_hand} needs --start-snapshots F > 0 (it opens the "
+                         "hand of restarted states)")
     if args.start_snapshots + args.start_placed >= 1:
         raise ValueError(f"--start-snapshots {args.start_snapshots} and --start-placed {args.start_placed}: their sum "
                          "must stay below 1 (the rest of the episodes start normally)")
@@ -238,7 +244,7 @@ HELP_GROUPS = {
     "reward": ("grasp_scale", "touching_table_scale", "grip_scale", "action_penalty_scale", "box_to_goal_scale",
                "goal_achieved_scale", "reward_scales", "reward_multiplier", "dense_terms"),
     "curriculum": ("curriculum", "start_stage", "max_stage", "stage_threshold", "stage_window", "start_placed",
-                   "start_snapshots", "relax_snapshot_grip", "review_stages", "switch_at", "switch", "horizon",
+                   "start_snapshots", "relax_snapshot_grip", "open_snapshot_hand", "review_stages", "switch_at", "switch", "horizon",
                    "horizon_curriculum", "fixed_episode_length"),
     "ppo": ("hidden", "learning_rate", "lr_schedule", "kl_threshold", "num_minibatches", "minibatch_size",
             "update_epochs", "gamma", "gae_lambda", "clip_coef", "clip_vloss", "vf_coef", "ent_coef", "init_logstd",
@@ -342,10 +348,14 @@ def parse_args(argv: Optional[list[str]] = None) -> Args:
         defaults = Args(**saved)
     else:
         defaults = PRESETS[known.preset or "cpu"]
-    flags = ppo_io.one_line_cli("ppo_stack.py", lambda: tyro.cli(grouped_type(defaults), args=argv,
-                                                                  description=P.__doc__.split("\n\n")[0] + " " +
-                                                                  EXIT_STATUS))
+    # tyro turns a dict field with keys in its default into one flag per key; the command line takes --reward-scales
+    # TERM VALUE ... after a checkpoint as without one: the terms it names replace the checkpoint's, the rest stay
+    saved_scales = defaults.reward_scales
+    flags = ppo_io.one_line_cli("ppo_stack.py", lambda: tyro.cli(
+        grouped_type(dataclasses.replace(defaults, reward_scales={})), args=argv,
+        description=P.__doc__.split("\n\n")[0] + " " + EXIT_STATUS))
     args = flatten(flags)
+    args = dataclasses.replace(args, reward_scales={**saved_scales, **args.reward_scales})
     given_start = any(a.split("=")[0] in ("--start-stage", "--start_stage") for a in argv)
     if known.eval and not any(a.split("=")[0] in ("--num-envs", "--num_envs") for a in argv):
         args = dataclasses.replace(args, num_envs=args.episodes)  # an evaluation runs one environment per episode

@@ -181,6 +181,10 @@ class Args:
     relax_snapshot_grip: bool = False
     """with --start-snapshots: a restarted state's finger targets are set to the fingers' positions (the squeeze of
     a pinch relaxed, the physical state unchanged), so that opening the hand is one step away"""
+    open_snapshot_hand: float = 0.0
+    """with --start-snapshots: this fraction of the restarted states begins with the hand let go (the fingers and
+    their targets fully open, the arm where it was), so that the next pick is practised from where a release leaves
+    the hand (0: none)"""
     start_placed: float = 0.0
     """beyond the paper: at stage S >= 2, this fraction of the episodes begins with the first 1 to S - 1 objects of the
     order resting in their tower slots (their bonus counted as collected), the hand at its start pose, the other objects
@@ -547,7 +551,8 @@ def make_env(args: Args, num_envs: int, seed: int, device: str, nthread: int):
                     heights=args.heights, current_object=args.current_object, obs_clip=args.clip_observations,
                     backend=args.backend, device=device, nthread=nthread, compile=args.compile_env,
                     start_snapshots=args.start_snapshots, start_placed=args.start_placed,
-                    relax_snapshot_grip=args.relax_snapshot_grip, dense_terms=args.dense_terms, gamma=args.gamma,
+                    relax_snapshot_grip=args.relax_snapshot_grip, open_snapshot_hand=args.open_snapshot_hand,
+                    dense_terms=args.dense_terms, gamma=args.gamma,
                     **CURRICULA[args.curriculum])
 
 

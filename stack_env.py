@@ -379,8 +379,8 @@ class StackEnv:
                  heights: Literal["release", "resting"] = "release",
                  current_object: Literal["release", "first_pending"] = "release", obs_clip: float | None = 5.0,
                  compile: bool = False, start_snapshots: float = 0.0, start_placed: float = 0.0,
-                 relax_snapshot_grip: bool = False, dense_terms: Literal["level", "progress"] = "level",
-                 gamma: float = 0.99):
+                 relax_snapshot_grip: bool = False, open_snapshot_hand: float = 0.0,
+                 dense_terms: Literal["level", "progress"] = "level", gamma: float = 0.99):
         for name, value, least in (("num_envs", num_envs, 1), ("episode_length", episode_length, 1),
                                    ("substeps", substeps, 1), ("nthread", nthread, 0)):  # nthread 0: all cores
             if not isinstance(value, (int, np.integer)) or value < least:
@@ -388,6 +388,8 @@ class StackEnv:
         for name, value in (("start_snapshots", start_snapshots), ("start_placed", start_placed)):
             if not (isinstance(value, (int, float)) and 0.0 <= value < 1.0):
                 raise ValueError(f"{name}={value!r} is not allowed; use a fraction >= 0 and < 1")
+        if not (isinstance(open_snapshot_hand, (int, float)) and 0.0 <= open_snapshot_hand <= 1.0):
+            raise ValueError(f"open_snapshot_hand={open_snapshot_hand!r} is not allowed; use a fraction from 0 to 1")
         if start_snapshots + start_placed >= 1.0:
             raise ValueError(f"start_snapshots={start_snapshots!r} and start_placed={start_placed!r} are not allowed "
                              "together; their sum must stay below 1 (the rest start normally)")
@@ -447,6 +449,8 @@ class StackEnv:
         # fraction start_placed begins with the first 1 to S - 1 objects of the order resting in their tower slots.
         self.start_snapshots, self.start_placed = float(start_snapshots), float(start_placed)
         self.relax_snapshot_grip = bool(relax_snapshot_grip)  # a restarted state's finger targets at the fingers
+        # this fraction of the restarted states begins with the hand let go: the fingers and their targets fully open
+        self.open_snapshot_hand = float(open_snapshot_hand)
         # this episode began from a snapshot or with objects placed for it, not normally
         self.from_start_state = zeros(N, dtype=torch.bool)
         cap = max(N, 64)
@@ -751,6 +755,12 @@ class StackEnv:
             if self.relax_snapshot_grip:  # the squeeze relaxed: the finger targets where the fingers are
                 fingers = qpos[:, self._q_adr[7:]]
                 targets = torch.cat((targets[:, :7], torch.where(use[:, None], fingers, targets[:, 7:])), 1)
+            if self.open_snapshot_hand:  # the release done: the second pick practised from where a release starts
+                opened = (use & (self._rand(n) < self.open_snapshot_hand))[:, None]
+                open_q = self.q_high[7:].expand(n, 2)
+                qpos[:, self._q_adr[7:]] = torch.where(opened, open_q, qpos[:, self._q_adr[7:]])
+                qvel[:, self._dq_adr[7:]] = torch.where(opened, 0.0, qvel[:, self._dq_adr[7:]])
+                targets = torch.cat((targets[:, :7], torch.where(opened, open_q, targets[:, 7:])), 1)
         self.order[ids] = order
         self.physics.reset(ids, qpos, qvel, torch.cat((targets, torch.zeros(n, self.model.nu - 9, device=self.device)), 1))
         self.targets[ids], self.q_initial[ids], self.goal[ids] = targets, q_initial, goal

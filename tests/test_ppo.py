@@ -1144,6 +1144,8 @@ def test_default_minibatches_in_a_training_run(tmp_path):
     (dict(review_stages=-0.1), "--review-stages -0.1: must be a fraction"),
     (dict(review_stages=0.5, curriculum="absolute"), "--review-stages 0.5 with --curriculum absolute"),
     (dict(reward_scales={"let_go": 2.0}, curriculum="absolute"), "--reward-scales let_go 2.0 with --curriculum abs"),
+    (dict(open_snapshot_hand=0.5), "--open-snapshot-hand 0.5 needs --start-snapshots"),
+    (dict(open_snapshot_hand=1.5, start_snapshots=0.5), "--open-snapshot-hand 1.5: must be a fraction from 0 to 1"),
 ])
 def test_eval_and_curriculum_flags_are_checked_before_work(fields, message):
     with pytest.raises(ValueError, match=message.replace(".", r"\.")):
@@ -1380,6 +1382,17 @@ def test_eval_runs_in_batches_of_num_envs_and_the_multiplier_keeps_its_old_name_
 
 
 CHAIN = COMMITTED_POLICY.parent / "stage2_let-go_review_seed1_last.pt"
+
+
+def test_reward_scales_given_after_a_checkpoint_that_set_some_replace_only_the_terms_named():
+    """A checkpoint trained with --reward-scales: --init-from it with --reward-scales TERM VALUE (the form used
+    without a checkpoint) changes the named term and keeps the others; --resume refuses the change, naming it."""
+    saved = torch.load(CHAIN, weights_only=False)["args"]["reward_scales"]
+    args = ppo_cli.parse_args(["--init-from", str(CHAIN), "--reward-scales", "let_go", "2"])
+    assert args.reward_scales == {**saved, "let_go": 2.0} and saved["let_go"] == 5.0
+    assert ppo_cli.parse_args(["--init-from", str(CHAIN)]).reward_scales == saved
+    with pytest.raises(ValueError, match="--reward-scales .*let_go.*--resume"):
+        ppo_cli.parse_args(["--resume", str(CHAIN), "--reward-scales", "let_go", "2"])
 
 
 def test_the_committed_stage2_run_evaluates_and_resumes_where_it_stopped(tmp_path, capsys):

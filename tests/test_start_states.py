@@ -168,6 +168,53 @@ def test_relax_snapshot_grip_puts_a_restarted_state_s_finger_targets_at_its_fing
         assert not relax or float((expected - stored_targets[7:]).abs().max()) > 0.005
 
 
+def test_open_snapshot_hand_begins_a_restarted_state_with_the_hand_let_go():
+    """With open_snapshot_hand=1 a restarted state's fingers and finger targets are fully open (the finger joints'
+    upper limits) and still, everything else the stored state; the placed object, let go, stays in its slot for 20
+    zero-action steps and let_go pays its full scale on each. A fraction 0.5 opens about half of the restarts."""
+    env = StackEnv(2, 3, seed=5, start_snapshots=0.999, episode_length=40, open_snapshot_hand=1.0,
+                   reward_scales={"let_go": 3.0})
+    env.set_active_objects(2)
+    env.reset()
+    first = env.order[0, 0].item()
+    slot = (0.45, -0.2, TABLE_TOP + HALF)
+    env.goal[0] = torch.tensor(slot)
+    put(env, 0, {first: slot})
+    env.step(torch.zeros(2, 9))  # the sub-goal achieved: env 0's state is stored
+    m = env.model
+    fingers = [int(m.joint(n).qposadr[0]) for n in ("finger_joint1", "finger_joint2")]
+    finger_dofs = [int(m.joint(n).dofadr[0]) for n in ("finger_joint1", "finger_joint2")]
+    stored_q, stored_targets = env.physics._qpos[0].copy(), env.targets[0].clone()
+    env.t[1] = env.episode_length - 1
+    env.step(torch.zeros(2, 9))
+    assert env.from_start_state[1] and env.ever_placed[1, 0]
+    upper = m.jnt_range[[m.joint(n).id for n in ("finger_joint1", "finger_joint2")], 1]
+    np.testing.assert_allclose(env.physics._qpos[1, fingers], upper, atol=1e-6)
+    assert np.abs(env.physics._qvel[1, finger_dofs]).max() == 0.0
+    others = [i for i in range(m.nq) if i not in fingers]
+    np.testing.assert_allclose(env.physics._qpos[1, others], stored_q[others], atol=1e-6)
+    assert torch.equal(env.targets[1, :7], stored_targets[:7])
+    torch.testing.assert_close(env.targets[1, 7:], torch.tensor(upper, dtype=torch.float32), atol=1e-6, rtol=0)
+    for _ in range(20):
+        _, _, _, _, infos = env.step(torch.zeros(2, 9))
+        assert abs(infos["reward_terms"]["let_go"][1].item() - 3.0) < 1e-4
+    a = int(m.joint(f"object{first}").qposadr[0])
+    assert (np.abs(env.physics._qpos[1, a:a + 3] - np.array(slot)) <= 0.03).all()
+    half = StackEnv(64, 3, seed=2, start_snapshots=0.999, episode_length=5, open_snapshot_hand=0.5)
+    half.set_active_objects(2)
+    half.reset()
+    half.targets[:, 7:] = 0.01  # stored targets a restart keeps unless it opens the hand
+    half._store_snapshots(torch.arange(64))  # every env's state stored
+    half.t[:] = half.episode_length - 1
+    half.step(torch.zeros(64, 9))
+    opened = (half.targets[:, 7:] == torch.tensor(upper, dtype=torch.float32)).all(1)
+    assert half.from_start_state.sum() >= 60 and 16 <= int(opened.sum()) <= 48
+    kept = half.from_start_state & ~opened
+    assert (half.targets[kept, 7:] == 0.01).all()
+    with pytest.raises(ValueError, match="open_snapshot_hand=1.5"):
+        StackEnv(1, 3, start_snapshots=0.5, open_snapshot_hand=1.5)
+
+
 def test_let_go_pays_the_finger_targets_opening_while_the_last_placed_object_rests_in_its_slot():
     """Stage 2, the first object's sub-goal achieved in envs 0-2. env 0: it rests in its slot, the hand away, the
     finger targets at 3.5 cm each: paid lambda * 0.07 / (fully open 0.08).
