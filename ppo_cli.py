@@ -51,8 +51,8 @@ RESUME_MAY_CHANGE = ("total_timesteps", "save_interval", "torch_threads", "env_t
                      "open_snapshot_hand",
                      *LAMBDA_FLAGS.values())
 # What --init-from must keep: what the network's shape (and its normalisers') depends on.
-INIT_MUST_KEEP = ("num_objects", "shapes", "random_orientation", "hidden", "normalize_obs", "normalize_value",
-                  "separate_critic")
+INIT_MUST_KEEP = ("num_objects", "shapes", "random_orientation", "observe_current", "hidden", "normalize_obs",
+                  "normalize_value", "separate_critic")
 SEED_MAX = 2**32 - 1  # numpy's np.random.seed takes 0 to 2**32 - 1
 INIT_LOGSTD = (-10.0, 5.0)  # the allowed initial log standard deviations
 EVAL_MAY_CHANGE = ("episodes", "eval_stages", "video", "seed", "num_envs", "torch_threads", "env_threads", "backend", "device",
@@ -240,7 +240,7 @@ HELP_GROUPS = {
     "evaluation": ("eval", "episodes", "eval_stages", "video", "plot"),
     "environment": ("num_envs", "num_objects", "shapes", "random_orientation", "episode_length", "distance",
                     "start_noise", "joint_penalty", "air_goal_single", "table_threshold", "orientation_ref", "heights",
-                    "current_object", "clip_observations"),
+                    "current_object", "observe_current", "clip_observations"),
     "reward": ("grasp_scale", "touching_table_scale", "grip_scale", "action_penalty_scale", "box_to_goal_scale",
                "goal_achieved_scale", "reward_scales", "reward_multiplier", "dense_terms"),
     "curriculum": ("curriculum", "start_stage", "max_stage", "stage_threshold", "stage_window", "start_placed",

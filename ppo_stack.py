@@ -119,7 +119,8 @@ class Args:
     goal_achieved_scale: Optional[float] = None
     """lambda of the goal-achieved term, paid on the step that ends the episode in success (None: the paper's 150)"""
     reward_scales: dict[str, float] = dataclasses.field(default_factory=dict)
-    """other reward lambdas by term name, e.g. --reward-scales ee_to_box 10 released 5 (a term not named keeps the paper's)"""
+    """other reward lambdas by term name, e.g. --reward-scales ee_to_box 10 released 5 (a term not named keeps the
+    paper's, or after --init-from, --resume or --eval the checkpoint's)"""
     dense_terms: Literal["level", "progress"] = "level"
     """beyond the paper: level (the paper's: the distance, grasp, grip and let_go terms paid at their value every step)
     or progress (potential-based shaping: gamma * value(s') - value(s), so that the switch of the current object at a
@@ -143,6 +144,9 @@ class Args:
     """goal and spawn heights: the release's z = 0.193, or centred on a resting object"""
     current_object: Literal["release", "first_pending"] = "release"
     """current object: the number of sub-goals achieved (the release), or the first active one not yet placed"""
+    observe_current: Literal["index", "state"] = "index"
+    """beyond the paper: "state" appends the current object's position, orientation and velocities, its offset from
+    the hand and its tower slot's offset from it to the observation (the release's names it by an index only)"""
     clip_observations: Optional[float] = 5.0
     """clip the raw observation to +-this before normalising (the release's clipObservations 5; None: no clip)"""
     backend: Literal["cpu", "warp"] = "cpu"
@@ -552,7 +556,7 @@ def make_env(args: Args, num_envs: int, seed: int, device: str, nthread: int):
                     backend=args.backend, device=device, nthread=nthread, compile=args.compile_env,
                     start_snapshots=args.start_snapshots, start_placed=args.start_placed,
                     relax_snapshot_grip=args.relax_snapshot_grip, open_snapshot_hand=args.open_snapshot_hand,
-                    dense_terms=args.dense_terms, gamma=args.gamma,
+                    dense_terms=args.dense_terms, gamma=args.gamma, observe_current=args.observe_current,
                     **CURRICULA[args.curriculum])
 
 

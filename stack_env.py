@@ -52,6 +52,8 @@ RELEASE_HEIGHT = 0.193  # release: goals (the first slot) and spawned objects at
 SUCCESS_TOL = 0.03  # per axis (docs/reference.md "success of an object")
 TOUCH_TABLE_MARGIN = 0.08  # release: penalty when finger midpoint z <= table top + 0.08
 GRASP_TOL = 0.03  # grasp indicator: hand within 0.03 per axis of the current object
+# observe_current="state" (beyond the paper) appends the current object's 13 values, object - hand and slot - object
+CURRENT_STATE_DIM = 13 + 3 + 3
 GRIP_TOL = 0.004  # grip term: finger gap within 4 mm of the object's width ...
 GRIP_RADIUS = 0.02  # ... and the pads' centre within 2 cm of the object's centre (docs/cpu_learning.md: pinches that hold)
 PLACED_CLEARANCE = 0.09  # start_placed: objects left on the table sit at least this far (m, xy) from the goal
@@ -380,7 +382,8 @@ class StackEnv:
                  current_object: Literal["release", "first_pending"] = "release", obs_clip: float | None = 5.0,
                  compile: bool = False, start_snapshots: float = 0.0, start_placed: float = 0.0,
                  relax_snapshot_grip: bool = False, open_snapshot_hand: float = 0.0,
-                 dense_terms: Literal["level", "progress"] = "level", gamma: float = 0.99):
+                 dense_terms: Literal["level", "progress"] = "level", gamma: float = 0.99,
+                 observe_current: Literal["index", "state"] = "index"):
         for name, value, least in (("num_envs", num_envs, 1), ("episode_length", episode_length, 1),
                                    ("substeps", substeps, 1), ("nthread", nthread, 0)):  # nthread 0: all cores
             if not isinstance(value, (int, np.integer)) or value < least:
@@ -412,6 +415,7 @@ class StackEnv:
         self.air_goal_single, self.heights, self.current_object = air_goal_single, heights, current_object
         self.table_threshold, self.orientation_ref = table_threshold, orientation_ref
         self.dense_terms, self.gamma = dense_terms, float(gamma)  # gamma: the progress form's discount (the trainer's)
+        self.observe_current = observe_current  # "state": the current object's values appended to the observation
         self.physics = make_physics(backend, self.model, self.num_envs, substeps, nthread, device)
         self.device = dev = self.physics.device
         self._scales = torch.zeros(len(REWARD_SCALES), device=dev)  # columns of compute_reward
@@ -421,7 +425,8 @@ class StackEnv:
         self._setup_indices()
 
         K, N = self.num_objects, self.num_envs
-        self.obs_dim = 9 + 9 + 3 + 13 * K + 3 + 1 + (4 if random_orientation else 0)
+        self.obs_dim = (9 + 9 + 3 + 13 * K + 3 + 1 + (4 if random_orientation else 0)
+                        + (CURRENT_STATE_DIM if observe_current == "state" else 0))
         self.single_observation_space = gym.spaces.Box(-np.inf, np.inf, (self.obs_dim,), np.float32)
         self.single_action_space = gym.spaces.Box(-1.0, 1.0, (9,), np.float32)
         self.observation_space = gym.vector.utils.batch_space(self.single_observation_space, N)
@@ -574,6 +579,13 @@ class StackEnv:
         parts = [q_scaled, 0.1 * st["dq"], st["hand_pos"], objects.flatten(1), self.goal, current.float()]
         if self.random_orientation:
             parts.append(mat_to_quat(st["hand_rot"]))
+        if self.observe_current == "state":  # beyond the paper: the current object's block, where it is from the
+            # hand and from its tower slot, so that the policy need not pick its block out by the index
+            position = self._current_position(self._active_mask(), for_observation=True)
+            rows = torch.arange(self.num_envs, device=self.device)
+            block = objects[rows, current[:, 0]]
+            slot = self._slots()[rows, position]
+            parts += [block, block[:, :3] - st["hand_pos"], slot - block[:, :3]]
         obs = torch.cat(parts, -1)
         if self.obs_clip is None:
             return obs

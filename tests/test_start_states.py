@@ -294,3 +294,33 @@ def test_progress_terms_pay_gamma_times_the_new_value_minus_the_old_and_the_rest
     assert lv["goal_achieved"][0] == 150.0 and lv["ee_to_box"].abs().max() > 0  # the set-up: success, terms paid
     with pytest.raises(ValueError, match="gamma"):
         StackEnv(1, 3, dense_terms="progress", gamma=0.0)
+
+
+def test_observe_current_state_appends_the_current_object_s_values_and_its_slot():
+    """observe_current="state": the observation is the release's 64 values and 19 more: the current object's 13
+    (position, quaternion, linear and angular velocity, as its own block), its position less the hand's and its tower
+    slot (the goal, one cube height up per placed object) less its position, read from MuJoCo. env 0 has placed its
+    first object (the current one is the second of its order), env 1 nothing. The first 64 values are the release's."""
+    kw = dict(seed=6, active_objects=2, episode_length=20)
+    env, plain = StackEnv(2, 3, observe_current="state", **kw), StackEnv(2, 3, **kw)
+    assert (env.obs_dim, plain.obs_dim) == (64 + 19, 64)
+    for e in (env, plain):
+        e.reset()
+        e.goal[0] = torch.tensor((0.45, -0.2, TABLE_TOP + HALF))
+        put(e, 0, {e.order[0, 0].item(): (0.45, -0.2, TABLE_TOP + HALF)})
+    for e in (env, plain):  # the step that achieves a sub-goal still observes the object before it (the release's)
+        e.step(torch.zeros(2, 9))
+    obs = env.step(torch.zeros(2, 9))[0].double().numpy()
+    assert env.ever_placed[0].tolist() == [True, False, False] and not env.ever_placed[1].any()
+    np.testing.assert_allclose(obs[:, :64], plain.step(torch.zeros(2, 9))[0].double().numpy(), atol=1e-6)
+    assert obs[0, 63] == env.order[0, 1].item() and obs[1, 63] == env.order[1, 0].item()
+    m = env.model
+    for i, position in ((0, 1), (1, 0)):
+        d, j = env.physics.mjdata(i), env.order[i, position].item()
+        a = int(m.joint(f"object{j}").qposadr[0])
+        block = obs[i, 64:77]
+        np.testing.assert_allclose(block, obs[i, 21 + 13 * j:21 + 13 * (j + 1)], atol=1e-7)
+        np.testing.assert_allclose(block[:7], d.qpos[a:a + 7], atol=1e-5)
+        np.testing.assert_allclose(obs[i, 77:80], d.qpos[a:a + 3] - d.site("hand").xpos, atol=1e-5)
+        slot = env.goal[i].double().numpy() + (0.0, 0.0, 2 * HALF * position)
+        np.testing.assert_allclose(obs[i, 80:83], slot - d.qpos[a:a + 3], atol=1e-5)
