@@ -1026,6 +1026,7 @@ def test_init_from_starts_a_new_run_from_a_policys_weights_at_its_stage(tmp_path
     assert setting_changes(str(fine["run_dir"])) == []  # where the run began is not a change of its settings
     for extra, message in ((["--hidden", "16"], "--init-from .* keeps .*--hidden"),
                            (["--num-objects", "2"], "network for --num-objects 3"),
+                           (["--observe-current", "state"], "network for --observe-current index"),
                            (["--resume", str(out["run_dir"] / "last.pt")], "--resume and --init-from exclude"),
                            (["--preset", "paper"], "--preset cannot be combined with --init-from")):
         with pytest.raises(ValueError, match=message):
@@ -1237,6 +1238,18 @@ def test_committed_policy_loads_evaluates_and_still_reaches(name, capsys):
     assert capsys.readouterr().out.strip().splitlines()[-1].startswith("success_rate: ")
 
 
+def test_the_committed_observe_current_policy_reads_its_wider_observation_and_reaches():
+    """The stage-1 policy trained with --observe-current state (README, Checkpoints) builds the 83-value observation it
+    trained on and succeeds: 0.50-0.61 of 500 deterministic episodes at seeds 7 and 8 (docs/cpu_learning.md), so at
+    least 4 of 16 here."""
+    args = ppo_cli.parse_args(["--eval", str(COMMITTED_POLICY.parent / "stage1_observe-current_seed1.pt"),
+                               "--episodes", "16", "--eval-stages", "1", "--seed", "3", "--torch-threads", "1",
+                               "--env-threads", "1", "--no-compile-env"])
+    assert args.observe_current == "state" and ppo_stack.make_env(args, 1, 0, "cpu", 1).obs_dim == 64 + 19
+    successes, episodes, _, _ = ppo_eval.evaluate(args)[1]
+    assert episodes == 16 and successes >= 4, successes
+
+
 def test_a_policy_from_before_a_setting_existed_keeps_the_behaviour_it_trained_with(tmp_path):
     """A policy export whose settings lack the fields added later (the goal heights, the current-object rule, the raw
     observation clip, the critic's trunk, the switch, the start states, the release's values for the CPU preset's
@@ -1381,7 +1394,7 @@ def test_eval_runs_in_batches_of_num_envs_and_the_multiplier_keeps_its_old_name_
     assert "(" + f"{successes:>3}/7" in capsys.readouterr().out
 
 
-CHAIN = COMMITTED_POLICY.parent / "stage2_let-go_review_seed1_last.pt"
+CHAIN = COMMITTED_POLICY.parent / "stage2_observe-current_seed1_last.pt"
 
 
 def test_reward_scales_given_after_a_checkpoint_that_set_some_replace_only_the_terms_named():
@@ -1397,11 +1410,12 @@ def test_reward_scales_given_after_a_checkpoint_that_set_some_replace_only_the_t
 
 def test_the_committed_stage2_run_evaluates_and_resumes_where_it_stopped(tmp_path, capsys):
     """The unfinished stage-2 run (README, Checkpoints) is a full checkpoint: --eval reads it (its stage 1, kept trained
-    by --review-stages, still succeeds: 0.95 of 500 episodes, so at least 6 of 8 here), and --resume from a copy in a
+    by --review-stages, succeeds in 500 of 500 episodes at seeds 7 and 8, so at least 6 of 8 here), and --resume from a copy in a
     folder of its run's name continues it from its step with its settings (let_go, review stages, start snapshots)."""
     args = ppo_cli.parse_args(["--eval", str(CHAIN), "--episodes", "8", "--eval-stages", "1", "--seed", "3",
                                "--torch-threads", "1", "--env-threads", "1", "--no-compile-env"])
-    assert (args.review_stages, args.reward_scales["let_go"], args.start_snapshots) == (0.25, 5.0, 0.5)
+    assert (args.review_stages, args.reward_scales["let_go"], args.start_snapshots, args.observe_current) == (
+        0.25, 5.0, 0.5, "state")
     successes, episodes, _, _ = ppo_eval.evaluate(args)[1]
     assert episodes == 8 and successes >= 6, successes
     ckpt = torch.load(CHAIN, weights_only=False)
