@@ -171,6 +171,11 @@ def validate(args: Args) -> None:
     for name, value in args.reward_scales.items():
         if (problem := reward_scale_problem(name, value)) is not None:
             raise ValueError(f"--reward-scales {name} {value}: {problem}")
+    if args.sub_goal_speed is not None and not (math.isfinite(args.sub_goal_speed) and args.sub_goal_speed > 0):
+        raise ValueError(f"--sub-goal-speed {args.sub_goal_speed}: must be a speed > 0 (m/s), or None (any speed)")
+    if args.sub_goal_speed is not None and CURRICULA[args.curriculum]["reward_mode"] == "absolute":
+        raise ValueError(f"--sub-goal-speed {args.sub_goal_speed} with --curriculum absolute: its reward has no "
+                         "sub-goals in order; use a gated curriculum, or leave --sub-goal-speed out")
     if args.reward_scales.get("let_go") and CURRICULA[args.curriculum]["reward_mode"] == "absolute":
         raise ValueError(f"--reward-scales let_go {args.reward_scales['let_go']} with --curriculum absolute: its reward "
                          "has no current object, so nothing is let go after a sub-goal; use a staged curriculum")
@@ -242,7 +247,8 @@ HELP_GROUPS = {
                     "start_noise", "joint_penalty", "air_goal_single", "table_threshold", "orientation_ref", "heights",
                     "current_object", "observe_current", "clip_observations"),
     "reward": ("grasp_scale", "touching_table_scale", "grip_scale", "action_penalty_scale", "box_to_goal_scale",
-               "goal_achieved_scale", "reward_scales", "reward_multiplier", "dense_terms"),
+               "goal_achieved_scale", "reward_scales", "reward_multiplier", "dense_terms",
+               "sub_goal_speed"),
     "curriculum": ("curriculum", "start_stage", "max_stage", "stage_threshold", "stage_window", "start_placed",
                    "start_snapshots", "relax_snapshot_grip", "open_snapshot_hand", "review_stages", "switch_at", "switch", "horizon",
                    "horizon_curriculum", "fixed_episode_length"),

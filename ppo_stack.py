@@ -125,6 +125,9 @@ class Args:
     """beyond the paper: level (the paper's: the distance, grasp, grip and let_go terms paid at their value every step)
     or progress (potential-based shaping: gamma * value(s') - value(s), so that the switch of the current object at a
     sub-goal costs its drop once, not every step after it)"""
+    sub_goal_speed: Optional[float] = None
+    """beyond the paper: a sub-goal (its bonus, and the switch to the next object) counts only once the object rests in
+    its slot moving at most this fast (m/s); success is unchanged (None: at any speed, the paper's)"""
     distance: Literal["l1", "l2sq"] = "l1"
     """distance in the dense terms: l1 (the release) or l2sq (the paper's text)"""
     start_noise: Literal["release", "paper"] = "release"
@@ -557,6 +560,7 @@ def make_env(args: Args, num_envs: int, seed: int, device: str, nthread: int):
                     start_snapshots=args.start_snapshots, start_placed=args.start_placed,
                     relax_snapshot_grip=args.relax_snapshot_grip, open_snapshot_hand=args.open_snapshot_hand,
                     dense_terms=args.dense_terms, gamma=args.gamma, observe_current=args.observe_current,
+                    sub_goal_speed=args.sub_goal_speed,
                     **CURRICULA[args.curriculum])
 
 

@@ -383,7 +383,7 @@ class StackEnv:
                  compile: bool = False, start_snapshots: float = 0.0, start_placed: float = 0.0,
                  relax_snapshot_grip: bool = False, open_snapshot_hand: float = 0.0,
                  dense_terms: Literal["level", "progress"] = "level", gamma: float = 0.99,
-                 observe_current: Literal["index", "state"] = "index"):
+                 observe_current: Literal["index", "state"] = "index", sub_goal_speed: float | None = None):
         for name, value, least in (("num_envs", num_envs, 1), ("episode_length", episode_length, 1),
                                    ("substeps", substeps, 1), ("nthread", nthread, 0)):  # nthread 0: all cores
             if not isinstance(value, (int, np.integer)) or value < least:
@@ -396,6 +396,11 @@ class StackEnv:
         if start_snapshots + start_placed >= 1.0:
             raise ValueError(f"start_snapshots={start_snapshots!r} and start_placed={start_placed!r} are not allowed "
                              "together; their sum must stay below 1 (the rest start normally)")
+        if sub_goal_speed is not None and not (isinstance(sub_goal_speed, (int, float)) and 0 < sub_goal_speed < math.inf):
+            raise ValueError(f"sub_goal_speed={sub_goal_speed!r} is not allowed; use a speed > 0 (m/s), or None")
+        if sub_goal_speed is not None and reward_mode == "absolute":
+            raise ValueError(f"sub_goal_speed={sub_goal_speed!r} is not allowed with the absolute reward (it has no "
+                             "sub-goals in order); use the gated reward, or None")
         if not (isinstance(gamma, (int, float)) and 0.0 < gamma <= 1.0):
             raise ValueError(f"gamma={gamma!r} is not allowed; use a discount > 0 and <= 1")
         if obs_clip is not None and not (math.isfinite(obs_clip) and obs_clip > 0):
@@ -416,6 +421,7 @@ class StackEnv:
         self.table_threshold, self.orientation_ref = table_threshold, orientation_ref
         self.dense_terms, self.gamma = dense_terms, float(gamma)  # gamma: the progress form's discount (the trainer's)
         self.observe_current = observe_current  # "state": the current object's values appended to the observation
+        self.sub_goal_speed = sub_goal_speed  # a sub-goal counts only with the object this slow (m/s); None: any speed
         self.physics = make_physics(backend, self.model, self.num_envs, substeps, nthread, device)
         self.device = dev = self.physics.device
         self._scales = torch.zeros(len(REWARD_SCALES), device=dev)  # columns of compute_reward
@@ -653,7 +659,7 @@ class StackEnv:
             # Release: slot k counts as filled by any object; distances over all objects to the goal.
             err = (st["obj_pos"][:, None, :, :] - slots[:, :, None, :]).abs()  # [N, slot, object, 3]
             in_slot = self._in_slot(err, slots[:, :, None, 2], st["obj_pos"][:, None, :, 2])  # [N, slot, object]
-            placed = in_place = in_slot.any(2)
+            placed = in_place = countable = in_slot.any(2)
             box_to_goal = self._dist(st["obj_pos"] - self.goal[:, None]).mean(1)
             ee_to_box = self._dist(st["obj_pos"] - st["ee"][:, None]).mean(1)
             near_current = pads_on = torch.zeros(N, dtype=torch.bool, device=self.device)
@@ -663,7 +669,10 @@ class StackEnv:
         else:
             in_place = (self._in_slot((ordered - slots).abs(), slots[..., 2], ordered[..., 2])
                         if self.shape == "cubes" else self._tetrominoes_in_place(ordered))
-            placed = in_place & active
+            placed = countable = in_place & active
+            if self.sub_goal_speed is not None:  # beyond the paper: set down, not passed through its slot in motion
+                speed = st["obj_linvel"].gather(1, self.order[..., None].expand(N, K, 3)).norm(dim=-1)
+                countable = placed & (speed <= self.sub_goal_speed)
             c = self._current_position(active)  # before this step's sub-goals, as in the release
             box_to_goal = self._dist(ordered[rows, c] - slots[rows, c])
             ee_to_box = self._dist(st["ee"] - ordered[rows, c])
@@ -674,7 +683,7 @@ class StackEnv:
             released = (placed & ((grasp_point[:, None] - ordered).abs() > GRASP_TOL).all(-1)).sum(1)
             # let_go: the object of the last sub-goal rests in its slot and the hand is not at the current object
             after_sub_goal = (c > 0) & placed[rows, (c - 1).clamp(min=0)] & ~near_current
-        new_sub_goals = placed & ~self.ever_placed
+        new_sub_goals = countable & ~self.ever_placed
         if self.stop_on == "all":
             success = in_place.all(1)
         else:
