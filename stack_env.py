@@ -581,13 +581,13 @@ class StackEnv:
         if self.pad_inactive:
             active_by_object = torch.zeros_like(self.ever_placed).scatter(1, self.order, self._active_mask())
             objects = objects * active_by_object[..., None]
-        current = self.order.gather(1, self._current_position(self._active_mask(), for_observation=True)[:, None])
+        position = self._current_position(self._active_mask(), for_observation=True)
+        current = self.order.gather(1, position[:, None])
         parts = [q_scaled, 0.1 * st["dq"], st["hand_pos"], objects.flatten(1), self.goal, current.float()]
         if self.random_orientation:
             parts.append(mat_to_quat(st["hand_rot"]))
         if self.observe_current == "state":  # beyond the paper: the current object's block, where it is from the
             # hand and from its tower slot, so that the policy need not pick its block out by the index
-            position = self._current_position(self._active_mask(), for_observation=True)
             rows = torch.arange(self.num_envs, device=self.device)
             block = objects[rows, current[:, 0]]
             slot = self._slots()[rows, position]
@@ -659,7 +659,7 @@ class StackEnv:
             # Release: slot k counts as filled by any object; distances over all objects to the goal.
             err = (st["obj_pos"][:, None, :, :] - slots[:, :, None, :]).abs()  # [N, slot, object, 3]
             in_slot = self._in_slot(err, slots[:, :, None, 2], st["obj_pos"][:, None, :, 2])  # [N, slot, object]
-            placed = in_place = countable = in_slot.any(2)
+            placed = in_place = in_slot.any(2)
             box_to_goal = self._dist(st["obj_pos"] - self.goal[:, None]).mean(1)
             ee_to_box = self._dist(st["obj_pos"] - st["ee"][:, None]).mean(1)
             near_current = pads_on = torch.zeros(N, dtype=torch.bool, device=self.device)
@@ -669,10 +669,7 @@ class StackEnv:
         else:
             in_place = (self._in_slot((ordered - slots).abs(), slots[..., 2], ordered[..., 2])
                         if self.shape == "cubes" else self._tetrominoes_in_place(ordered))
-            placed = countable = in_place & active
-            if self.sub_goal_speed is not None:  # beyond the paper: set down, not passed through its slot in motion
-                speed = st["obj_linvel"].gather(1, self.order[..., None].expand(N, K, 3)).norm(dim=-1)
-                countable = placed & (speed <= self.sub_goal_speed)
+            placed = in_place & active
             c = self._current_position(active)  # before this step's sub-goals, as in the release
             box_to_goal = self._dist(ordered[rows, c] - slots[rows, c])
             ee_to_box = self._dist(st["ee"] - ordered[rows, c])
@@ -683,7 +680,10 @@ class StackEnv:
             released = (placed & ((grasp_point[:, None] - ordered).abs() > GRASP_TOL).all(-1)).sum(1)
             # let_go: the object of the last sub-goal rests in its slot and the hand is not at the current object
             after_sub_goal = (c > 0) & placed[rows, (c - 1).clamp(min=0)] & ~near_current
-        new_sub_goals = countable & ~self.ever_placed
+        new_sub_goals = placed & ~self.ever_placed
+        if self.sub_goal_speed is not None:  # beyond the paper (gated reward only): set down, not passed through in motion
+            speed = st["obj_linvel"].gather(1, self.order[..., None].expand(N, K, 3)).norm(dim=-1)  # by tower position
+            new_sub_goals &= speed <= self.sub_goal_speed
         if self.stop_on == "all":
             success = in_place.all(1)
         else:
