@@ -176,6 +176,12 @@ def validate(args: Args) -> None:
     if args.sub_goal_speed is not None and CURRICULA[args.curriculum]["reward_mode"] == "absolute":
         raise ValueError(f"--sub-goal-speed {args.sub_goal_speed} with --curriculum absolute: its reward has no "
                          "sub-goals in order; use a gated curriculum, or leave --sub-goal-speed out")
+    if args.sub_goal_clear is not None and not (math.isfinite(args.sub_goal_clear) and 0 < args.sub_goal_clear <= 0.5):
+        raise ValueError(f"--sub-goal-clear {args.sub_goal_clear}: must be a height > 0 and <= 0.5 (m), or None (any "
+                         "height)")
+    if args.sub_goal_clear is not None and CURRICULA[args.curriculum]["reward_mode"] == "absolute":
+        raise ValueError(f"--sub-goal-clear {args.sub_goal_clear} with --curriculum absolute: its reward has no "
+                         "sub-goals in order; use a gated curriculum, or leave --sub-goal-clear out")
     if args.reward_scales.get("let_go") and CURRICULA[args.curriculum]["reward_mode"] == "absolute":
         raise ValueError(f"--reward-scales let_go {args.reward_scales['let_go']} with --curriculum absolute: its reward "
                          "has no current object, so nothing is let go after a sub-goal; use a staged curriculum")
@@ -248,7 +254,7 @@ HELP_GROUPS = {
                     "current_object", "observe_current", "clip_observations"),
     "reward": ("grasp_scale", "touching_table_scale", "grip_scale", "action_penalty_scale", "box_to_goal_scale",
                "goal_achieved_scale", "reward_scales", "reward_multiplier", "dense_terms",
-               "sub_goal_speed"),
+               "sub_goal_speed", "sub_goal_clear"),
     "curriculum": ("curriculum", "start_stage", "max_stage", "stage_threshold", "stage_window", "start_placed",
                    "start_snapshots", "relax_snapshot_grip", "open_snapshot_hand", "review_stages", "switch_at", "switch", "horizon",
                    "horizon_curriculum", "fixed_episode_length"),

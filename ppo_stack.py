@@ -128,6 +128,11 @@ class Args:
     sub_goal_speed: Optional[float] = None
     """beyond the paper: a sub-goal (its bonus, and the switch to the next object) counts only once the object rests in
     its slot moving at most this fast (m/s); success is unchanged (None: at any speed, the paper's)"""
+    sub_goal_clear: Optional[float] = None
+    """beyond the paper: a sub-goal (its bonus, and the switch to the next object) counts only once the finger midpoint
+    stands this far (m) above the placed object's centre, i.e. the hand has let it go and lifted clear of it (0.09:
+    the pads' lower edge, 5.4 cm below it, 6 mm over a cube's top); the sub-goals of the step that completes the tower count as
+    before; success is unchanged (None: at any height, the paper's)"""
     distance: Literal["l1", "l2sq"] = "l1"
     """distance in the dense terms: l1 (the release) or l2sq (the paper's text)"""
     start_noise: Literal["release", "paper"] = "release"
@@ -560,7 +565,7 @@ def make_env(args: Args, num_envs: int, seed: int, device: str, nthread: int):
                     start_snapshots=args.start_snapshots, start_placed=args.start_placed,
                     relax_snapshot_grip=args.relax_snapshot_grip, open_snapshot_hand=args.open_snapshot_hand,
                     dense_terms=args.dense_terms, gamma=args.gamma, observe_current=args.observe_current,
-                    sub_goal_speed=args.sub_goal_speed,
+                    sub_goal_speed=args.sub_goal_speed, sub_goal_clear=args.sub_goal_clear,
                     **CURRICULA[args.curriculum])
 
 

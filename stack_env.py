@@ -383,7 +383,8 @@ class StackEnv:
                  compile: bool = False, start_snapshots: float = 0.0, start_placed: float = 0.0,
                  relax_snapshot_grip: bool = False, open_snapshot_hand: float = 0.0,
                  dense_terms: Literal["level", "progress"] = "level", gamma: float = 0.99,
-                 observe_current: Literal["index", "state"] = "index", sub_goal_speed: float | None = None):
+                 observe_current: Literal["index", "state"] = "index", sub_goal_speed: float | None = None,
+                 sub_goal_clear: float | None = None):
         for name, value, least in (("num_envs", num_envs, 1), ("episode_length", episode_length, 1),
                                    ("substeps", substeps, 1), ("nthread", nthread, 0)):  # nthread 0: all cores
             if not isinstance(value, (int, np.integer)) or value < least:
@@ -400,6 +401,12 @@ class StackEnv:
             raise ValueError(f"sub_goal_speed={sub_goal_speed!r} is not allowed; use a speed > 0 (m/s), or None")
         if sub_goal_speed is not None and reward_mode == "absolute":
             raise ValueError(f"sub_goal_speed={sub_goal_speed!r} is not allowed with the absolute reward (it has no "
+                             "sub-goals in order); use the gated reward, or None")
+        if sub_goal_clear is not None and not (isinstance(sub_goal_clear, (int, float)) and 0 < sub_goal_clear <= 0.5):
+            raise ValueError(f"sub_goal_clear={sub_goal_clear!r} is not allowed; use a height > 0 and <= 0.5 (m), "
+                             "or None")
+        if sub_goal_clear is not None and reward_mode == "absolute":
+            raise ValueError(f"sub_goal_clear={sub_goal_clear!r} is not allowed with the absolute reward (it has no "
                              "sub-goals in order); use the gated reward, or None")
         if not (isinstance(gamma, (int, float)) and 0.0 < gamma <= 1.0):
             raise ValueError(f"gamma={gamma!r} is not allowed; use a discount > 0 and <= 1")
@@ -422,6 +429,7 @@ class StackEnv:
         self.dense_terms, self.gamma = dense_terms, float(gamma)  # gamma: the progress form's discount (the trainer's)
         self.observe_current = observe_current  # "state": the current object's values appended to the observation
         self.sub_goal_speed = sub_goal_speed  # a sub-goal counts only with the object this slow (m/s); None: any speed
+        self.sub_goal_clear = sub_goal_clear  # ... and with the hand this high above it (m); None: at any height
         self.physics = make_physics(backend, self.model, self.num_envs, substeps, nthread, device)
         self.device = dev = self.physics.device
         self._scales = torch.zeros(len(REWARD_SCALES), device=dev)  # columns of compute_reward
@@ -680,14 +688,19 @@ class StackEnv:
             released = (placed & ((grasp_point[:, None] - ordered).abs() > GRASP_TOL).all(-1)).sum(1)
             # let_go: the object of the last sub-goal rests in its slot and the hand is not at the current object
             after_sub_goal = (c > 0) & placed[rows, (c - 1).clamp(min=0)] & ~near_current
-        new_sub_goals = placed & ~self.ever_placed
-        if self.sub_goal_speed is not None:  # beyond the paper (gated reward only): set down, not passed through in motion
-            speed = st["obj_linvel"].gather(1, self.order[..., None].expand(N, K, 3)).norm(dim=-1)  # by tower position
-            new_sub_goals &= speed <= self.sub_goal_speed
         if self.stop_on == "all":
             success = in_place.all(1)
         else:
             success = (placed | ~active).all(1)
+        new_sub_goals = placed & ~self.ever_placed
+        if self.sub_goal_speed is not None:  # beyond the paper (gated reward only): set down, not passed through in motion
+            speed = st["obj_linvel"].gather(1, self.order[..., None].expand(N, K, 3)).norm(dim=-1)  # by tower position
+            new_sub_goals &= speed <= self.sub_goal_speed
+        if self.sub_goal_clear is not None:  # beyond the paper (gated reward only): let go and lifted clear of it
+            # the finger midpoint at least sub_goal_clear above the object's centre; the sub-goals of the step that
+            # completes the tower (and ends the episode) count as before
+            clear = st["ee"][:, None, 2] - ordered[..., 2] >= self.sub_goal_clear
+            new_sub_goals &= clear | success[:, None]
         q = st["q"]
         q_ref = 0.5 * (self.q_low + self.q_high) if self.joint_penalty == "midrange" else self.q_initial
         touch_z = TABLE_TOP + (TOUCH_TABLE_MARGIN if self.table_threshold == "release" else 0.0)  # paper's text: 0

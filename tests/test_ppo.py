@@ -1146,6 +1146,9 @@ def test_default_minibatches_in_a_training_run(tmp_path):
     (dict(review_stages=0.5, curriculum="absolute"), "--review-stages 0.5 with --curriculum absolute"),
     (dict(reward_scales={"let_go": 2.0}, curriculum="absolute"), "--reward-scales let_go 2.0 with --curriculum abs"),
     (dict(open_snapshot_hand=0.5), "--open-snapshot-hand 0.5 needs --start-snapshots"),
+    (dict(sub_goal_clear=0.6), r"--sub-goal-clear 0.6: must be a height > 0 and <= 0.5 \(m\)"),
+    (dict(sub_goal_clear=0.09, curriculum="absolute"), "--sub-goal-clear 0.09 with --curriculum absolute"),
+    (dict(sub_goal_speed=-1.0), r"--sub-goal-speed -1.0: must be a speed > 0 \(m/s\)"),
     (dict(open_snapshot_hand=1.5, start_snapshots=0.5), "--open-snapshot-hand 1.5: must be a fraction from 0 to 1"),
 ])
 def test_eval_and_curriculum_flags_are_checked_before_work(fields, message):

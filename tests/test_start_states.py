@@ -350,3 +350,43 @@ def test_sub_goal_speed_counts_a_sub_goal_only_for_an_object_set_down_in_its_slo
         assert env.ever_placed[:, 0].tolist() == [e > 0 for e in expected]
     with pytest.raises(ValueError, match="sub_goal_speed=0.1 is not allowed with the absolute reward"):
         StackEnv(1, 3, reward_mode="absolute", sub_goal_speed=0.1)
+
+
+def finger_midpoint_over(env, i, j):
+    """How far the finger bodies' midpoint stands above object j's centre in env i, from MuJoCo."""
+    d = env.physics.mjdata(i)
+    return 0.5 * (d.body("left_finger").xpos[2] + d.body("right_finger").xpos[2]) - d.body(f"object{j}").xpos[2]
+
+
+def test_sub_goal_clear_counts_a_sub_goal_only_once_the_hand_is_lifted_clear_of_the_object():
+    """The first object rests in its slot, the hand near its start pose; its height under the finger midpoint after
+    one step, h, read from MuJoCo. sub_goal_clear just below h: the sub-goal counts (bonus, next object current); just above h:
+    on target but no sub-goal, the first object stays current; at stage 1 the same placement completes the tower,
+    and its sub-goal counts at any height. The absolute reward refuses the option."""
+    probe = StackEnv(1, 3, seed=4, active_objects=2)
+    probe.reset()
+    first = probe.order[0, 0].item()
+    slot = (0.45, -0.2, TABLE_TOP + HALF)
+    probe.goal[0] = torch.tensor(slot)
+    put(probe, 0, {first: slot})
+    probe.step(torch.zeros(1, 9))  # the same step as below, without the option
+    h = finger_midpoint_over(probe, 0, first)
+    assert 0.1 < h < 0.5, h  # the hand near its start pose, well above the cube
+    for active, clear, counted in ((2, h - 0.01, True), (2, h + 0.01, False), (1, h + 0.01, True), (2, None, True)):
+        env = StackEnv(1, 3, seed=4, active_objects=active, sub_goal_clear=clear, reward_scales={"sub_goal_bonus": 1.0})
+        env.reset()
+        first = env.order[0, 0].item()
+        env.goal[0] = torch.tensor(slot)
+        put(env, 0, {first: slot})
+        _, _, terminated, _, infos = env.step(torch.zeros(1, 9))
+        assert infos["reward_terms"]["objects_on_target"].tolist() == [1.0]
+        assert infos["reward_terms"]["sub_goal_bonus"].tolist() == [1.0 if counted else 0.0], (active, clear)
+        assert terminated.tolist() == [active == 1]  # at stage 1 the env has restarted: nothing more to read
+        if active == 2:
+            assert abs(finger_midpoint_over(env, 0, first) - h) < 1e-6  # the same state as the probe's
+            assert env.ever_placed[0, 0].item() is counted
+            assert env._current_position(env._active_mask()).tolist() == [1 if counted else 0]
+    with pytest.raises(ValueError, match="sub_goal_clear=0.09 is not allowed with the absolute reward"):
+        StackEnv(1, 3, reward_mode="absolute", sub_goal_clear=0.09)
+    with pytest.raises(ValueError, match=r"sub_goal_clear=0.0 is not allowed; use a height > 0 and <= 0.5"):
+        StackEnv(1, 3, sub_goal_clear=0.0)
