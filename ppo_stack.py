@@ -127,7 +127,8 @@ class Args:
     sub-goal costs its drop once, not every step after it)"""
     sub_goal_speed: Optional[float] = None
     """beyond the paper: a sub-goal (its bonus, and the switch to the next object) counts only once the object rests in
-    its slot moving at most this fast (m/s); success is unchanged (None: at any speed, the paper's)"""
+    its slot moving at most this fast (m/s); the sub-goals of the step that completes the tower count as before;
+    success is unchanged (None: at any speed, the paper's)"""
     sub_goal_clear: Optional[float] = None
     """beyond the paper: a sub-goal (its bonus, and the switch to the next object) counts only once the finger midpoint
     stands this far (m) above the placed object's centre, i.e. the hand has let it go and lifted clear of it (0.09:

@@ -693,14 +693,16 @@ class StackEnv:
         else:
             success = (placed | ~active).all(1)
         new_sub_goals = placed & ~self.ever_placed
-        if self.sub_goal_speed is not None:  # beyond the paper (gated reward only): set down, not passed through in motion
+        # beyond the paper (gated reward only): a sub-goal held back until its object is set down (sub_goal_speed) and
+        # the hand has let go of it and lifted clear (sub_goal_clear: the finger midpoint that far above the object's
+        # centre); the sub-goals of the step that completes the tower, and ends the episode, count as before
+        held_back = torch.zeros_like(new_sub_goals)
+        if self.sub_goal_speed is not None:
             speed = st["obj_linvel"].gather(1, self.order[..., None].expand(N, K, 3)).norm(dim=-1)  # by tower position
-            new_sub_goals &= speed <= self.sub_goal_speed
-        if self.sub_goal_clear is not None:  # beyond the paper (gated reward only): let go and lifted clear of it
-            # the finger midpoint at least sub_goal_clear above the object's centre; the sub-goals of the step that
-            # completes the tower (and ends the episode) count as before
-            clear = st["ee"][:, None, 2] - ordered[..., 2] >= self.sub_goal_clear
-            new_sub_goals &= clear | success[:, None]
+            held_back |= speed > self.sub_goal_speed
+        if self.sub_goal_clear is not None:
+            held_back |= st["ee"][:, None, 2] - ordered[..., 2] < self.sub_goal_clear
+        new_sub_goals &= ~held_back | success[:, None]
         q = st["q"]
         q_ref = 0.5 * (self.q_low + self.q_high) if self.joint_penalty == "midrange" else self.q_initial
         touch_z = TABLE_TOP + (TOUCH_TABLE_MARGIN if self.table_threshold == "release" else 0.0)  # paper's text: 0

@@ -329,9 +329,11 @@ def test_observe_current_state_appends_the_current_object_s_values_and_its_slot(
 def test_sub_goal_speed_counts_a_sub_goal_only_for_an_object_set_down_in_its_slot():
     """sub_goal_speed=0.05: env 0's first object rests in its slot: its sub-goal is achieved (bonus paid, the next
     object current); env 1's sits in its slot sliding at 0.5 m/s (MuJoCo's velocity, set by hand): in place (paid as on
-    target) but no sub-goal; without the option env 1's counts. The absolute reward refuses the option."""
-    for speed, expected in ((0.05, [1.0, 0.0]), (None, [1.0, 1.0])):
-        env = StackEnv(2, 3, seed=4, active_objects=2, sub_goal_speed=speed, reward_scales={"sub_goal_bonus": 1.0})
+    target) but no sub-goal; without the option env 1's counts; at stage 1 the same placements complete the tower
+    and both count. The absolute reward refuses the option."""
+    for active, speed, expected in ((2, 0.05, [1.0, 0.0]), (2, None, [1.0, 1.0]), (1, 0.05, [1.0, 1.0])):
+        env = StackEnv(2, 3, seed=4, active_objects=active, sub_goal_speed=speed,
+                       reward_scales={"sub_goal_bonus": 1.0})
         env.reset()
         m = env.model
         slot = (0.45, -0.2, TABLE_TOP + HALF)
@@ -344,10 +346,12 @@ def test_sub_goal_speed_counts_a_sub_goal_only_for_an_object_set_down_in_its_slo
                 qvel[int(m.joint(f"object{first}").dofadr[0])] = 0.5  # sliding along x
                 env.physics.reset(torch.tensor([i]), torch.from_numpy(env.physics._qpos[i:i + 1].copy()),
                                   torch.from_numpy(qvel[None]), env.targets[i:i + 1].double())
-        _, _, _, _, infos = env.step(torch.zeros(2, 9))
+        _, _, terminated, _, infos = env.step(torch.zeros(2, 9))
         assert infos["reward_terms"]["objects_on_target"].tolist() == [1.0, 1.0]
-        assert infos["reward_terms"]["sub_goal_bonus"].tolist() == expected, speed
-        assert env.ever_placed[:, 0].tolist() == [e > 0 for e in expected]
+        assert infos["reward_terms"]["sub_goal_bonus"].tolist() == expected, (active, speed)
+        assert terminated.tolist() == [active == 1] * 2
+        if active == 2:  # (at stage 1 both envs have restarted)
+            assert env.ever_placed[:, 0].tolist() == [e > 0 for e in expected]
     with pytest.raises(ValueError, match="sub_goal_speed=0.1 is not allowed with the absolute reward"):
         StackEnv(1, 3, reward_mode="absolute", sub_goal_speed=0.1)
 
