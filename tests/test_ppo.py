@@ -1397,7 +1397,7 @@ def test_eval_runs_in_batches_of_num_envs_and_the_multiplier_keeps_its_old_name_
     assert "(" + f"{successes:>3}/7" in capsys.readouterr().out
 
 
-CHAIN = COMMITTED_POLICY.parent / "stage2_observe-current_seed1_last.pt"
+CHAIN = COMMITTED_POLICY.parent / "stage2_tower_seed1_last.pt"
 
 
 def test_reward_scales_given_after_a_checkpoint_that_set_some_replace_only_the_terms_named():
@@ -1411,16 +1411,21 @@ def test_reward_scales_given_after_a_checkpoint_that_set_some_replace_only_the_t
         ppo_cli.parse_args(["--resume", str(CHAIN), "--reward-scales", "let_go", "2"])
 
 
-def test_the_committed_stage2_run_evaluates_and_resumes_where_it_stopped(tmp_path, capsys):
-    """The unfinished stage-2 run (README, Checkpoints) is a full checkpoint: --eval reads it (its stage 1, kept trained
-    by --review-stages, succeeds in 500 of 500 episodes at seeds 7 and 8, so at least 6 of 8 here), and --resume from a copy in a
-    folder of its run's name continues it from its step with its settings (let_go, review stages, start snapshots)."""
-    args = ppo_cli.parse_args(["--eval", str(CHAIN), "--episodes", "8", "--eval-stages", "1", "--seed", "3",
-                               "--torch-threads", "1", "--env-threads", "1", "--no-compile-env"])
+def test_the_committed_stage2_run_builds_towers_and_resumes_where_it_stopped(tmp_path, capsys):
+    """The stage-2 run (README, Checkpoints) is a full checkpoint: --eval reads it and builds the 2-cube tower (425 and 425
+    of 500 at seeds 7 and 8, so at least 10 of 16 here; its stage 1, kept trained by --review-stages, 497 and 495, so
+    at least 6 of 8), and --resume from a copy in a folder of its run's name continues it from its step with its
+    settings (the sub-goal rules, let_go, review stages, start snapshots)."""
+    base = ["--eval", str(CHAIN), "--seed", "3", "--torch-threads", "1", "--env-threads", "1", "--no-compile-env"]
+    args = ppo_cli.parse_args(base + ["--episodes", "8", "--eval-stages", "1"])
     assert (args.review_stages, args.reward_scales["let_go"], args.start_snapshots, args.observe_current) == (
         0.25, 5.0, 0.5, "state")
+    assert (args.sub_goal_clear, args.sub_goal_speed, args.dense_terms) == (0.09, 0.05, "progress")
     successes, episodes, _, _ = ppo_eval.evaluate(args)[1]
     assert episodes == 8 and successes >= 6, successes
+    args = ppo_cli.parse_args(base + ["--episodes", "16", "--eval-stages", "2", "--num-envs", "16"])
+    successes, episodes, _, _ = ppo_eval.evaluate(args)[2]
+    assert episodes == 16 and successes >= 10, successes
     ckpt = torch.load(CHAIN, weights_only=False)
     folder = tmp_path / ckpt["args"]["run_name"]
     folder.mkdir()
