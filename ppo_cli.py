@@ -171,17 +171,14 @@ def validate(args: Args) -> None:
     for name, value in args.reward_scales.items():
         if (problem := reward_scale_problem(name, value)) is not None:
             raise ValueError(f"--reward-scales {name} {value}: {problem}")
-    if args.sub_goal_speed is not None and not (math.isfinite(args.sub_goal_speed) and args.sub_goal_speed > 0):
-        raise ValueError(f"--sub-goal-speed {args.sub_goal_speed}: must be a speed > 0 (m/s), or None (any speed)")
-    if args.sub_goal_speed is not None and CURRICULA[args.curriculum]["reward_mode"] == "absolute":
-        raise ValueError(f"--sub-goal-speed {args.sub_goal_speed} with --curriculum absolute: its reward has no "
-                         "sub-goals in order; use a gated curriculum, or leave --sub-goal-speed out")
-    if args.sub_goal_clear is not None and not (math.isfinite(args.sub_goal_clear) and 0 < args.sub_goal_clear <= 0.5):
-        raise ValueError(f"--sub-goal-clear {args.sub_goal_clear}: must be a height > 0 and <= 0.5 (m), or None (any "
-                         "height)")
-    if args.sub_goal_clear is not None and CURRICULA[args.curriculum]["reward_mode"] == "absolute":
-        raise ValueError(f"--sub-goal-clear {args.sub_goal_clear} with --curriculum absolute: its reward has no "
-                         "sub-goals in order; use a gated curriculum, or leave --sub-goal-clear out")
+    from stack_env import SUB_GOAL_RULES  # noqa: PLC0415  (the environment's table, checked before it is built)
+    for name, (allowed, what) in SUB_GOAL_RULES.items():
+        value, flag = getattr(args, name), "--" + name.replace("_", "-")
+        if value is not None and not allowed(value):
+            raise ValueError(f"{flag} {value}: must be {what}, or None (the paper's: no such rule)")
+        if value is not None and CURRICULA[args.curriculum]["reward_mode"] == "absolute":
+            raise ValueError(f"{flag} {value} with --curriculum absolute: its reward has no sub-goals in order; use a "
+                             f"gated curriculum, or leave {flag} out")
     if args.reward_scales.get("let_go") and CURRICULA[args.curriculum]["reward_mode"] == "absolute":
         raise ValueError(f"--reward-scales let_go {args.reward_scales['let_go']} with --curriculum absolute: its reward "
                          "has no current object, so nothing is let go after a sub-goal; use a staged curriculum")

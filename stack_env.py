@@ -109,6 +109,11 @@ def reward_scale_problem(name: str, value: float) -> str | None:
     return None
 
 
+# The sub-goal rules beyond the paper (gated reward only): what each allows (StackEnv and the trainer's flags).
+SUB_GOAL_RULES = {"sub_goal_speed": (lambda v: 0 < v < math.inf, "a speed > 0 (m/s)"),
+                  "sub_goal_clear": (lambda v: 0 < v <= 0.5, "a height > 0 and <= 0.5 (m)")}
+
+
 # === 2. The model ===================================================================================================
 def tetromino_of(i: int) -> str:
     """The tetromino that object i is (the scene's pieces repeat L, T, I)."""
@@ -397,17 +402,13 @@ class StackEnv:
         if start_snapshots + start_placed >= 1.0:
             raise ValueError(f"start_snapshots={start_snapshots!r} and start_placed={start_placed!r} are not allowed "
                              "together; their sum must stay below 1 (the rest start normally)")
-        if sub_goal_speed is not None and not (isinstance(sub_goal_speed, (int, float)) and 0 < sub_goal_speed < math.inf):
-            raise ValueError(f"sub_goal_speed={sub_goal_speed!r} is not allowed; use a speed > 0 (m/s), or None")
-        if sub_goal_speed is not None and reward_mode == "absolute":
-            raise ValueError(f"sub_goal_speed={sub_goal_speed!r} is not allowed with the absolute reward (it has no "
-                             "sub-goals in order); use the gated reward, or None")
-        if sub_goal_clear is not None and not (isinstance(sub_goal_clear, (int, float)) and 0 < sub_goal_clear <= 0.5):
-            raise ValueError(f"sub_goal_clear={sub_goal_clear!r} is not allowed; use a height > 0 and <= 0.5 (m), "
-                             "or None")
-        if sub_goal_clear is not None and reward_mode == "absolute":
-            raise ValueError(f"sub_goal_clear={sub_goal_clear!r} is not allowed with the absolute reward (it has no "
-                             "sub-goals in order); use the gated reward, or None")
+        for name, (allowed, what) in SUB_GOAL_RULES.items():
+            value = locals()[name]
+            if value is not None and not (isinstance(value, (int, float)) and allowed(value)):
+                raise ValueError(f"{name}={value!r} is not allowed; use {what}, or None")
+            if value is not None and reward_mode == "absolute":
+                raise ValueError(f"{name}={value!r} is not allowed with the absolute reward (it has no sub-goals in "
+                                 "order); use the gated reward, or None")
         if not (isinstance(gamma, (int, float)) and 0.0 < gamma <= 1.0):
             raise ValueError(f"gamma={gamma!r} is not allowed; use a discount > 0 and <= 1")
         if obs_clip is not None and not (math.isfinite(obs_clip) and obs_clip > 0):
