@@ -191,6 +191,10 @@ class Args:
     """beyond the paper: at stage >= 2, this fraction of the episodes starts from a state an earlier episode reached on
     the step it achieved a sub-goal (its bonus counted as collected); the stage window and the logged success count
     only the episodes that began normally (0: every episode begins normally, the paper's)"""
+    start_snapshots_of: Literal["all", "failed"] = "all"
+    """with --start-snapshots: all: every sub-goal state is stored as it is reached; failed: a sub-goal state is stored
+    only once its episode has ended without success, so that the restarts practise the states the policy goes on to
+    fail from (a restart's own start state is not stored again)"""
     relax_snapshot_grip: bool = False
     """with --start-snapshots: a restarted state's finger targets are set to the fingers' positions (the squeeze of
     a pinch relaxed, the physical state unchanged), so that opening the hand is one step away"""
@@ -565,6 +569,7 @@ def make_env(args: Args, num_envs: int, seed: int, device: str, nthread: int):
                     backend=args.backend, device=device, nthread=nthread, compile=args.compile_env,
                     start_snapshots=args.start_snapshots, start_placed=args.start_placed,
                     relax_snapshot_grip=args.relax_snapshot_grip, open_snapshot_hand=args.open_snapshot_hand,
+                    start_snapshots_of=args.start_snapshots_of,
                     dense_terms=args.dense_terms, gamma=args.gamma, observe_current=args.observe_current,
                     sub_goal_speed=args.sub_goal_speed, sub_goal_clear=args.sub_goal_clear,
                     **CURRICULA[args.curriculum])

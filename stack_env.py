@@ -387,6 +387,7 @@ class StackEnv:
                  current_object: Literal["release", "first_pending"] = "release", obs_clip: float | None = 5.0,
                  compile: bool = False, start_snapshots: float = 0.0, start_placed: float = 0.0,
                  relax_snapshot_grip: bool = False, open_snapshot_hand: float = 0.0,
+                 start_snapshots_of: Literal["all", "failed"] = "all",
                  dense_terms: Literal["level", "progress"] = "level", gamma: float = 0.99,
                  observe_current: Literal["index", "state"] = "index", sub_goal_speed: float | None = None,
                  sub_goal_clear: float | None = None):
@@ -399,6 +400,8 @@ class StackEnv:
                 raise ValueError(f"{name}={value!r} is not allowed; use a fraction >= 0 and < 1")
         if not (isinstance(open_snapshot_hand, (int, float)) and 0.0 <= open_snapshot_hand <= 1.0):
             raise ValueError(f"open_snapshot_hand={open_snapshot_hand!r} is not allowed; use a fraction from 0 to 1")
+        if start_snapshots_of not in ("all", "failed"):
+            raise ValueError(f"start_snapshots_of={start_snapshots_of!r} is not allowed; use 'all' or 'failed'")
         if start_snapshots + start_placed >= 1.0:
             raise ValueError(f"start_snapshots={start_snapshots!r} and start_placed={start_placed!r} are not allowed "
                              "together; their sum must stay below 1 (the rest start normally)")
@@ -480,6 +483,12 @@ class StackEnv:
                       "ever_placed": zeros(cap, K, dtype=torch.bool), "q_initial": zeros(cap, 9),
                       "t": zeros(cap, dtype=torch.long), "active_objects": zeros(cap, dtype=torch.long)}
         self._snap_count, self._snap_next = 0, 0  # how many are stored, where the next goes
+        # start_snapshots_of="failed": a state joins the ring only once its episode has ended without success; each env
+        # holds the state of its episode's latest sub-goal until then. A restart that fails is not stored again (a state
+        # the policy always fails from would otherwise copy itself over the ring).
+        self.start_snapshots_of = start_snapshots_of
+        self._candidate = {k: zeros(N, *v.shape[1:], dtype=v.dtype) for k, v in self._snap.items()}
+        self._has_candidate = zeros(N, dtype=torch.bool)
         # The torch work after each physics step (state read-out, reward, observation) is a few hundred small ops;
         # torch.compile fuses them into a few C++ loops (docs/environment.md, Speed), after a first call of ~20-40 s.
         if compile:
@@ -783,6 +792,7 @@ class StackEnv:
             ever_placed = placed
         targets = q_initial = q
         use, rows = self._pick_snapshots(ids)
+        self._has_candidate[ids] = False
         if use.any():  # these episodes go on from a stored state, their sub-goals so far counted as collected
             snap = {k: v[rows] for k, v in self._snap.items()}
             pick = lambda normal, name: torch.where(use.view(-1, *[1] * (normal.ndim - 1)), snap[name], normal)  # noqa: E731
@@ -806,18 +816,21 @@ class StackEnv:
         self._fresh[ids] = True
 
     # -- start states: snapshots of the states the policy reached at its sub-goals ----------------------
-    def _store_snapshots(self, ids: torch.Tensor) -> None:
-        """Copy these envs' states (the physics' positions and velocities, the joint targets and the episode's
-        goal, order, sub-goals, start pose and step) into the ring of start states."""
+    def _state_of(self, ids: torch.Tensor) -> dict[str, torch.Tensor]:
+        """These envs' states as a start state: the physics' positions and velocities, the joint targets and the
+        episode's goal, order, sub-goals, start pose and step."""
+        return {"qpos": self.physics.qpos[ids], "qvel": self.physics.qvel[ids], "targets": self.targets[ids],
+                "goal": self.goal[ids], "order": self.order[ids], "ever_placed": self.ever_placed[ids],
+                "q_initial": self.q_initial[ids], "t": self.t[ids], "active_objects": self.active_objects[ids]}
+
+    def _store_snapshots(self, values: dict[str, torch.Tensor]) -> None:
+        """Copy these start states (_state_of's) into the ring, the oldest overwritten first."""
         cap = len(self._snap["t"])
-        ids = ids[-cap:]
-        k = len(ids)
+        values = {name: v[-cap:] for name, v in values.items()}
+        k = len(values["t"])
         if not k:
             return
         rows = (self._snap_next + torch.arange(k, device=self.device)) % cap
-        values = {"qpos": self.physics.qpos[ids], "qvel": self.physics.qvel[ids], "targets": self.targets[ids],
-                  "goal": self.goal[ids], "order": self.order[ids], "ever_placed": self.ever_placed[ids],
-                  "q_initial": self.q_initial[ids], "t": self.t[ids], "active_objects": self.active_objects[ids]}
         for name, v in values.items():
             self._snap[name][rows] = v
         self._snap_count, self._snap_next = min(self._snap_count + k, cap), (self._snap_next + k) % cap
@@ -876,7 +889,15 @@ class StackEnv:
         episode["normal_start"] = (~self.from_start_state).float()
         done = terminated | truncated
         if self.start_snapshots:  # a sub-goal achieved on this step, the episode going on: a start state
-            self._store_snapshots((sub_goal & ~done).nonzero().squeeze(1))
+            reached = (sub_goal & ~done).nonzero().squeeze(1)
+            if self.start_snapshots_of == "all":
+                self._store_snapshots(self._state_of(reached))
+            else:  # held as the env's candidate; stored if its episode ends without success
+                for name, v in self._state_of(reached).items():
+                    self._candidate[name][reached] = v
+                self._has_candidate[reached] = True
+                failed = (done & ~terminated & self._has_candidate).nonzero().squeeze(1)
+                self._store_snapshots({name: v[failed] for name, v in self._candidate.items()})
         infos = {"_final_obs": done, "episode": episode, "_episode": done, "sim_resets": int(sim_resets),
                  "reward_terms": dict(zip(self.reward_scales, term_matrix.unbind(1))), "final_obs": obs,
                  "nan_actions": int(bad_actions)}
@@ -917,6 +938,8 @@ class StackEnv:
                 "episode_length": self.episode_length, "episode_terms": self._episode_terms.clone(),
                 "start_state_ring": {k: v.clone() for k, v in self._snap.items()},
                 "start_state_meta": (self._snap_count, self._snap_next),
+                "start_state_candidates": ({k: v.clone() for k, v in self._candidate.items()},
+                                           self._has_candidate.clone()),
                 **{key: getattr(self, attr).clone() for key, attr in self._ADDED_STATE.items()},
                 **{k: getattr(self, k).clone() for k in self._STATE}}
 
@@ -934,6 +957,10 @@ class StackEnv:
         if "start_state_ring" in state:  # older states: an empty ring
             self._snap = {k: v.to(self.device).clone() for k, v in state["start_state_ring"].items()}
             self._snap_count, self._snap_next = state["start_state_meta"]
+        if "start_state_candidates" in state:  # older states: no candidates held
+            candidate, has = state["start_state_candidates"]
+            self._candidate = {k: v.to(self.device).clone() for k, v in candidate.items()}
+            self._has_candidate = has.to(self.device).clone()
         self.episode_length = state["episode_length"]
         self._rng.set_state(state["rng"])
         self.physics.load_state_dict(state["physics"])

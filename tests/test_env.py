@@ -1099,6 +1099,30 @@ def test_stacker_failures_tells_a_blocked_base_from_a_fallen_tower():
     assert blocked.tolist() == [False, True, False] and fell.tolist() == [False, False, True]
 
 
+def test_policy_failures_labels_each_kind_one_step_before_the_time_runs_out():
+    """tools/policy_failures.py's labels on hand-placed states at stage 2, read one step before the end: env 0 no
+    sub-goal (nothing placed), env 1 its first object placed and the second never lifted (pick missed), env 2 the
+    same with the second lifted 8 cm earlier (unfinished), env 3 its first object's sub-goal achieved and the object
+    off its slot (tower fell). The second object's start distance is read on the first call."""
+    import policy_failures as tool  # tools/ is on the path (conftest.py)
+    env = StackEnv(4, 3, seed=1, active_objects=2)
+    env.reset()
+    env.goal[:] = torch.tensor(GOAL)
+    for i in range(4):
+        first, second, third = env.order[i].tolist()
+        base = GOAL if i in (1, 2) else (*PARK[2], TABLE_TOP + HALF)
+        teleport(env, i, {first: base, second: (*PARK[1], TABLE_TOP + HALF), third: (*PARK[0], TABLE_TOP + HALF)})
+    watch = tool.Watch(4)
+    done = torch.zeros(4, dtype=torch.bool)
+    watch(env, done)  # the first call: start distances, no label yet
+    np.testing.assert_allclose(watch.start_xy.numpy(), np.hypot(*np.subtract(PARK[1], GOAL[:2])), atol=1e-4)
+    env.ever_placed[1:, 0] = True
+    watch.rise[2, 1] = 0.08  # by tower position: the second object of the order
+    env.t[:] = env.episode_length - 1
+    watch(env, done)
+    assert [tool.KINDS[k] for k in watch.kind.tolist()] == ["nothing placed", "pick missed", "unfinished", "tower fell"]
+
+
 def test_pace_floor_drive_model_matches_a_fine_integration():
     """tools/pace_floor.py's closed form of the fastest rest-to-rest joint move, against integrating the
     first-order drive in 1/6000 s steps: same stop time (to the control step) and distance (within 0.5 %)."""

@@ -1146,6 +1146,7 @@ def test_default_minibatches_in_a_training_run(tmp_path):
     (dict(review_stages=0.5, curriculum="absolute"), "--review-stages 0.5 with --curriculum absolute"),
     (dict(reward_scales={"let_go": 2.0}, curriculum="absolute"), "--reward-scales let_go 2.0 with --curriculum abs"),
     (dict(open_snapshot_hand=0.5), "--open-snapshot-hand 0.5 needs --start-snapshots"),
+    (dict(start_snapshots_of="failed"), "--start-snapshots-of failed needs --start-snapshots F > 0"),
     (dict(sub_goal_clear=0.6), r"--sub-goal-clear 0.6: must be a height > 0 and <= 0.5 \(m\)"),
     (dict(sub_goal_clear=0.09, curriculum="absolute"), "--sub-goal-clear 0.09 with --curriculum absolute"),
     (dict(sub_goal_speed=-1.0), r"--sub-goal-speed -1.0: must be a speed > 0 \(m/s\)"),
@@ -1436,3 +1437,19 @@ def test_the_committed_stage2_run_builds_towers_and_resumes_where_it_stopped(tmp
     after = torch.load(folder / "last.pt", weights_only=False)
     assert after["global_step"] == step + 256 * 150 and after["curriculum"]["stage"] == 2
     assert out["history"][0]["stage"] == 2
+
+
+def test_policy_failures_sorts_every_failed_stage2_episode_and_counts_the_evaluation_s_successes():
+    """tools/policy_failures.py on the committed stage-2 run, 16 episodes: its successes are --eval's (the same starts),
+    every episode falls in one kind and one distance band; a stage without a second object and no episodes are
+    refused before work."""
+    import policy_failures as tool  # tools/ is on the path (conftest.py)
+    out = tool.main(tool.Failures(str(CHAIN), episodes=16, seed=3))
+    args = ppo_cli.parse_args(["--eval", str(CHAIN), "--seed", "3", "--episodes", "16", "--eval-stages", "2",
+                               "--num-envs", "16", "--torch-threads", "1", "--env-threads", "1", "--no-compile-env"])
+    successes = ppo_eval.evaluate(args)[2][0]
+    assert out["kinds"]["success"] == successes and sum(out["kinds"].values()) == 16
+    assert sum(row[2] for row in out["by_distance"]) == 16
+    for bad, message in (({"stage": 1}, "--stage 1: must be 2 or more"), ({"episodes": 0}, "--episodes 0")):
+        with pytest.raises(ValueError, match=message):
+            tool.main(tool.Failures(str(CHAIN), **bad))

@@ -89,6 +89,45 @@ def test_start_snapshots_restart_a_stored_sub_goal_state_with_its_bonus_collecte
     assert torch.equal(other.from_start_state, env.from_start_state) and other._snap_count == 1
 
 
+def test_start_snapshots_of_failed_stores_a_sub_goal_state_only_once_its_episode_has_failed():
+    """start_snapshots_of="failed": env 0 places its first cube and then runs out of time: its state at the sub-goal
+    joins the ring when the episode ends, and not before. Env 1 places its first cube and then completes the tower:
+    nothing stored. Env 2 reaches no sub-goal: nothing stored. A restart of env 0's state that fails again is not
+    stored again (a state the policy always fails from would copy itself over the ring)."""
+    env = StackEnv(3, 3, seed=5, start_snapshots=0.999, start_snapshots_of="failed", episode_length=20)
+    env.set_active_objects(2)
+    env.reset()
+    slot = (0.45, -0.2, TABLE_TOP + HALF)
+    for i in (0, 1):
+        env.goal[i] = torch.tensor(slot)
+        put(env, i, {env.order[i, 0].item(): slot})
+    env.step(torch.zeros(3, 9))
+    assert env.ever_placed[:, 0].tolist() == [True, True, False]
+    assert env._snap_count == 0 and env._has_candidate.tolist() == [True, True, False]  # held, not stored
+    at_sub_goal = env.physics._qpos[0].copy()
+    put(env, 1, {env.order[1, 0].item(): slot, env.order[1, 1].item(): (0.45, -0.2, TABLE_TOP + 3 * HALF + 1e-3)})
+    env.t[2] = env.episode_length - 1
+    _, _, terminated, truncated, _ = env.step(torch.zeros(3, 9))
+    assert terminated.tolist() == [False, True, False] and truncated.tolist() == [False, False, True]
+    assert env._snap_count == 0 and env._has_candidate.tolist() == [True, False, False]  # a success stores nothing
+    assert not env.from_start_state[1:].any()
+    env.t[0] = env.episode_length - 1
+    _, _, _, truncated, _ = env.step(torch.zeros(3, 9))
+    assert truncated[0] and env._snap_count == 1  # the failed episode's sub-goal state, stored at its end
+    np.testing.assert_allclose(env._snap["qpos"][0].numpy(), at_sub_goal, atol=1e-6)
+    assert env.from_start_state[0] and not env._has_candidate.any()  # env 0 restarted that state
+    np.testing.assert_allclose(env.physics._qpos[0], at_sub_goal, atol=1e-6)
+    env.t[0] = env.episode_length - 1
+    env.step(torch.zeros(3, 9))
+    assert env.from_start_state[0] and env._snap_count == 1  # restarted again; the failed restart not stored
+    other = StackEnv(3, 3, seed=6, start_snapshots=0.999, start_snapshots_of="failed", episode_length=20)
+    env._has_candidate[2], env._candidate["qpos"][2] = True, 0.5  # a candidate held across a resume
+    other.load_state_dict(env.state_dict())
+    assert other._has_candidate.tolist() == [False, False, True] and (other._candidate["qpos"][2] == 0.5).all()
+    with pytest.raises(ValueError, match="start_snapshots_of='some'"):
+        StackEnv(1, 3, start_snapshots=0.5, start_snapshots_of="some")
+
+
 @pytest.mark.parametrize("bad", [1.0, -0.1, float("nan")])
 def test_start_snapshots_must_be_a_fraction_below_one(bad):
     with pytest.raises(ValueError, match="start_snapshots"):
@@ -204,7 +243,7 @@ def test_open_snapshot_hand_begins_a_restarted_state_with_the_hand_let_go():
     half.set_active_objects(2)
     half.reset()
     half.targets[:, 7:] = 0.01  # stored targets a restart keeps unless it opens the hand
-    half._store_snapshots(torch.arange(64))  # every env's state stored
+    half._store_snapshots(half._state_of(torch.arange(64)))  # every env's state stored
     half.t[:] = half.episode_length - 1
     half.step(torch.zeros(64, 9))
     opened = (half.targets[:, 7:] == torch.tensor(upper, dtype=torch.float32)).all(1)

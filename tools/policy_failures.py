@@ -1,0 +1,109 @@
+"""Why does a trained policy fail at a stage? Rolls a checkpoint out (deterministic actions, one episode per
+environment, the starts of `ppo_stack.py --eval`, the environment eager) and sorts each failed episode, from its state
+one step before it ran out of time, into:
+
+  nothing placed  no sub-goal achieved
+  base blocked    an object that is not the tower's first stands on the first slot's footprint
+  tower fell      a sub-goal was achieved earlier in the episode and its object is no longer in place
+  pick missed     neither, and the next object of the order never rose 5 cm above its resting height
+  unfinished      neither: the next object was lifted but not placed in time
+
+It then prints the success rate by how far (xy) the second object of the order started from the goal: the goal is
+drawn independently of the objects' cells (as in the release), so that object may start beside the tower's site.
+
+    python tools/policy_failures.py checkpoints/stage2_tower_seed1_last.pt --episodes 500 --seed 7
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import sys
+from pathlib import Path
+
+import torch
+import tyro
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the trainer beside this folder
+import ppo_cli  # noqa: E402  (the trainer's, in the repository root)
+import ppo_eval as E  # noqa: E402
+import ppo_stack as P  # noqa: E402
+from stack_env import TABLE_TOP  # noqa: E402
+from stacker_failures import blocked_and_fallen  # noqa: E402
+
+KINDS = ("success", "nothing placed", "base blocked", "tower fell", "pick missed", "unfinished")
+LIFTED = 0.05  # m above the resting height: the next object was picked up
+BINS = (0.0, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.8)  # the second object's start distance from the goal (m, xy)
+
+
+@dataclasses.dataclass
+class Failures:
+    checkpoint: tyro.conf.Positional[str]
+    """a training checkpoint or a policy-only export of a staged curriculum"""
+    episodes: int = 500
+    seed: int = 7
+    stage: int = 2
+    """active objects (2 or more: the tower has a second object)"""
+
+
+class Watch:
+    """Follows run_episodes' episodes: the second object's start distance from the goal, the highest each object rose,
+    and each env's failure kind one step before its time ran out."""
+
+    def __init__(self, n: int):
+        self.start_xy = torch.zeros(n)
+        self.rise = torch.zeros(n, 0)
+        self.kind = torch.zeros(n, dtype=torch.long)  # index into KINDS (0 until labelled)
+        self.t = 0
+
+    def __call__(self, env, done: torch.Tensor) -> None:
+        st = env._read_state()
+        n, K = env.num_envs, env.num_objects
+        ordered = st["obj_pos"].gather(1, env.order[..., None].expand(n, K, 3))
+        if self.t == 0:
+            self.start_xy = (ordered[:, 1, :2] - env.goal[:, :2]).norm(dim=1)
+            self.rise = torch.zeros(n, K)
+        self.rise = torch.maximum(self.rise, ordered[..., 2] - (TABLE_TOP + env._h))
+        last = (env.t == env.episode_length - 1) & ~done
+        if last.any():
+            blocked, fell = blocked_and_fallen(env)
+            achieved = env.ever_placed.sum(1)
+            following = self.rise.gather(1, achieved.clamp(max=K - 1)[:, None]).squeeze(1)
+            kind = torch.where(achieved == 0, 1, torch.where(blocked, 2, torch.where(fell, 3, torch.where(
+                following < LIFTED, 4, 5))))
+            self.kind = torch.where(last, kind, self.kind)
+        self.t += 1
+
+
+def main(c: Failures) -> dict:
+    if c.episodes < 1:
+        raise ValueError(f"--episodes {c.episodes}: must be >= 1")
+    if c.stage < 2:
+        raise ValueError(f"--stage {c.stage}: must be 2 or more (the tower needs a second object)")
+    args = ppo_cli.tool_eval_args(c.checkpoint, ["--episodes", str(c.episodes), "--seed", str(c.seed),
+                                                 "--no-compile-env"], stage=c.stage)  # eager: no compile wait
+    torch.set_num_threads(P.ppo_io.cpu_share(args.torch_threads))
+    agent, env, _ = E.load_policy(args)
+    watch = Watch(env.num_envs)
+    r = E.run_episodes(agent, env, args, c.stage, frames=[], watch=watch)
+    success = r["success"].bool()
+    kind = torch.where(success, 0, watch.kind)
+    print(f"{c.checkpoint}, stage {c.stage}, {c.episodes} episodes (seed {c.seed}):")
+    for k, name in enumerate(KINDS):
+        count = int((kind == k).sum())
+        print(f"  {name:15s} {count:4d}  ({count / c.episodes:.3f})")
+    print("  success by the second object's start distance from the goal (xy):")
+    rows = []
+    for lo, hi in zip(BINS[:-1], BINS[1:]):
+        inside = (watch.start_xy >= lo) & (watch.start_xy < hi)
+        if inside.any():
+            rate = float(success[inside].float().mean())
+            rows.append((lo, hi, int(inside.sum()), rate))
+            print(f"    {lo:.1f}-{hi:.1f} m  {int(inside.sum()):4d} episodes  success {rate:.2f}")
+    return {"kinds": {name: int((kind == k).sum()) for k, name in enumerate(KINDS)}, "by_distance": rows}
+
+
+if __name__ == "__main__":
+    try:
+        main(P.ppo_io.one_line_cli("policy_failures.py", lambda: tyro.cli(Failures, description=__doc__.split("\n\n")[0])))
+    except ValueError as e:
+        raise SystemExit(f"policy_failures.py: error: {e}")
