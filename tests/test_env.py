@@ -1121,6 +1121,8 @@ def test_policy_failures_labels_each_kind_one_step_before_the_time_runs_out():
     env.t[:] = env.episode_length - 1
     watch(env, done)
     assert [tool.KINDS[k] for k in watch.kind.tolist()] == ["nothing placed", "pick missed", "unfinished", "tower fell"]
+    assert watch.in_slot[:, 0].tolist() == [False, True, True, False]  # read from the objects' positions
+    assert watch.sub_goal[:, 0].tolist() == [False, True, True, True] and not watch.sub_goal[:, 1:].any()
 
 
 def test_pace_floor_drive_model_matches_a_fine_integration():

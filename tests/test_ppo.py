@@ -1450,6 +1450,8 @@ def test_policy_failures_sorts_every_failed_stage2_episode_and_counts_the_evalua
     successes = ppo_eval.evaluate(args)[2][0]
     assert out["kinds"]["success"] == successes and sum(out["kinds"].values()) == 16
     assert sum(row[2] for row in out["by_distance"]) == 16
+    assert successes <= min(out["sub_goal"]) and max(out["in_slot"]) <= 16  # a tower counts both sub-goals
+    assert all(counted <= placed for counted, placed in zip(out["sub_goal"], out["in_slot"]))
     for bad, message in (({"stage": 1}, "--stage 1: must be 2 or more"), ({"episodes": 0}, "--episodes 0")):
         with pytest.raises(ValueError, match=message):
             tool.main(tool.Failures(str(CHAIN), **bad))

@@ -8,7 +8,9 @@ one step before it ran out of time, into:
   pick missed     neither, and the next object of the order never rose 5 cm above its resting height
   unfinished      neither: the next object was lifted but not placed in time
 
-It then prints the success rate by how far (xy) the second object of the order started from the goal: the goal is
+It then prints, per tower position, in how many episodes its object stood in its slot at some step and in how many
+its sub-goal counted (with --sub-goal-clear a placed object's sub-goal waits for the hand to let go and lift clear),
+and the success rate by how far (xy) the second object of the order started from the goal: the goal is
 drawn independently of the objects' cells (as in the release), so that object may start beside the tower's site.
 
     python tools/policy_failures.py checkpoints/stage2_tower_seed1_last.pt --episodes 500 --seed 7
@@ -53,6 +55,7 @@ class Watch:
         self.start_xy = torch.zeros(n)
         self.rise = torch.zeros(n, 0)
         self.kind = torch.zeros(n, dtype=torch.long)  # index into KINDS (0 until labelled)
+        self.in_slot = self.sub_goal = torch.zeros(n, 0, dtype=torch.bool)  # by tower position, at any step
         self.t = 0
 
     def __call__(self, env, done: torch.Tensor) -> None:
@@ -62,7 +65,12 @@ class Watch:
         if self.t == 0:
             self.start_xy = (ordered[:, 1, :2] - env.goal[:, :2]).norm(dim=1)
             self.rise = torch.zeros(n, K)
-        self.rise = torch.maximum(self.rise, ordered[..., 2] - (TABLE_TOP + env._h))
+            self.in_slot = self.sub_goal = torch.zeros(n, K, dtype=torch.bool)
+        live = ~done[:, None]
+        self.rise = torch.where(live, torch.maximum(self.rise, ordered[..., 2] - (TABLE_TOP + env._h)), self.rise)
+        slots = env._slots()
+        self.in_slot = self.in_slot | (live & env._in_slot((ordered - slots).abs(), slots[..., 2], ordered[..., 2]))
+        self.sub_goal = self.sub_goal | (live & env.ever_placed)
         last = (env.t == env.episode_length - 1) & ~done
         if last.any():
             blocked, fell = blocked_and_fallen(env)
@@ -87,10 +95,15 @@ def main(c: Failures) -> dict:
     r = E.run_episodes(agent, env, args, c.stage, frames=[], watch=watch)
     success = r["success"].bool()
     kind = torch.where(success, 0, watch.kind)
+    # the step that completes the tower ends the episode before the watch sees it: every position placed and counted
+    watch.in_slot, watch.sub_goal = watch.in_slot | success[:, None], watch.sub_goal | success[:, None]
     print(f"{c.checkpoint}, stage {c.stage}, {c.episodes} episodes (seed {c.seed}):")
     for k, name in enumerate(KINDS):
         count = int((kind == k).sum())
         print(f"  {name:15s} {count:4d}  ({count / c.episodes:.3f})")
+    print("  by tower position: episodes with its object in its slot at some step / with its sub-goal counted:")
+    for k in range(c.stage):
+        print(f"    position {k + 1}  {int(watch.in_slot[:, k].sum()):4d} / {int(watch.sub_goal[:, k].sum()):4d}")
     print("  success by the second object's start distance from the goal (xy):")
     rows = []
     for lo, hi in zip(BINS[:-1], BINS[1:]):
@@ -99,7 +112,8 @@ def main(c: Failures) -> dict:
             rate = float(success[inside].float().mean())
             rows.append((lo, hi, int(inside.sum()), rate))
             print(f"    {lo:.1f}-{hi:.1f} m  {int(inside.sum()):4d} episodes  success {rate:.2f}")
-    return {"kinds": {name: int((kind == k).sum()) for k, name in enumerate(KINDS)}, "by_distance": rows}
+    return {"kinds": {name: int((kind == k).sum()) for k, name in enumerate(KINDS)}, "by_distance": rows,
+            "in_slot": watch.in_slot[:, :c.stage].sum(0).tolist(), "sub_goal": watch.sub_goal[:, :c.stage].sum(0).tolist()}
 
 
 if __name__ == "__main__":
