@@ -182,6 +182,9 @@ def validate(args: Args) -> None:
         if value is not None and CURRICULA[args.curriculum]["reward_mode"] == "absolute":
             raise ValueError(f"{flag} {value} with --curriculum absolute: its reward has no sub-goals in order; use a "
                              f"gated curriculum, or leave {flag} out")
+    if args.let_go_held and args.sub_goal_speed is None and args.sub_goal_clear is None:
+        raise ValueError("--let-go-held needs --sub-goal-speed V or --sub-goal-clear H (without a sub-goal rule no "
+                         "sub-goal is held back)")
     if args.reward_scales.get("let_go") and CURRICULA[args.curriculum]["reward_mode"] == "absolute":
         raise ValueError(f"--reward-scales let_go {args.reward_scales['let_go']} with --curriculum absolute: its reward "
                          "has no current object, so nothing is let go after a sub-goal; use a staged curriculum")
@@ -254,7 +257,7 @@ HELP_GROUPS = {
                     "current_object", "observe_current", "clip_observations"),
     "reward": ("grasp_scale", "touching_table_scale", "grip_scale", "action_penalty_scale", "box_to_goal_scale",
                "goal_achieved_scale", "reward_scales", "reward_multiplier", "dense_terms",
-               "sub_goal_speed", "sub_goal_clear"),
+               "sub_goal_speed", "sub_goal_clear", "let_go_held"),
     "curriculum": ("curriculum", "start_stage", "max_stage", "stage_threshold", "stage_window", "start_placed",
                    "start_snapshots", "start_snapshots_of", "relax_snapshot_grip", "open_snapshot_hand", "review_stages", "switch_at", "switch", "horizon",
                    "horizon_curriculum", "fixed_episode_length"),

@@ -134,6 +134,10 @@ class Args:
     stands this far (m) above the placed object's centre, i.e. the hand has let it go and lifted clear of it (0.09:
     the pads' lower edge, 5.4 cm below it, 6 mm over a cube's top); the sub-goals of the step that completes the tower count as
     before; success is unchanged (None: at any height, the paper's)"""
+    let_go_held: bool = False
+    """beyond the paper, with --sub-goal-speed or --sub-goal-clear: the let_go term also pays while the current object
+    rests in its slot with its sub-goal held back by the rule, so that opening the hand on a placed cube pays before
+    the lift that counts it (off: let_go pays only after a sub-goal has counted)"""
     distance: Literal["l1", "l2sq"] = "l1"
     """distance in the dense terms: l1 (the release) or l2sq (the paper's text)"""
     start_noise: Literal["release", "paper"] = "release"
@@ -571,7 +575,7 @@ def make_env(args: Args, num_envs: int, seed: int, device: str, nthread: int):
                     relax_snapshot_grip=args.relax_snapshot_grip, open_snapshot_hand=args.open_snapshot_hand,
                     start_snapshots_of=args.start_snapshots_of,
                     dense_terms=args.dense_terms, gamma=args.gamma, observe_current=args.observe_current,
-                    sub_goal_speed=args.sub_goal_speed, sub_goal_clear=args.sub_goal_clear,
+                    sub_goal_speed=args.sub_goal_speed, sub_goal_clear=args.sub_goal_clear, let_go_held=args.let_go_held,
                     **CURRICULA[args.curriculum])
 
 

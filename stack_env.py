@@ -390,7 +390,7 @@ class StackEnv:
                  start_snapshots_of: Literal["all", "failed"] = "all",
                  dense_terms: Literal["level", "progress"] = "level", gamma: float = 0.99,
                  observe_current: Literal["index", "state"] = "index", sub_goal_speed: float | None = None,
-                 sub_goal_clear: float | None = None):
+                 sub_goal_clear: float | None = None, let_go_held: bool = False):
         for name, value, least in (("num_envs", num_envs, 1), ("episode_length", episode_length, 1),
                                    ("substeps", substeps, 1), ("nthread", nthread, 0)):  # nthread 0: all cores
             if not isinstance(value, (int, np.integer)) or value < least:
@@ -400,6 +400,9 @@ class StackEnv:
                 raise ValueError(f"{name}={value!r} is not allowed; use a fraction >= 0 and < 1")
         if not (isinstance(open_snapshot_hand, (int, float)) and 0.0 <= open_snapshot_hand <= 1.0):
             raise ValueError(f"open_snapshot_hand={open_snapshot_hand!r} is not allowed; use a fraction from 0 to 1")
+        if let_go_held and sub_goal_speed is None and sub_goal_clear is None:
+            raise ValueError("let_go_held=True is not allowed without sub_goal_speed or sub_goal_clear (without a "
+                             "sub-goal rule no sub-goal is held back)")
         if start_snapshots_of not in ("all", "failed"):
             raise ValueError(f"start_snapshots_of={start_snapshots_of!r} is not allowed; use 'all' or 'failed'")
         if start_snapshots + start_placed >= 1.0:
@@ -434,6 +437,7 @@ class StackEnv:
         self.observe_current = observe_current  # "state": the current object's values appended to the observation
         self.sub_goal_speed = sub_goal_speed  # a sub-goal counts only with the object this slow (m/s); None: any speed
         self.sub_goal_clear = sub_goal_clear  # ... and with the hand this high above it (m); None: at any height
+        self.let_go_held = bool(let_go_held)  # let_go also pays on a placed current object whose sub-goal is held back
         self.physics = make_physics(backend, self.model, self.num_envs, substeps, nthread, device)
         self.device = dev = self.physics.device
         self._scales = torch.zeros(len(REWARD_SCALES), device=dev)  # columns of compute_reward
@@ -713,6 +717,9 @@ class StackEnv:
         if self.sub_goal_clear is not None:
             held_back |= st["ee"][:, None, 2] - ordered[..., 2] < self.sub_goal_clear
         new_sub_goals &= ~held_back | success[:, None]
+        if self.let_go_held:  # beyond the paper: let_go also pays while the current object rests in its slot, its
+            # sub-goal held back by a rule: opening the hand on a placed cube pays before the lift that counts it
+            after_sub_goal = after_sub_goal | (placed[rows, c] & held_back[rows, c] & ~success)
         q = st["q"]
         q_ref = 0.5 * (self.q_low + self.q_high) if self.joint_penalty == "midrange" else self.q_initial
         touch_z = TABLE_TOP + (TOUCH_TABLE_MARGIN if self.table_threshold == "release" else 0.0)  # paper's text: 0

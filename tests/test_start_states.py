@@ -433,3 +433,33 @@ def test_sub_goal_clear_counts_a_sub_goal_only_once_the_hand_is_lifted_clear_of_
         StackEnv(1, 3, reward_mode="absolute", sub_goal_clear=0.09)
     with pytest.raises(ValueError, match=r"sub_goal_clear=0.0 is not allowed; use a height > 0 and <= 0.5"):
         StackEnv(1, 3, sub_goal_clear=0.0)
+
+
+def test_let_go_held_pays_the_opening_on_a_placed_object_whose_sub_goal_is_held_back():
+    """The first object rests in its slot, the hand near its start pose (h above it, read from MuJoCo), the finger
+    targets set to a known opening. With sub_goal_clear above h the sub-goal is held back: let_go_held pays
+    let_go's scale times the targets' opening fraction, without it let_go pays 0. With sub_goal_clear below h the
+    sub-goal counts on this step and neither pays yet (the step's current object was the placed one, not let go
+    after a sub-goal). Without a rule the option is refused."""
+    probe = StackEnv(1, 3, seed=4, active_objects=2)
+    probe.reset()
+    slot = (0.45, -0.2, TABLE_TOP + HALF)
+    probe.goal[0] = torch.tensor(slot)
+    put(probe, 0, {probe.order[0, 0].item(): slot})
+    probe.step(torch.zeros(1, 9))
+    h = finger_midpoint_over(probe, 0, probe.order[0, 0].item())
+    for clear, held, paid in ((h + 0.01, True, True), (h + 0.01, False, False), (h - 0.01, True, False)):
+        env = StackEnv(1, 3, seed=4, active_objects=2, sub_goal_clear=clear, let_go_held=held,
+                       reward_scales={"let_go": 3.0})
+        env.reset()
+        env.goal[0] = torch.tensor(slot)
+        put(env, 0, {env.order[0, 0].item(): slot})
+        _, _, _, _, infos = env.step(torch.zeros(1, 9))
+        opening = float(env.targets[0, 7:].sum() / env._open_gap)  # zero actions: the targets after the step
+        assert 0.3 < opening <= 1.0, opening
+        assert infos["reward_terms"]["objects_on_target"].tolist() == [1.0]
+        assert env.ever_placed[0, 0].item() == bool(clear < h)
+        expected = 3.0 * opening if paid else 0.0
+        assert abs(infos["reward_terms"]["let_go"][0].item() - expected) < 1e-5, (clear, held)
+    with pytest.raises(ValueError, match="let_go_held=True is not allowed without sub_goal_speed or sub_goal_clear"):
+        StackEnv(1, 3, let_go_held=True)
