@@ -47,8 +47,8 @@ LEGACY_VALUES = dict(heights="resting", current_object="first_pending", clip_obs
 RESUME_MAY_CHANGE = ("total_timesteps", "save_interval", "torch_threads", "env_threads", "rollout_torch_threads",
                      "compile_env", "gamma", "learning_rate", "lr_schedule", "kl_threshold", "ent_coef", "switch_at",
                      "switch", "num_minibatches",
-                     "minibatch_size", "update_epochs", "stage_window", "start_snapshots", "start_placed", "relax_snapshot_grip", "start_snapshots_of",
-                     "open_snapshot_hand",
+                     "minibatch_size", "update_epochs", "stage_window", "start_snapshots", "start_placed",
+                     "relax_snapshot_grip", "start_snapshots_of", "open_snapshot_hand",
                      *LAMBDA_FLAGS.values())
 # What --init-from must keep: what the network's shape (and its normalisers') depends on.
 INIT_MUST_KEEP = ("num_objects", "shapes", "random_orientation", "observe_current", "hidden", "normalize_obs",
@@ -259,8 +259,8 @@ HELP_GROUPS = {
                "goal_achieved_scale", "reward_scales", "reward_multiplier", "dense_terms",
                "sub_goal_speed", "sub_goal_clear", "let_go_held"),
     "curriculum": ("curriculum", "start_stage", "max_stage", "stage_threshold", "stage_window", "start_placed",
-                   "start_snapshots", "start_snapshots_of", "relax_snapshot_grip", "open_snapshot_hand", "review_stages", "switch_at", "switch", "horizon",
-                   "horizon_curriculum", "fixed_episode_length"),
+                   "start_snapshots", "start_snapshots_of", "relax_snapshot_grip", "open_snapshot_hand", "review_stages",
+                   "switch_at", "switch", "horizon", "horizon_curriculum", "fixed_episode_length"),
     "ppo": ("hidden", "learning_rate", "lr_schedule", "kl_threshold", "num_minibatches", "minibatch_size",
             "update_epochs", "gamma", "gae_lambda", "clip_coef", "clip_vloss", "vf_coef", "ent_coef", "init_logstd",
             "separate_critic", "bounds_loss_coef", "max_grad_norm", "norm_adv", "normalize_obs", "normalize_value"),

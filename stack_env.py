@@ -831,12 +831,10 @@ class StackEnv:
                 "q_initial": self.q_initial[ids], "t": self.t[ids], "active_objects": self.active_objects[ids]}
 
     def _store_snapshots(self, values: dict[str, torch.Tensor]) -> None:
-        """Copy these start states (_state_of's) into the ring, the oldest overwritten first."""
+        """Copy these start states (_state_of's, at least one) into the ring, the oldest overwritten first."""
         cap = len(self._snap["t"])
         values = {name: v[-cap:] for name, v in values.items()}
         k = len(values["t"])
-        if not k:
-            return
         rows = (self._snap_next + torch.arange(k, device=self.device)) % cap
         for name, v in values.items():
             self._snap[name][rows] = v
@@ -897,14 +895,16 @@ class StackEnv:
         done = terminated | truncated
         if self.start_snapshots:  # a sub-goal achieved on this step, the episode going on: a start state
             reached = (sub_goal & ~done).nonzero().squeeze(1)
-            if self.start_snapshots_of == "all":
+            if self.start_snapshots_of == "all" and len(reached):
                 self._store_snapshots(self._state_of(reached))
-            else:  # held as the env's candidate; stored if its episode ends without success
-                for name, v in self._state_of(reached).items():
-                    self._candidate[name][reached] = v
-                self._has_candidate[reached] = True
+            elif self.start_snapshots_of == "failed":  # held as the env's candidate; stored if its episode fails
+                if len(reached):
+                    for name, v in self._state_of(reached).items():
+                        self._candidate[name][reached] = v
+                    self._has_candidate[reached] = True
                 failed = (done & ~terminated & self._has_candidate).nonzero().squeeze(1)
-                self._store_snapshots({name: v[failed] for name, v in self._candidate.items()})
+                if len(failed):
+                    self._store_snapshots({name: v[failed] for name, v in self._candidate.items()})
         infos = {"_final_obs": done, "episode": episode, "_episode": done, "sim_resets": int(sim_resets),
                  "reward_terms": dict(zip(self.reward_scales, term_matrix.unbind(1))), "final_obs": obs,
                  "nan_actions": int(bad_actions)}

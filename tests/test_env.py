@@ -1112,7 +1112,7 @@ def test_policy_failures_labels_each_kind_one_step_before_the_time_runs_out():
         first, second, third = env.order[i].tolist()
         base = GOAL if i in (1, 2) else (*PARK[2], TABLE_TOP + HALF)
         teleport(env, i, {first: base, second: (*PARK[1], TABLE_TOP + HALF), third: (*PARK[0], TABLE_TOP + HALF)})
-    watch = tool.Watch(4)
+    watch = tool.Watch(4, 3)
     done = torch.zeros(4, dtype=torch.bool)
     watch(env, done)  # the first call: start distances, no label yet
     np.testing.assert_allclose(watch.start_xy.numpy(), np.hypot(*np.subtract(PARK[1], GOAL[:2])), atol=1e-4)

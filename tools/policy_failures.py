@@ -51,11 +51,11 @@ class Watch:
     """Follows run_episodes' episodes: the second object's start distance from the goal, the highest each object rose,
     and each env's failure kind one step before its time ran out."""
 
-    def __init__(self, n: int):
-        self.start_xy = torch.zeros(n)
-        self.rise = torch.zeros(n, 0)
+    def __init__(self, n: int, K: int):
+        self.start_xy = torch.zeros(n)  # read on the first call
+        self.rise = torch.zeros(n, K)  # by tower position, the highest over its resting height
         self.kind = torch.zeros(n, dtype=torch.long)  # index into KINDS (0 until labelled)
-        self.in_slot = self.sub_goal = torch.zeros(n, 0, dtype=torch.bool)  # by tower position, at any step
+        self.in_slot = self.sub_goal = torch.zeros(n, K, dtype=torch.bool)  # by tower position, at any step
         self.t = 0
 
     def __call__(self, env, done: torch.Tensor) -> None:
@@ -64,8 +64,6 @@ class Watch:
         ordered = st["obj_pos"].gather(1, env.order[..., None].expand(n, K, 3))
         if self.t == 0:
             self.start_xy = (ordered[:, 1, :2] - env.goal[:, :2]).norm(dim=1)
-            self.rise = torch.zeros(n, K)
-            self.in_slot = self.sub_goal = torch.zeros(n, K, dtype=torch.bool)
         live = ~done[:, None]
         self.rise = torch.where(live, torch.maximum(self.rise, ordered[..., 2] - (TABLE_TOP + env._h)), self.rise)
         slots = env._slots()
@@ -91,7 +89,7 @@ def main(c: Failures) -> dict:
                                                  "--no-compile-env"], stage=c.stage)  # eager: no compile wait
     torch.set_num_threads(P.ppo_io.cpu_share(args.torch_threads))
     agent, env, _ = E.load_policy(args)
-    watch = Watch(env.num_envs)
+    watch = Watch(env.num_envs, env.num_objects)
     r = E.run_episodes(agent, env, args, c.stage, frames=[], watch=watch)
     success = r["success"].bool()
     kind = torch.where(success, 0, watch.kind)
