@@ -48,7 +48,7 @@ RESUME_MAY_CHANGE = ("total_timesteps", "save_interval", "torch_threads", "env_t
                      "compile_env", "gamma", "learning_rate", "lr_schedule", "kl_threshold", "ent_coef", "switch_at",
                      "switch", "num_minibatches",
                      "minibatch_size", "update_epochs", "stage_window", "start_snapshots", "start_placed",
-                     "relax_snapshot_grip", "start_snapshots_of", "open_snapshot_hand",
+                     "relax_snapshot_grip", "start_snapshots_of", "start_snapshots_at", "open_snapshot_hand",
                      *LAMBDA_FLAGS.values())
 # What --init-from must keep: what the network's shape (and its normalisers') depends on.
 INIT_MUST_KEEP = ("num_objects", "shapes", "random_orientation", "observe_current", "hidden", "normalize_obs",
@@ -134,6 +134,9 @@ def validate(args: Args) -> None:
     if args.start_snapshots_of != "all" and not args.start_snapshots:
         raise ValueError(f"--start-snapshots-of {args.start_snapshots_of} needs --start-snapshots F > 0 (it chooses "
                          "which sub-goal states the restarts draw from)")
+    if args.start_snapshots_at != "sub-goal" and not args.start_snapshots:
+        raise ValueError(f"--start-snapshots-at {args.start_snapshots_at} needs --start-snapshots F > 0 (it chooses "
+                         "the step a start state is taken on)")
     if args.relax_snapshot_grip and not args.start_snapshots:
         raise ValueError("--relax-snapshot-grip needs --start-snapshots F > 0 (it relaxes the restarted states' grip)")
     if not (math.isfinite(args.open_snapshot_hand) and 0 <= args.open_snapshot_hand <= 1):
@@ -259,8 +262,9 @@ HELP_GROUPS = {
                "goal_achieved_scale", "reward_scales", "reward_multiplier", "dense_terms",
                "sub_goal_speed", "sub_goal_clear", "let_go_held"),
     "curriculum": ("curriculum", "start_stage", "max_stage", "stage_threshold", "stage_window", "start_placed",
-                   "start_snapshots", "start_snapshots_of", "relax_snapshot_grip", "open_snapshot_hand", "review_stages",
-                   "switch_at", "switch", "horizon", "horizon_curriculum", "fixed_episode_length"),
+                   "start_snapshots", "start_snapshots_of", "start_snapshots_at", "relax_snapshot_grip",
+                   "open_snapshot_hand", "review_stages", "switch_at", "switch", "horizon", "horizon_curriculum",
+                   "fixed_episode_length"),
     "ppo": ("hidden", "learning_rate", "lr_schedule", "kl_threshold", "num_minibatches", "minibatch_size",
             "update_epochs", "gamma", "gae_lambda", "clip_coef", "clip_vloss", "vf_coef", "ent_coef", "init_logstd",
             "separate_critic", "bounds_loss_coef", "max_grad_norm", "norm_adv", "normalize_obs", "normalize_value"),

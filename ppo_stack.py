@@ -199,6 +199,10 @@ class Args:
     """with --start-snapshots: all: every sub-goal state is stored as it is reached; failed: a sub-goal state is stored
     only once its episode has ended without success, so that the restarts practise the states the policy goes on to
     fail from (a restart's own start state is not stored again)"""
+    start_snapshots_at: Literal["sub-goal", "placed"] = "sub-goal"
+    """with --start-snapshots: sub-goal: a state is taken on the step a sub-goal counts; placed: on the step an object
+    first rests in its slot in the episode, whether or not its sub-goal counts then (with --sub-goal-clear it counts
+    only once the hand has let go and lifted), so that the release itself can be practised from there"""
     relax_snapshot_grip: bool = False
     """with --start-snapshots: a restarted state's finger targets are set to the fingers' positions (the squeeze of
     a pinch relaxed, the physical state unchanged), so that opening the hand is one step away"""
@@ -573,7 +577,7 @@ def make_env(args: Args, num_envs: int, seed: int, device: str, nthread: int):
                     backend=args.backend, device=device, nthread=nthread, compile=args.compile_env,
                     start_snapshots=args.start_snapshots, start_placed=args.start_placed,
                     relax_snapshot_grip=args.relax_snapshot_grip, open_snapshot_hand=args.open_snapshot_hand,
-                    start_snapshots_of=args.start_snapshots_of,
+                    start_snapshots_of=args.start_snapshots_of, start_snapshots_at=args.start_snapshots_at,
                     dense_terms=args.dense_terms, gamma=args.gamma, observe_current=args.observe_current,
                     sub_goal_speed=args.sub_goal_speed, sub_goal_clear=args.sub_goal_clear, let_go_held=args.let_go_held,
                     **CURRICULA[args.curriculum])

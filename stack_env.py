@@ -388,6 +388,7 @@ class StackEnv:
                  compile: bool = False, start_snapshots: float = 0.0, start_placed: float = 0.0,
                  relax_snapshot_grip: bool = False, open_snapshot_hand: float = 0.0,
                  start_snapshots_of: Literal["all", "failed"] = "all",
+                 start_snapshots_at: Literal["sub-goal", "placed"] = "sub-goal",
                  dense_terms: Literal["level", "progress"] = "level", gamma: float = 0.99,
                  observe_current: Literal["index", "state"] = "index", sub_goal_speed: float | None = None,
                  sub_goal_clear: float | None = None, let_go_held: bool = False):
@@ -405,6 +406,8 @@ class StackEnv:
                              "sub-goal rule no sub-goal is held back)")
         if start_snapshots_of not in ("all", "failed"):
             raise ValueError(f"start_snapshots_of={start_snapshots_of!r} is not allowed; use 'all' or 'failed'")
+        if start_snapshots_at not in ("sub-goal", "placed"):
+            raise ValueError(f"start_snapshots_at={start_snapshots_at!r} is not allowed; use 'sub-goal' or 'placed'")
         if start_snapshots + start_placed >= 1.0:
             raise ValueError(f"start_snapshots={start_snapshots!r} and start_placed={start_placed!r} are not allowed "
                              "together; their sum must stay below 1 (the rest start normally)")
@@ -459,6 +462,7 @@ class StackEnv:
         self.goal = zeros(N, 3)
         self.order = torch.arange(K, device=dev).repeat(N, 1)  # object index at each tower position
         self.ever_placed = zeros(N, K, dtype=torch.bool)  # sub-goal bonus collected, by tower position
+        self.in_slot_seen = zeros(N, K, dtype=torch.bool)  # in its slot at some step of this episode, by tower position
         self.q_initial = zeros(N, 9)
         self.t = zeros(N, dtype=torch.long)
         self.set_active_objects(K if active_objects is None else active_objects)  # checks it: 1.5 is refused
@@ -484,13 +488,18 @@ class StackEnv:
         m = self.model
         self._snap = {"qpos": zeros(cap, m.nq), "qvel": zeros(cap, m.nv), "targets": zeros(cap, 9),
                       "goal": zeros(cap, 3), "order": zeros(cap, K, dtype=torch.long),
-                      "ever_placed": zeros(cap, K, dtype=torch.bool), "q_initial": zeros(cap, 9),
+                      "ever_placed": zeros(cap, K, dtype=torch.bool), "in_slot_seen": zeros(cap, K, dtype=torch.bool),
+                      "q_initial": zeros(cap, 9),
                       "t": zeros(cap, dtype=torch.long), "active_objects": zeros(cap, dtype=torch.long)}
         self._snap_count, self._snap_next = 0, 0  # how many are stored, where the next goes
         # start_snapshots_of="failed": a state joins the ring only once its episode has ended without success; each env
         # holds the state of its episode's latest sub-goal until then. A restart that fails is not stored again (a state
         # the policy always fails from would otherwise copy itself over the ring).
         self.start_snapshots_of = start_snapshots_of
+        # start_snapshots_at="placed": a state is taken on the step an object first rests in its slot in the episode,
+        # whether or not its sub-goal counts then (a sub-goal rule may hold it back until the hand has let go), instead
+        # of on the step a sub-goal counts: the states of a placed object still in the hand
+        self.start_snapshots_at = start_snapshots_at
         self._candidate = {k: zeros(N, *v.shape[1:], dtype=v.dtype) for k, v in self._snap.items()}
         self._has_candidate = zeros(N, dtype=torch.bool)
         # The torch work after each physics step (state read-out, reward, observation) is a few hundred small ops;
@@ -638,7 +647,7 @@ class StackEnv:
         sums are booked. A diverged simulation's step is dropped (zero reward, the last good observation): the env
         restarts, and the step counts as a truncation so the trainer bootstraps rather than learns a crash."""
         st = self._read_state()
-        term_matrix, new_sub_goals, success = self.compute_reward(st, action)
+        term_matrix, new_sub_goals, success, placed = self.compute_reward(st, action)
         if self.dense_terms == "progress":  # gamma * phi(s') - phi(s); a terminal state's potential is 0
             phi = torch.where(self._progress, term_matrix, 0.0)
             paid = torch.where(success[:, None], 0.0, self.gamma * phi) - self._potential
@@ -654,6 +663,9 @@ class StackEnv:
         reward = term_matrix.sum(1)
         new_sub_goals = new_sub_goals & ok[:, None]
         self.ever_placed |= new_sub_goals
+        placed = placed & ok[:, None]
+        first_in_slot = placed & ~self.in_slot_seen
+        self.in_slot_seen |= placed
         self._episode_return += reward
         self._episode_terms += term_matrix
         self.t += 1
@@ -664,13 +676,14 @@ class StackEnv:
         episode = {"r": self._episode_return.clone(), "l": self.t.float(), "success": terminated.float(),
                    "stage": self.active_objects.float(), "ee_to_object": unknown((st["ee"] - current).norm(dim=-1)),
                    "object_lift": unknown(current[:, 2] - (TABLE_TOP + self._h))}
+        start_state = first_in_slot if self.start_snapshots_at == "placed" else new_sub_goals
         return (obs, reward, term_matrix, terminated, truncated, unstable.sum(), episode, self._episode_terms.clone(),
-                new_sub_goals.any(1))
+                start_state.any(1))
 
     # -- the reward: every term of the paper's Table "Reward function set", named, gated or absolute ----
-    def compute_reward(self, st: dict, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def compute_reward(self, st: dict, action: torch.Tensor) -> tuple[torch.Tensor, ...]:
         """Returns (weighted terms [N, terms] in the order of reward_scales, new sub-goals [N, K] by tower
-        position, success [N])."""
+        position, success [N], the positions whose object rests in its slot [N, K])."""
         N, K = self.num_envs, self.num_objects
         rows = torch.arange(N, device=self.device)
         ordered = st["obj_pos"].gather(1, self.order[..., None].expand(N, K, 3))  # object at tower position k
@@ -740,7 +753,7 @@ class StackEnv:
             # squeeze pays, not only the last one past the object's faces
             "let_go": after_sub_goal * (self.targets[:, 7:].sum(1) / self._open_gap),
         }
-        return torch.stack(tuple(raw.values()), 1) * self._scales, new_sub_goals, success
+        return torch.stack(tuple(raw.values()), 1) * self._scales, new_sub_goals, success, placed
 
     def _dist(self, d: torch.Tensor) -> torch.Tensor:
         return d.abs().sum(-1) if self.distance == "l1" else (d ** 2).sum(-1)
@@ -798,6 +811,7 @@ class StackEnv:
         if placed is not None:  # their sub-goal bonus counted as collected
             ever_placed = placed
         targets = q_initial = q
+        in_slot_seen = ever_placed
         use, rows = self._pick_snapshots(ids)
         self._has_candidate[ids] = False
         if use.any():  # these episodes go on from a stored state, their sub-goals so far counted as collected
@@ -806,6 +820,7 @@ class StackEnv:
             qpos, qvel, targets, goal = pick(qpos, "qpos"), pick(qvel, "qvel"), pick(targets, "targets"), pick(goal, "goal")
             order, ever_placed, q_initial, t = (pick(order, "order"), pick(ever_placed, "ever_placed"),
                                                 pick(q_initial, "q_initial"), pick(t, "t"))
+            in_slot_seen = pick(in_slot_seen, "in_slot_seen")
             if self.relax_snapshot_grip:  # the squeeze relaxed: the finger targets where the fingers are
                 fingers = qpos[:, self._q_adr[7:]]
                 targets = torch.cat((targets[:, :7], torch.where(use[:, None], fingers, targets[:, 7:])), 1)
@@ -819,6 +834,7 @@ class StackEnv:
         self.physics.reset(ids, qpos, qvel, torch.cat((targets, torch.zeros(n, self.model.nu - 9, device=self.device)), 1))
         self.targets[ids], self.q_initial[ids], self.goal[ids] = targets, q_initial, goal
         self.ever_placed[ids], self.t[ids], self._episode_return[ids], self._episode_terms[ids] = ever_placed, t, 0, 0
+        self.in_slot_seen[ids] = in_slot_seen
         self.from_start_state[ids] = use | (placed.any(1) if placed is not None else False)
         self._fresh[ids] = True
 
@@ -828,6 +844,7 @@ class StackEnv:
         episode's goal, order, sub-goals, start pose and step."""
         return {"qpos": self.physics.qpos[ids], "qvel": self.physics.qvel[ids], "targets": self.targets[ids],
                 "goal": self.goal[ids], "order": self.order[ids], "ever_placed": self.ever_placed[ids],
+                "in_slot_seen": self.in_slot_seen[ids],
                 "q_initial": self.q_initial[ids], "t": self.t[ids], "active_objects": self.active_objects[ids]}
 
     def _store_snapshots(self, values: dict[str, torch.Tensor]) -> None:
@@ -889,12 +906,12 @@ class StackEnv:
             raise ValueError(f"actions have shape {tuple(a.shape)}; expected ({self.num_envs}, 9)")
         a, self.targets, bad_actions = self._act(a)
         unstable = self.physics.step(self.targets)
-        obs, reward, term_matrix, terminated, truncated, sim_resets, episode, terms, sub_goal = self._measure(a, unstable)
+        obs, reward, term_matrix, terminated, truncated, sim_resets, episode, terms, start_state = self._measure(a, unstable)
         episode.update(zip((f"reward/{k}" for k in self.reward_scales), terms.unbind(1)))
         episode["normal_start"] = (~self.from_start_state).float()
         done = terminated | truncated
-        if self.start_snapshots:  # a sub-goal achieved on this step, the episode going on: a start state
-            reached = (sub_goal & ~done).nonzero().squeeze(1)
+        if self.start_snapshots:  # a sub-goal achieved on this step (or, at="placed", an object first in its slot),
+            reached = (start_state & ~done).nonzero().squeeze(1)  # the episode going on: a start state
             if self.start_snapshots_of == "all" and len(reached):
                 self._store_snapshots(self._state_of(reached))
             elif self.start_snapshots_of == "failed":  # held as the env's candidate; stored if its episode fails
@@ -938,7 +955,8 @@ class StackEnv:
               "_episode_return", "_obs")
 
     # state added after checkpoints existed, by its key: a state saved before lacks it, and keeps the fresh value
-    _ADDED_STATE = {"from_start_state": "from_start_state", "potential": "_potential", "fresh": "_fresh"}
+    _ADDED_STATE = {"from_start_state": "from_start_state", "potential": "_potential", "fresh": "_fresh",
+                    "in_slot_seen": "in_slot_seen"}
 
     def state_dict(self) -> dict:
         return {"physics": self.physics.state_dict(), "rng": self._rng.get_state(),
@@ -962,15 +980,22 @@ class StackEnv:
             if key in state:
                 setattr(self, attr, state[key].to(self.device).clone())
         if "start_state_ring" in state:  # older states: an empty ring
-            self._snap = {k: v.to(self.device).clone() for k, v in state["start_state_ring"].items()}
+            self._snap = self._with_in_slot_seen(state["start_state_ring"])
             self._snap_count, self._snap_next = state["start_state_meta"]
         if "start_state_candidates" in state:  # older states: no candidates held
             candidate, has = state["start_state_candidates"]
-            self._candidate = {k: v.to(self.device).clone() for k, v in candidate.items()}
+            self._candidate = self._with_in_slot_seen(candidate)
             self._has_candidate = has.to(self.device).clone()
         self.episode_length = state["episode_length"]
         self._rng.set_state(state["rng"])
         self.physics.load_state_dict(state["physics"])
+
+    def _with_in_slot_seen(self, states: dict) -> dict:
+        """Start states read from a checkpoint, on this env's device; those saved before in_slot_seen existed take it
+        as their sub-goals collected."""
+        states = {k: v.to(self.device).clone() for k, v in states.items()}
+        states.setdefault("in_slot_seen", states["ever_placed"].clone())
+        return states
 
     def close(self):
         pass

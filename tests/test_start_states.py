@@ -181,6 +181,50 @@ def test_start_placed_towers_rest_in_their_slots_touch_nothing_else_and_are_not_
     assert (env.physics._qpos[:, [m.joint("joint1").qposadr[0]]] != 0).all()  # the arm at its start pose
 
 
+def test_start_snapshots_at_placed_takes_the_state_where_an_object_first_rests_in_its_slot():
+    """start_snapshots_at="placed", with a clear rule that holds every sub-goal back (the hand is never 0.5 m above the
+    cube): env 0's first cube put in its slot is stored on that step with its sub-goal not counted, and not again on the
+    steps it stays there. A restart of it (env 1) begins with the cube marked as seen in its slot and stores nothing.
+    With the default ("sub-goal") the same steps store nothing. The marks survive a state_dict round trip; a ring saved
+    before they existed takes them from the sub-goals collected."""
+    slot = (0.45, -0.2, TABLE_TOP + HALF)
+    stored = {}
+    for at in ("sub-goal", "placed"):
+        env = StackEnv(2, 3, seed=5, start_snapshots=0.999, start_snapshots_at=at, sub_goal_clear=0.5, episode_length=20)
+        env.set_active_objects(2)
+        env.reset()
+        env.goal[0] = torch.tensor(slot)
+        put(env, 0, {env.order[0, 0].item(): slot})
+        _, _, _, _, infos = env.step(torch.zeros(2, 9))
+        assert infos["reward_terms"]["objects_on_target"][0] == 1.0 and not env.ever_placed[0, 0]  # held back
+        assert float(env.physics.mjdata(0).body("hand").xpos[2]) - slot[2] < 0.5, "test set-up: the hand below 0.5 m"
+        assert env.in_slot_seen[:, 0].tolist() == [True, False]
+        stored[at] = env._snap_count, env.physics._qpos[0].copy()
+        env.step(torch.zeros(2, 9))
+        assert env._snap_count == stored[at][0] and env.in_slot_seen[0, 0]  # still in its slot: not stored again
+    assert stored["sub-goal"][0] == 0 and stored["placed"][0] == 1
+    np.testing.assert_allclose(env._snap["qpos"][0].numpy(), stored["placed"][1], atol=1e-6)
+    assert env._snap["in_slot_seen"][0].tolist() == [True, False, False] and not env._snap["ever_placed"][0].any()
+    env.t[1] = env.episode_length - 1
+    env.step(torch.zeros(2, 9))  # env 1 restarts env 0's stored state
+    assert env.from_start_state[1] and env.in_slot_seen[1].tolist() == [True, False, False]
+    assert not env.ever_placed[1].any()
+    env.step(torch.zeros(2, 9))
+    assert env._snap_count == 1  # the restart's cube, seen in its slot already: nothing stored
+    other = StackEnv(2, 3, seed=6, start_snapshots=0.999, start_snapshots_at="placed", episode_length=20)
+    other.load_state_dict(env.state_dict())
+    assert torch.equal(other.in_slot_seen, env.in_slot_seen) and torch.equal(other._snap["in_slot_seen"],
+                                                                            env._snap["in_slot_seen"])
+    old = env.state_dict()
+    del old["start_state_ring"]["in_slot_seen"]
+    env._snap["ever_placed"][0, 2] = True
+    old["start_state_ring"]["ever_placed"] = env._snap["ever_placed"]
+    other.load_state_dict(old)
+    assert torch.equal(other._snap["in_slot_seen"], env._snap["ever_placed"])
+    with pytest.raises(ValueError, match="start_snapshots_at='both'"):
+        StackEnv(1, 3, start_snapshots=0.5, start_snapshots_at="both")
+
+
 def test_relax_snapshot_grip_puts_a_restarted_state_s_finger_targets_at_its_fingers():
     """With relax_snapshot_grip the restarted episode's finger targets equal the fingers' positions in the stored state
     (MuJoCo's qpos), the arm's targets and the physical state are the stored ones; without it the stored targets."""
