@@ -1,8 +1,8 @@
 """The learning curves of a training run: success per stage and of the curriculum window, the
 stage, the end-effector to object distance, the return and the grasp, grip, touching-table and sub-goal terms (and
 objects on target, released and let_go where paid), against environment steps and wall time; stage changes are marked, and so are the settings a resume changed (a run
-continued with `--resume ... --box-to-goal-scale 25` has them in its later events). Reads only the run's
-TensorBoard events.
+continued with `--resume ... --box-to-goal-scale 25` has them in its later events). Reads the run's TensorBoard
+events (and the trainer's defaults, for a setting that a start by older code did not log).
 
     python ppo_plot.py runs/<run>             # writes runs/<run>/curves.png
     python ppo_stack.py --plot runs/<run>       # the same, from the trainer's command line
@@ -43,14 +43,29 @@ def setting_changes(run_dir: str) -> list[tuple[int, str]]:
     from the start before it, read from the hyperparameters table that every start logs."""
     starts = [start for start in map(_first_update, Path(run_dir).glob("events.out.tfevents*")) if start]
     starts.sort(key=lambda s: s[0])  # by first step: file names order by the second, not by the start
+    defaults = trainer_defaults() if len(starts) > 1 else {}
     changes = []
     for (_, before), (step, settings) in zip(starts, starts[1:]):
-        # a field that the start before lacked (older code) counts where it is set to something other than None or {}
-        new = [f"--{k.replace('_', '-')} {v}" for k, v in settings.items()
-               if k not in BOOKKEEPING and before.get(k, v if v == "{}" else "None") != v]
-        if new:
+        if new := changed_settings(before, settings, defaults):
             changes.append((step, " ".join(new)))
     return changes
+
+
+def changed_settings(before: dict, settings: dict, defaults: dict) -> list[str]:
+    """"--flag value" for each setting of a start that differs from the start before it. A field that the start before
+    lacked (it ran older code, which had not that setting) counts where it differs from the trainer's default (that
+    code behaved as the default does), or, for a field the trainer no longer has, from None or {}."""
+    return [f"--{k.replace('_', '-')} {v}" for k, v in settings.items()
+            if k not in BOOKKEEPING and before.get(k, defaults.get(k, v if v == "{}" else "None")) != v]
+
+
+def trainer_defaults() -> dict[str, str]:
+    """The trainer's default settings, as the hyperparameters table logs them."""
+    import dataclasses
+
+    import ppo_stack
+
+    return {f.name: str(getattr(ppo_stack.Args(), f.name)) for f in dataclasses.fields(ppo_stack.Args)}
 
 
 def switch_marks(steps, switched) -> list[tuple[int, str]]:

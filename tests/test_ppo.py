@@ -424,6 +424,21 @@ def test_plot_marks_the_settings_a_resume_changed(tmp_path):
     assert setting_changes(str(out["run_dir"])) == [(3 * 8 * 4 + 8 * 4, "--box-to-goal-scale 25.0 --lr-schedule fixed")]
 
 
+def test_a_setting_that_older_code_did_not_log_counts_as_changed_only_away_from_its_default():
+    """A start by older code lacks a newer field: the next start's value is a change where it is not the trainer's
+    default (str of Args()'s value, as the table logs it); a field the trainer no longer has compares with None / {}."""
+    from ppo_plot import changed_settings, trainer_defaults
+
+    defaults = trainer_defaults()
+    assert defaults["start_snapshots_at"] == "sub-goal" and defaults["gamma"] == str(Args().gamma)
+    before = {"gamma": "0.95"}
+    assert changed_settings(before, {"gamma": "0.95", "start_snapshots_at": "sub-goal"}, defaults) == []
+    assert changed_settings(before, {"gamma": "0.95", "start_snapshots_at": "placed"}, defaults) == [
+        "--start-snapshots-at placed"]
+    assert changed_settings(before, {"gamma": "0.99", "gone": "None", "gone_too": "3"}, defaults) == [
+        "--gamma 0.99", "--gone-too 3"]
+
+
 def test_plot_of_a_run_whose_window_was_empty_after_an_advance(tmp_path):
     # stage 1 always succeeds (3 steps), stage 2 never: after the advance no stage-2 episode ends within the
     # next rollout (H 8 < episode length 20), so the window is empty (not logged) for a while
@@ -1415,8 +1430,8 @@ def test_reward_scales_given_after_a_checkpoint_that_set_some_replace_only_the_t
 
 
 def test_the_committed_stage2_run_builds_towers_and_resumes_where_it_stopped(tmp_path, capsys):
-    """The stage-2 run (README, Checkpoints) is a full checkpoint: --eval reads it and builds the 2-cube tower (430 and 444
-    of 500 at seeds 7 and 8, so at least 10 of 16 here; its stage 1, kept trained by --review-stages, 497 and 498, so
+    """The stage-2 run (README, Checkpoints) is a full checkpoint: --eval reads it and builds the 2-cube tower (441 and 447
+    of 500 at seeds 7 and 8, so at least 10 of 16 here; its stage 1, kept trained by --review-stages, 499 and 498, so
     at least 6 of 8), and --resume from a copy in a folder of its run's name continues it from its step with its
     settings (the sub-goal rules, let_go, review stages, start snapshots)."""
     base = ["--eval", str(CHAIN), "--seed", "3", "--torch-threads", "1", "--env-threads", "1", "--no-compile-env"]
