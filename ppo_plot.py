@@ -10,6 +10,7 @@ events (and the trainer's defaults, for a setting that a start by older code did
 
 from __future__ import annotations
 
+import dataclasses
 import re
 import sys
 from pathlib import Path
@@ -61,9 +62,7 @@ def changed_settings(before: dict, settings: dict, defaults: dict) -> list[str]:
 
 def trainer_defaults() -> dict[str, str]:
     """The trainer's default settings, as the hyperparameters table logs them."""
-    import dataclasses
-
-    import ppo_stack
+    import ppo_stack  # here, not at the top: a plot of a single start needs no trainer (nor torch)
 
     return {f.name: str(getattr(ppo_stack.Args(), f.name)) for f in dataclasses.fields(ppo_stack.Args)}
 

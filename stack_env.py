@@ -955,6 +955,7 @@ class StackEnv:
               "_episode_return", "_obs")
 
     # state added after checkpoints existed, by its key: a state saved before lacks it, and keeps the fresh value
+    # (in_slot_seen: the sub-goals collected, set in load_state_dict)
     _ADDED_STATE = {"from_start_state": "from_start_state", "potential": "_potential", "fresh": "_fresh",
                     "in_slot_seen": "in_slot_seen"}
 
@@ -979,6 +980,8 @@ class StackEnv:
         for key, attr in self._ADDED_STATE.items():  # older states: episodes begun normally, no potential yet
             if key in state:
                 setattr(self, attr, state[key].to(self.device).clone())
+        if "in_slot_seen" not in state:  # older states: as their start states', the sub-goals collected
+            self.in_slot_seen = self.ever_placed.clone()
         if "start_state_ring" in state:  # older states: an empty ring
             self._snap = self._with_in_slot_seen(state["start_state_ring"])
             self._snap_count, self._snap_next = state["start_state_meta"]

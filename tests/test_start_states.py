@@ -219,8 +219,10 @@ def test_start_snapshots_at_placed_takes_the_state_where_an_object_first_rests_i
     del old["start_state_ring"]["in_slot_seen"]
     env._snap["ever_placed"][0, 2] = True
     old["start_state_ring"]["ever_placed"] = env._snap["ever_placed"]
+    del old["in_slot_seen"]
     other.load_state_dict(old)
     assert torch.equal(other._snap["in_slot_seen"], env._snap["ever_placed"])
+    assert torch.equal(other.in_slot_seen, env.ever_placed)  # the live marks too: the sub-goals collected
     with pytest.raises(ValueError, match="start_snapshots_at='both'"):
         StackEnv(1, 3, start_snapshots=0.5, start_snapshots_at="both")
 
