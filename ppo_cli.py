@@ -49,7 +49,7 @@ RESUME_MAY_CHANGE = ("total_timesteps", "save_interval", "torch_threads", "env_t
                      "switch", "num_minibatches",
                      "minibatch_size", "update_epochs", "stage_window", "start_snapshots", "start_placed",
                      "relax_snapshot_grip", "start_snapshots_of", "start_snapshots_at", "open_snapshot_hand",
-                     *LAMBDA_FLAGS.values())
+                     "start_near_goal", *LAMBDA_FLAGS.values())
 # What --init-from must keep: what the network's shape (and its normalisers') depends on.
 INIT_MUST_KEEP = ("num_objects", "shapes", "random_orientation", "observe_current", "hidden", "normalize_obs",
                   "normalize_value", "separate_critic")
@@ -124,6 +124,7 @@ def validate(args: Args) -> None:
     if args.clip_observations is not None and not (math.isfinite(args.clip_observations) and args.clip_observations > 0):
         raise ValueError(f"--clip-observations {args.clip_observations}: must be finite and > 0, or None (no clip)")
     for name, zero in (("start_snapshots", "normal starts only"), ("start_placed", "normal starts only"),
+                       ("start_near_goal", "every start drawn normally"),
                        ("review_stages", "every env at the current stage")):
         value = getattr(args, name)
         if not (math.isfinite(value) and 0 <= value < 1):
@@ -263,7 +264,7 @@ HELP_GROUPS = {
                "sub_goal_speed", "sub_goal_clear", "let_go_held"),
     "curriculum": ("curriculum", "start_stage", "max_stage", "stage_threshold", "stage_window", "start_placed",
                    "start_snapshots", "start_snapshots_of", "start_snapshots_at", "relax_snapshot_grip",
-                   "open_snapshot_hand", "review_stages", "switch_at", "switch", "horizon", "horizon_curriculum",
+                   "open_snapshot_hand", "start_near_goal", "review_stages", "switch_at", "switch", "horizon", "horizon_curriculum",
                    "fixed_episode_length"),
     "ppo": ("hidden", "learning_rate", "lr_schedule", "kl_threshold", "num_minibatches", "minibatch_size",
             "update_epochs", "gamma", "gae_lambda", "clip_coef", "clip_vloss", "vf_coef", "ent_coef", "init_logstd",

@@ -214,6 +214,10 @@ class Args:
     """beyond the paper: at stage S >= 2, this fraction of the episodes begins with the first 1 to S - 1 objects of the
     order resting in their tower slots (their bonus counted as collected), the hand at its start pose, the other objects
     on cells at least 9 cm from the goal; counted apart as --start-snapshots' are"""
+    start_near_goal: float = 0.0
+    """beyond the paper: at stage S >= 2, this fraction of the normally drawn episodes puts the second object of the
+    order on a cell within 20 cm (xy) of the goal, where the tower is most often knocked or the pick missed; counted
+    apart as --start-snapshots' are (an evaluation draws every start normally)"""
     review_stages: float = 0.0
     """beyond the paper: at stage S >= 2, this fraction of the envs runs episodes of the stages before it (1 to S - 1,
     an equal share each), so that what they taught stays trained; the window counts stage S only, and each stage's
@@ -580,6 +584,7 @@ def make_env(args: Args, num_envs: int, seed: int, device: str, nthread: int):
                     start_snapshots_of=args.start_snapshots_of, start_snapshots_at=args.start_snapshots_at,
                     dense_terms=args.dense_terms, gamma=args.gamma, observe_current=args.observe_current,
                     sub_goal_speed=args.sub_goal_speed, sub_goal_clear=args.sub_goal_clear, let_go_held=args.let_go_held,
+                    start_near_goal=args.start_near_goal,
                     **CURRICULA[args.curriculum])
 
 
@@ -743,7 +748,7 @@ def episode_stats(run: Run, roll: dict) -> dict:
     rows = ppo_io.all_gather_rows(roll["episodes"])
     ep = dict(zip(roll["episode_keys"], rows[torch.sort(rows[:, 0], stable=True).indices].T))
     cur, out = run.curriculum, {"episodes": float(rows.shape[0])}
-    if "normal_start" in ep:  # --start-snapshots, --start-placed: the episodes begun that way count apart
+    if "normal_start" in ep:  # --start-snapshots, --start-placed, --start-near-goal: the episodes begun that way count apart
         restarted = ep.pop("normal_start") < 0.5
         out["restarted"] = float(restarted.float().mean()) if len(restarted) else 0.0
         if "success" in ep and bool(restarted.any()):

@@ -57,6 +57,9 @@ CURRENT_STATE_DIM = 13 + 3 + 3
 GRIP_TOL = 0.004  # grip term: finger gap within 4 mm of the object's width ...
 GRIP_RADIUS = 0.02  # ... and the pads' centre within 2 cm of the object's centre (docs/cpu_learning.md: pinches that hold)
 PLACED_CLEARANCE = 0.09  # start_placed: objects left on the table sit at least this far (m, xy) from the goal
+# start_near_goal: the second object's cell lies within this distance (m, xy) of the goal, where the learned 2-cube
+# policy fails most (docs/cpu_learning.md: success 0.64 within 10 cm, 0.79 at 10-20 cm, 0.92-0.96 beyond)
+NEAR_GOAL_RADIUS = 0.2
 GRASP_DROP = 0.04  # release (Tetris task): the grasp test uses the finger midpoint lowered by 4 cm
 TETROMINO_UNIT = CUBE_SIZE / 4 ** (1 / 3)  # 4 unit cubes with the volume of one 6 cm cube
 TETROMINO_STEP = 0.01  # tetromino success: each piece higher than the one before by > 0.01 m
@@ -391,12 +394,13 @@ class StackEnv:
                  start_snapshots_at: Literal["sub-goal", "placed"] = "sub-goal",
                  dense_terms: Literal["level", "progress"] = "level", gamma: float = 0.99,
                  observe_current: Literal["index", "state"] = "index", sub_goal_speed: float | None = None,
-                 sub_goal_clear: float | None = None, let_go_held: bool = False):
+                 sub_goal_clear: float | None = None, let_go_held: bool = False, start_near_goal: float = 0.0):
         for name, value, least in (("num_envs", num_envs, 1), ("episode_length", episode_length, 1),
                                    ("substeps", substeps, 1), ("nthread", nthread, 0)):  # nthread 0: all cores
             if not isinstance(value, (int, np.integer)) or value < least:
                 raise ValueError(f"{name}={value!r} is not allowed; use an integer >= {least}")
-        for name, value in (("start_snapshots", start_snapshots), ("start_placed", start_placed)):
+        for name, value in (("start_snapshots", start_snapshots), ("start_placed", start_placed),
+                            ("start_near_goal", start_near_goal)):
             if not (isinstance(value, (int, float)) and 0.0 <= value < 1.0):
                 raise ValueError(f"{name}={value!r} is not allowed; use a fraction >= 0 and < 1")
         if not (isinstance(open_snapshot_hand, (int, float)) and 0.0 <= open_snapshot_hand <= 1.0):
@@ -479,6 +483,8 @@ class StackEnv:
         # state an earlier episode reached on the step it achieved a sub-goal (a ring of the last `cap` such states), a
         # fraction start_placed begins with the first 1 to S - 1 objects of the order resting in their tower slots.
         self.start_snapshots, self.start_placed = float(start_snapshots), float(start_placed)
+        # a fraction start_near_goal of the normally drawn starts puts the second object of the order near the goal
+        self.start_near_goal = float(start_near_goal)
         self.relax_snapshot_grip = bool(relax_snapshot_grip)  # a restarted state's finger targets at the fingers
         # this fraction of the restarted states begins with the hand let go: the fingers and their targets fully open
         self.open_snapshot_hand = float(open_snapshot_hand)
@@ -802,6 +808,10 @@ class StackEnv:
             goal[:, 2] = torch.where(self.active_objects[ids] == 1, z_air, goal[:, 2])
         order = (self._rand(n, K).argsort(1) if self.order_mode == "permute"
                  else torch.arange(K, device=self.device).expand(n, K))
+        near_start = torch.zeros(n, dtype=torch.bool, device=self.device)
+        if self.start_near_goal and K >= 2:
+            cells, near_start = self._near_goal_start(ids, order, cells, goal)
+            obj_xy = self._cells[cells]
         placed = self._place_tower_start(ids, order, obj_xy, obj_z, goal) if self.start_placed else None
         qpos = torch.zeros(n, self.model.nq, device=self.device)
         qpos[:, self._q_adr] = q
@@ -835,7 +845,7 @@ class StackEnv:
         self.targets[ids], self.q_initial[ids], self.goal[ids] = targets, q_initial, goal
         self.ever_placed[ids], self.t[ids], self._episode_return[ids], self._episode_terms[ids] = ever_placed, t, 0, 0
         self.in_slot_seen[ids] = in_slot_seen
-        self.from_start_state[ids] = use | (placed.any(1) if placed is not None else False)
+        self.from_start_state[ids] = use | near_start | (placed.any(1) if placed is not None else False)
         self._fresh[ids] = True
 
     # -- start states: snapshots of the states the policy reached at its sub-goals ----------------------
@@ -856,6 +866,21 @@ class StackEnv:
         for name, v in values.items():
             self._snap[name][rows] = v
         self._snap_count, self._snap_next = min(self._snap_count + k, cap), (self._snap_next + k) % cap
+
+    def _near_goal_start(self, ids, order, cells, goal) -> tuple[torch.Tensor, torch.Tensor]:
+        """For the envs being reset at stage S >= 2, with probability start_near_goal: the second object of the order
+        on a cell drawn uniformly from those within NEAR_GOAL_RADIUS (xy) of the goal (the goal's region is the grid's,
+        so its nearest cell is at most 9 cm away), the other objects on distinct other cells drawn uniformly. Returns
+        the cells by object [n, K] and which envs start so [n]."""
+        n, K = order.shape
+        chosen = (self._rand(n) < self.start_near_goal) & (self.active_objects[ids] >= 2)
+        near = (self._cells[None] - goal[:, None, :2]).norm(dim=-1) < NEAR_GOAL_RADIUS  # [n, 25]
+        second = (self._rand(n, 25) * near).argmax(1)  # uniform among the near cells
+        is_second = torch.arange(25, device=self.device)[None] == second[:, None]
+        others = (self._rand(n, 25) + 2.0 * is_second).argsort(1)[:, :K - 1]  # distinct cells, the second's excluded
+        by_position = torch.cat((others[:, :1], second[:, None], others[:, 1:]), 1)  # cell at each tower position
+        by_object = torch.empty_like(by_position).scatter_(1, order, by_position)
+        return torch.where(chosen[:, None], by_object, cells), chosen
 
     def _place_tower_start(self, ids, order, obj_xy, obj_z, goal) -> torch.Tensor:
         """For the envs being reset at stage S >= 2, with probability start_placed: the first j (1 to S - 1, uniform)

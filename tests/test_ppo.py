@@ -1163,6 +1163,7 @@ def test_default_minibatches_in_a_training_run(tmp_path):
     (dict(open_snapshot_hand=0.5), "--open-snapshot-hand 0.5 needs --start-snapshots"),
     (dict(start_snapshots_of="failed"), "--start-snapshots-of failed needs --start-snapshots F > 0"),
     (dict(start_snapshots_at="placed"), "--start-snapshots-at placed needs --start-snapshots F > 0"),
+    (dict(start_near_goal=1.0), "--start-near-goal 1.0: must be a fraction >= 0 and < 1"),
     (dict(let_go_held=True), "--let-go-held needs --sub-goal-speed V or --sub-goal-clear H"),
     (dict(sub_goal_clear=0.6), r"--sub-goal-clear 0.6: must be a height > 0 and <= 0.5 \(m\)"),
     (dict(sub_goal_clear=0.09, curriculum="absolute"), "--sub-goal-clear 0.09 with --curriculum absolute"),

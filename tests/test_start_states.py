@@ -509,3 +509,57 @@ def test_let_go_held_pays_the_opening_on_a_placed_object_whose_sub_goal_is_held_
         assert abs(infos["reward_terms"]["let_go"][0].item() - expected) < 1e-5, (clear, held)
     with pytest.raises(ValueError, match="let_go_held=True is not allowed without sub_goal_speed or sub_goal_clear"):
         StackEnv(1, 3, let_go_held=True)
+
+
+def test_start_near_goal_puts_the_second_object_of_the_order_near_the_goal_on_a_free_cell():
+    """start_near_goal: at stage >= 2 the chosen starts have the second object of the order on a grid cell within
+    20 cm (xy) of the goal, drawn among those cells (not always the nearest), every object on a cell of its own; the
+    other starts are drawn as the release draws them (the second object as often far as near), stage 1 never chosen,
+    and the chosen ones count as not begun normally. Positions are read from MuJoCo's state."""
+    cells = np.array([(x, y) for x in np.linspace(0.35, 0.75, 5) for y in np.linspace(-0.3, 0.3, 5)])
+    n = 64
+    env = StackEnv(n, 3, seed=3, start_near_goal=0.5, air_goal_single=False)
+    env.set_active_objects([2] * 40 + [3] * 16 + [1] * 8)
+    m = env.model
+    adr = [int(m.joint(f"object{j}").qposadr[0]) for j in range(3)]
+    chosen = normal_near = normal = nearest = 0
+    for _ in range(8):
+        env.reset()
+        for i in range(n):
+            xy = np.array([env.physics.mjdata(i).qpos[a:a + 2] for a in adr])
+            cell = [int(np.argmin(np.linalg.norm(cells - p, axis=1))) for p in xy]
+            assert np.allclose(cells[cell], xy, atol=1e-6) and len(set(cell)) == 3, (i, xy)
+            second = xy[int(env.order[i, 1])]
+            dist = np.linalg.norm(second - env.goal[i, :2].double().numpy())
+            if bool(env.from_start_state[i]):
+                assert i < 56 and dist < 0.2, (i, dist)
+                chosen += 1
+                to_goal = np.linalg.norm(cells - env.goal[i, :2].double().numpy(), axis=1)
+                nearest += bool(cell[int(env.order[i, 1])] == int(np.argmin(to_goal)))
+            elif i < 56:
+                normal, normal_near = normal + 1, normal_near + bool(dist < 0.2)
+    assert 0.4 < chosen / (8 * 56) < 0.6 and nearest < 0.7 * chosen, (chosen, nearest)
+    assert 0.15 < normal_near / normal < 0.5, (normal_near, normal)  # the release's draw: mostly farther
+    with pytest.raises(ValueError, match="start_near_goal=1.0 is not allowed; use a fraction >= 0 and < 1"):
+        StackEnv(1, 3, start_near_goal=1.0)
+
+
+def test_an_evaluation_draws_every_start_normally():
+    """--eval builds its environment with no start-state option, whatever the settings it was given hold."""
+    import dataclasses
+
+    import ppo_eval
+    seen = []
+
+    class Built(Exception):
+        pass
+
+    def env_fn(args, **kwargs):
+        seen.append((args.start_snapshots, args.start_placed, args.start_near_goal))
+        raise Built
+
+    args = dataclasses.replace(ppo_stack.Args(), eval="checkpoints/stage2_tower_seed1_last.pt", start_snapshots=0.3,
+                               start_placed=0.2, start_near_goal=0.5)
+    with pytest.raises(Built):
+        ppo_eval.load_policy(args, env_fn)
+    assert seen == [(0.0, 0.0, 0.0)]
