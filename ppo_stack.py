@@ -748,7 +748,7 @@ def episode_stats(run: Run, roll: dict) -> dict:
     rows = ppo_io.all_gather_rows(roll["episodes"])
     ep = dict(zip(roll["episode_keys"], rows[torch.sort(rows[:, 0], stable=True).indices].T))
     cur, out = run.curriculum, {"episodes": float(rows.shape[0])}
-    if "normal_start" in ep:  # --start-snapshots, --start-placed, --start-near-goal: the episodes begun that way count apart
+    if "normal_start" in ep:  # --start-snapshots, --start-placed, --start-near-goal: those episodes count apart
         restarted = ep.pop("normal_start") < 0.5
         out["restarted"] = float(restarted.float().mean()) if len(restarted) else 0.0
         if "success" in ep and bool(restarted.any()):
