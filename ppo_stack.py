@@ -278,6 +278,11 @@ class Args:
     """running mean/std value normalisation (saved in checkpoints)"""
 
 
+# The options by which a training episode may begin other than normally (each a fraction; counted apart from the
+# window and the logged success); an evaluation sets every one to 0.
+START_STATE_OPTIONS = ("start_snapshots", "start_placed", "start_near_goal")
+
+
 # Where the CPU preset (the Args defaults) departs from the release's configuration; each departure was
 # measured at CPU scale (README, "CPU preset vs the paper"; docs/training.md). The paper preset puts the release's values back.
 RELEASE_VALUES = dict(gamma=0.99, grasp_scale=None, touching_table_scale=None, grip_scale=None,  # None: the paper's
