@@ -192,6 +192,9 @@ def validate(args: Args) -> None:
     if args.reward_scales.get("let_go") and CURRICULA[args.curriculum]["reward_mode"] == "absolute":
         raise ValueError(f"--reward-scales let_go {args.reward_scales['let_go']} with --curriculum absolute: its reward "
                          "has no current object, so nothing is let go after a sub-goal; use a staged curriculum")
+    if args.reward_scales.get("disturb") and CURRICULA[args.curriculum]["reward_mode"] == "absolute":
+        raise ValueError(f"--reward-scales disturb {args.reward_scales['disturb']} with --curriculum absolute: its "
+                         "reward has no current object to tell the other objects by; use a staged curriculum")
     if args.backend == "cpu" and args.device not in ("auto", "cpu"):
         raise ValueError(f"--device {args.device} with --backend cpu: C MuJoCo's environment lives on the CPU; use "
                          "--device cpu (or auto), or --backend warp for a GPU")

@@ -82,6 +82,7 @@ REWARD_SCALES = {
     "grip": 0.0,
     "released": 0.0,  # the release's achieved_and_released (written there, not used): placed and let go
     "let_go": 0.0,  # beyond the paper: the hand opened after a sub-goal (docs/cpu_learning.md, "Stage 2")
+    "disturb": 0.0,  # beyond the paper: how fast the objects other than the current one slide (docs/cpu_learning.md)
 }
 
 # --dense-terms progress (beyond the paper): these terms are paid as potential-based shaping, gamma * phi(s') - phi(s)
@@ -561,9 +562,10 @@ class StackEnv:
             if (problem := reward_scale_problem(name, value)) is not None:
                 raise ValueError(f"reward_scales[{name!r}]={value!r} is not allowed: {problem}")
             scales[name] = float(value)
-        if scales["let_go"] and self.reward_mode == "absolute":
-            raise ValueError(f"reward_scales['let_go']={scales['let_go']!r} is not allowed with the absolute reward "
-                             "(it has no current object): use 0, or the gated reward")
+        for name in ("let_go", "disturb"):
+            if scales[name] and self.reward_mode == "absolute":
+                raise ValueError(f"reward_scales[{name!r}]={scales[name]!r} is not allowed with the absolute reward "
+                                 "(it has no current object): use 0, or the gated reward")
         self.reward_scales = types.MappingProxyType(scales)  # read-only: change them through this method
         self._scales.copy_(torch.tensor(list(scales.values())))  # in place: the compiled step reads this tensor
 
@@ -707,6 +709,7 @@ class StackEnv:
             away = ((grasp_point[:, None] - st["obj_pos"]).abs() > GRASP_TOL).all(-1)  # [N, object]
             released = (in_slot.any(1) & away).sum(1)
             after_sub_goal = near_current  # no current object, no "last placed" one: the let_go term is 0
+            others_speed = torch.zeros(N, device=self.device)  # and no other objects: the disturb term is 0
         else:
             in_place = (self._in_slot((ordered - slots).abs(), slots[..., 2], ordered[..., 2])
                         if self.shape == "cubes" else self._tetrominoes_in_place(ordered))
@@ -721,6 +724,11 @@ class StackEnv:
             released = (placed & ((grasp_point[:, None] - ordered).abs() > GRASP_TOL).all(-1)).sum(1)
             # let_go: the object of the last sub-goal rests in its slot and the hand is not at the current object
             after_sub_goal = (c > 0) & placed[rows, (c - 1).clamp(min=0)] & ~near_current
+            # disturb: the horizontal speeds (m/s) of every object but the current one, summed: a placed object
+            # knocked off the tower, or an object still to be picked pushed away by the carry, pays while it slides
+            slide = st["obj_linvel"][..., :2].norm(dim=-1)  # [N, object]
+            current_id = self.order[rows, c]
+            others_speed = slide.sum(1) - slide[rows, current_id]
         if self.stop_on == "all":
             success = in_place.all(1)
         else:
@@ -758,6 +766,7 @@ class StackEnv:
             # stay at the object's width while they squeeze it), and from closed on, so that every step out of a
             # squeeze pays, not only the last one past the object's faces
             "let_go": after_sub_goal * (self.targets[:, 7:].sum(1) / self._open_gap),
+            "disturb": -others_speed,
         }
         return torch.stack(tuple(raw.values()), 1) * self._scales, new_sub_goals, success, placed
 

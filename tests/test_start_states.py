@@ -333,6 +333,47 @@ def test_let_go_pays_the_finger_targets_opening_while_the_last_placed_object_res
         StackEnv(1, 3, reward_mode="absolute", reward_scales={"let_go": 1.0})
 
 
+def test_disturb_pays_the_horizontal_speed_of_every_object_but_the_current_one():
+    """Stage 2, every object on the table, each pushed across it (MuJoCo's free-joint velocities set by hand, a
+    different speed per object). env 0: no sub-goal yet, so the current object is the first of the order; env 1: the
+    first sub-goal achieved, so the current object is the second. The term, read after one step, is -lambda times the
+    sum over the other objects of their speed in xy as MuJoCo has it then; the current object's own sliding, the
+    largest, is not in it. At rest it is 0; the absolute reward refuses it."""
+    env = StackEnv(2, 3, seed=6, active_objects=2, reward_scales={"disturb": 3.0})
+    env.reset()
+    m = env.model
+    cells = ((0.40, 0.28), (0.72, 0.28), (0.72, -0.28))
+    push = {0: (0.30, -0.10), 1: (-0.20, 0.25), 2: (0.05, 0.40)}  # m/s in x, y by object
+    adr = {j: (int(m.joint(f"object{j}").qposadr[0]), int(m.joint(f"object{j}").dofadr[0])) for j in range(3)}
+    for i in range(2):
+        put(env, i, {j: (*cells[j], TABLE_TOP + HALF + 1e-3) for j in range(3)})
+        qvel = np.zeros(m.nv)
+        for j, (vx, vy) in push.items():
+            qvel[adr[j][1]:adr[j][1] + 2] = (vx, vy)
+        current = env.order[i, i].item()  # env 1 has its first sub-goal: the second object of its order is current
+        qvel[adr[current][1]:adr[current][1] + 2] = (0.9, 0.0)  # the fastest: would dominate if it were counted
+        env.physics.reset(torch.tensor([i]), torch.from_numpy(env.physics._qpos[i].copy()[None]),
+                          torch.from_numpy(qvel[None]), env.targets[i:i + 1].double())
+    env.ever_placed[1, 0] = True
+    _, _, _, _, infos = env.step(torch.zeros(2, 9))
+    paid = infos["reward_terms"]["disturb"]
+    for i in range(2):
+        d = env.physics.mjdata(i)
+        speed = {j: float(np.linalg.norm(d.qvel[adr[j][1]:adr[j][1] + 2])) for j in range(3)}
+        current = env.order[i, i].item()
+        others = sum(v for j, v in speed.items() if j != current)
+        assert 0.2 < others and speed[current] > 0.5, "test set-up: the objects still slide after the step"
+        assert abs(paid[i].item() + 3.0 * others) < 1e-4 * 3.0 * others + 1e-6
+        assert abs(paid[i].item() + 3.0 * (others + speed[current])) > 1.0  # the current object is left out
+    env.reset()
+    for _ in range(20):  # settled on the table: nothing slides
+        _, _, _, _, infos = env.step(torch.zeros(2, 9))
+    assert infos["reward_terms"]["disturb"].abs().max() < 1e-2
+    assert StackEnv(1, 3).reward_scales["disturb"] == 0.0  # not a term of the paper's reward: off unless set
+    with pytest.raises(ValueError, match="disturb"):
+        StackEnv(1, 3, reward_mode="absolute", reward_scales={"disturb": 1.0})
+
+
 def test_review_stages_put_a_fraction_of_the_envs_at_the_stages_before_and_never_in_evaluation():
     """--review-stages 0.25 at stage 3 with 16 envs: 4 envs at stages 1 and 2 in turn, 12 at stage 3; at stage 1 and
     without review (as --eval sets it) every env at the stage; a fraction of 1 or more is refused."""
