@@ -1103,7 +1103,9 @@ def test_policy_failures_labels_each_kind_one_step_before_the_time_runs_out():
     """tools/policy_failures.py's labels on hand-placed states at stage 2, read one step before the end: env 0 no
     sub-goal (nothing placed), env 1 its first object placed and the second never lifted (pick missed), env 2 the
     same with the second lifted 8 cm earlier (unfinished), env 3 its first object's sub-goal achieved and the object
-    off its slot (tower fell). The second object's start distance is read on the first call."""
+    off its slot (tower fell). The second object's start distance is read on the first call. Before any sub-goal,
+    env 1's second object is moved 8 cm (pushed, counted) and env 3's 3 cm (not counted); after env 2's first sub-goal
+    its second object is moved 20 cm (not counted: the sub-goal had counted); env 1's ends below the table top."""
     import policy_failures as tool  # tools/ is on the path (conftest.py)
     env = StackEnv(4, 3, seed=1, active_objects=2)
     env.reset()
@@ -1116,11 +1118,21 @@ def test_policy_failures_labels_each_kind_one_step_before_the_time_runs_out():
     done = torch.zeros(4, dtype=torch.bool)
     watch(env, done)  # the first call: start distances, no label yet
     np.testing.assert_allclose(watch.start_xy.numpy(), np.hypot(*np.subtract(PARK[1], GOAL[:2])), atol=1e-4)
+    second = {i: env.order[i, 1].item() for i in range(4)}
+    teleport(env, 1, {second[1]: (PARK[1][0] + 0.08, PARK[1][1], TABLE_TOP + HALF)})
+    teleport(env, 3, {second[3]: (PARK[1][0], PARK[1][1] + 0.03, TABLE_TOP + HALF)})
+    watch(env, done)
     env.ever_placed[1:, 0] = True
+    teleport(env, 2, {second[2]: (PARK[1][0] - 0.20, PARK[1][1], TABLE_TOP + HALF)})
+    teleport(env, 1, {second[1]: (PARK[1][0] + 0.08, PARK[1][1] + 0.3, HALF)})  # on the floor, below the table top
+    watch(env, done)
+    assert (watch.pushed > tool.PUSHED).tolist() == [False, True, False, False]
+    np.testing.assert_allclose(watch.pushed[[1, 3]].numpy(), [0.08, 0.03], atol=1e-3)
     watch.rise[2, 1] = 0.08  # by tower position: the second object of the order
     env.t[:] = env.episode_length - 1
     watch(env, done)
     assert [tool.KINDS[k] for k in watch.kind.tolist()] == ["nothing placed", "pick missed", "unfinished", "tower fell"]
+    assert watch.off_table.tolist() == [False, True, False, False]
     assert watch.in_slot[:, 0].tolist() == [False, True, True, False]  # read from the objects' positions
     assert watch.sub_goal[:, 0].tolist() == [False, True, True, True] and not watch.sub_goal[:, 1:].any()
 

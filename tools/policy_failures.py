@@ -8,7 +8,9 @@ one step before it ran out of time, into:
   pick missed     neither, and the next object of the order never rose 5 cm above its resting height
   unfinished      neither: the next object was lifted but not placed in time
 
-It then prints, per tower position, in how many episodes its object stood in its slot at some step and in how many
+Beside the kind it marks the failures whose second object of the order was pushed more than 5 cm (xy) from where it
+started before the first sub-goal counted (the first carry knocked it), and those whose second object ends below the
+table top (knocked off the table); most "pick missed" episodes are these. It then prints, per tower position, in how many episodes its object stood in its slot at some step and in how many
 its sub-goal counted (with --sub-goal-clear a placed object's sub-goal waits for the hand to let go and lift clear),
 and the success rate by how far (xy) the second object of the order started from the goal: the goal is
 drawn independently of the objects' cells (as in the release), so that object may start beside the tower's site.
@@ -34,6 +36,7 @@ from stacker_failures import blocked_and_fallen  # noqa: E402
 
 KINDS = ("success", "nothing placed", "base blocked", "tower fell", "pick missed", "unfinished")
 LIFTED = 0.05  # m above the resting height: the next object was picked up
+PUSHED = 0.05  # m (xy) the second object moved from its start before the first sub-goal: knocked by the first carry
 BINS = (0.0, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.8)  # the second object's start distance from the goal (m, xy)
 
 
@@ -56,6 +59,9 @@ class Watch:
         self.rise = torch.zeros(n, K)  # by tower position, the highest over its resting height
         self.kind = torch.zeros(n, dtype=torch.long)  # index into KINDS (0 until labelled)
         self.in_slot = self.sub_goal = torch.zeros(n, K, dtype=torch.bool)  # by tower position, at any step
+        self.start_second = torch.zeros(n, 2)  # the second object's start xy (read on the first call)
+        self.pushed = torch.zeros(n)  # how far (xy) it moved from there while no sub-goal had counted
+        self.off_table = torch.zeros(n, dtype=torch.bool)  # below the table top one step before the end
         self.t = 0
 
     def __call__(self, env, done: torch.Tensor) -> None:
@@ -64,6 +70,10 @@ class Watch:
         ordered = st["obj_pos"].gather(1, env.order[..., None].expand(n, K, 3))
         if self.t == 0:
             self.start_xy = (ordered[:, 1, :2] - env.goal[:, :2]).norm(dim=1)
+            self.start_second = ordered[:, 1, :2].clone()
+        before = ~done & ~env.ever_placed.any(1)
+        moved = (ordered[:, 1, :2] - self.start_second).norm(dim=1)
+        self.pushed = torch.where(before, torch.maximum(self.pushed, moved), self.pushed)
         live = ~done[:, None]
         self.rise = torch.where(live, torch.maximum(self.rise, ordered[..., 2] - (TABLE_TOP + env._h)), self.rise)
         slots = env._slots()
@@ -77,6 +87,7 @@ class Watch:
             kind = torch.where(achieved == 0, 1, torch.where(blocked, 2, torch.where(fell, 3, torch.where(
                 following < LIFTED, 4, 5))))
             self.kind = torch.where(last, kind, self.kind)
+            self.off_table = torch.where(last, ordered[:, 1, 2] < TABLE_TOP, self.off_table)
         self.t += 1
 
 
@@ -99,6 +110,9 @@ def main(c: Failures) -> dict:
     for k, name in enumerate(KINDS):
         count = int((kind == k).sum())
         print(f"  {name:15s} {count:4d}  ({count / c.episodes:.3f})")
+    pushed, off = watch.pushed > PUSHED, watch.off_table & ~success
+    print(f"  the second object pushed > {PUSHED * 100:.0f} cm before the first sub-goal: {int((pushed & ~success).sum())} "
+          f"failed, {int((pushed & success).sum())} successful episodes; below the table top at the end: {int(off.sum())}")
     print("  by tower position: episodes with its object in its slot at some step / with its sub-goal counted:")
     for k in range(c.stage):
         print(f"    position {k + 1}  {int(watch.in_slot[:, k].sum()):4d} / {int(watch.sub_goal[:, k].sum()):4d}")
@@ -111,6 +125,8 @@ def main(c: Failures) -> dict:
             rows.append((lo, hi, int(inside.sum()), rate))
             print(f"    {lo:.1f}-{hi:.1f} m  {int(inside.sum()):4d} episodes  success {rate:.2f}")
     return {"kinds": {name: int((kind == k).sum()) for k, name in enumerate(KINDS)}, "by_distance": rows,
+            "pushed": {"failed": int((pushed & ~success).sum()), "success": int((pushed & success).sum())},
+            "off_table": int(off.sum()),
             "in_slot": watch.in_slot[:, :c.stage].sum(0).tolist(), "sub_goal": watch.sub_goal[:, :c.stage].sum(0).tolist()}
 
 
