@@ -82,7 +82,7 @@ REWARD_SCALES = {
     "grip": 0.0,
     "released": 0.0,  # the release's achieved_and_released (written there, not used): placed and let go
     "let_go": 0.0,  # beyond the paper: the hand opened after a sub-goal (docs/cpu_learning.md, "Stage 2")
-    "disturb": 0.0,  # beyond the paper: how fast the objects other than the current one slide (docs/cpu_learning.md)
+    "disturb": 0.0,  # beyond the paper: how fast the other active objects slide (docs/cpu_learning.md, "Stage 2")
 }
 
 # --dense-terms progress (beyond the paper): these terms are paid as potential-based shaping, gamma * phi(s') - phi(s)
@@ -724,11 +724,11 @@ class StackEnv:
             released = (placed & ((grasp_point[:, None] - ordered).abs() > GRASP_TOL).all(-1)).sum(1)
             # let_go: the object of the last sub-goal rests in its slot and the hand is not at the current object
             after_sub_goal = (c > 0) & placed[rows, (c - 1).clamp(min=0)] & ~near_current
-            # disturb: the horizontal speeds (m/s) of every object but the current one, summed: a placed object
-            # knocked off the tower, or an object still to be picked pushed away by the carry, pays while it slides
-            slide = st["obj_linvel"][..., :2].norm(dim=-1)  # [N, object]
-            current_id = self.order[rows, c]
-            others_speed = slide.sum(1) - slide[rows, current_id]
+            # disturb: the horizontal speeds (m/s) of the active objects other than the current one, summed: a placed
+            # object knocked off the tower, or one still to be picked pushed away by the carry, pays while it slides
+            slide = st["obj_linvel"].gather(1, self.order[..., None].expand(N, K, 3))[..., :2].norm(dim=-1)
+            others = active & (torch.arange(K, device=self.device)[None] != c[:, None])  # by tower position
+            others_speed = (slide * others).sum(1)
         if self.stop_on == "all":
             success = in_place.all(1)
         else:

@@ -333,12 +333,12 @@ def test_let_go_pays_the_finger_targets_opening_while_the_last_placed_object_res
         StackEnv(1, 3, reward_mode="absolute", reward_scales={"let_go": 1.0})
 
 
-def test_disturb_pays_the_horizontal_speed_of_every_object_but_the_current_one():
+def test_disturb_pays_the_horizontal_speed_of_the_other_active_objects():
     """Stage 2, every object on the table, each pushed across it (MuJoCo's free-joint velocities set by hand, a
     different speed per object). env 0: no sub-goal yet, so the current object is the first of the order; env 1: the
     first sub-goal achieved, so the current object is the second. The term, read after one step, is -lambda times the
-    sum over the other objects of their speed in xy as MuJoCo has it then; the current object's own sliding, the
-    largest, is not in it. At rest it is 0; the absolute reward refuses it."""
+    speed in xy, as MuJoCo has it then, of the other active object; the current object's own sliding, the largest,
+    and the inactive third object's are not in it. At rest it is 0; the absolute reward refuses it."""
     env = StackEnv(2, 3, seed=6, active_objects=2, reward_scales={"disturb": 3.0})
     env.reset()
     m = env.model
@@ -360,11 +360,11 @@ def test_disturb_pays_the_horizontal_speed_of_every_object_but_the_current_one()
     for i in range(2):
         d = env.physics.mjdata(i)
         speed = {j: float(np.linalg.norm(d.qvel[adr[j][1]:adr[j][1] + 2])) for j in range(3)}
-        current = env.order[i, i].item()
-        others = sum(v for j, v in speed.items() if j != current)
-        assert 0.2 < others and speed[current] > 0.5, "test set-up: the objects still slide after the step"
-        assert abs(paid[i].item() + 3.0 * others) < 1e-4 * 3.0 * others + 1e-6
-        assert abs(paid[i].item() + 3.0 * (others + speed[current])) > 1.0  # the current object is left out
+        current, other, inactive = env.order[i, i].item(), env.order[i, 1 - i].item(), env.order[i, 2].item()
+        assert min(speed.values()) > 0.1 and speed[current] > 0.5, "test set-up: the objects still slide after the step"
+        assert abs(paid[i].item() + 3.0 * speed[other]) < 1e-4 * 3.0 * speed[other] + 1e-6
+        assert abs(paid[i].item() + 3.0 * (speed[other] + speed[current])) > 1.0  # the current object is left out
+        assert abs(paid[i].item() + 3.0 * (speed[other] + speed[inactive])) > 0.2  # and the inactive one
     env.reset()
     for _ in range(20):  # settled on the table: nothing slides
         _, _, _, _, infos = env.step(torch.zeros(2, 9))
