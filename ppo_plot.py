@@ -1,6 +1,6 @@
 """The learning curves of a training run: success per stage and of the curriculum window, the
 stage, the end-effector to object distance, the return and the grasp, grip, touching-table and sub-goal terms (and
-objects on target, released and let_go where paid), against environment steps and wall time; stage changes are marked, and so are the settings a resume changed (a run
+objects on target, released, let_go and disturb where paid), against environment steps and wall time; stage changes are marked, and so are the settings a resume changed (a run
 continued with `--resume ... --box-to-goal-scale 25` has them in its later events). Reads the run's TensorBoard
 events (and the trainer's defaults, for a setting that a start by older code did not log).
 
@@ -122,7 +122,7 @@ def plot_run(run_dir: str, out: Optional[str] = None) -> Path:
     axes[1, 0].set_title("episode return (unscaled)", fontsize=10)
     for t, label in (("reward/grasp", "grasp"), ("reward/grip", "grip"), ("reward/touching_table", "touching table"),
                      ("reward/sub_goal_bonus", "sub-goal bonus"), ("reward/objects_on_target", "objects on target"),
-                     ("reward/released", "released"), ("reward/let_go", "let go")):
+                     ("reward/released", "released"), ("reward/let_go", "let go"), ("reward/disturb", "disturb")):
         if t in series and (t.endswith(("grasp", "grip", "table", "bonus")) or any(series[t][1])):  # the options if paid
             axes[1, 1].plot(*series[t], lw=1.0, label=label)
     axes[1, 1].set_title("reward terms per episode", fontsize=10)

@@ -1432,8 +1432,8 @@ def test_reward_scales_given_after_a_checkpoint_that_set_some_replace_only_the_t
 
 
 def test_the_committed_stage2_run_builds_towers_and_resumes_where_it_stopped(tmp_path, capsys):
-    """The stage-2 run (README, Checkpoints) is a full checkpoint: --eval reads it and builds the 2-cube tower (441 and 447
-    of 500 at seeds 7 and 8, so at least 10 of 16 here; its stage 1, kept trained by --review-stages, 499 and 498, so
+    """The stage-2 run (README, Checkpoints) is a full checkpoint: --eval reads it and builds the 2-cube tower (450 and 452
+    of 500 at seeds 7 and 8, so at least 10 of 16 here; its stage 1, kept trained by --review-stages, 497 and 497, so
     at least 6 of 8), and --resume from a copy in a folder of its run's name continues it from its step with its
     settings (the sub-goal rules, let_go, review stages, start snapshots)."""
     base = ["--eval", str(CHAIN), "--seed", "3", "--torch-threads", "1", "--env-threads", "1", "--no-compile-env"]
