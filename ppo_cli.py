@@ -189,12 +189,11 @@ def validate(args: Args) -> None:
     if args.let_go_held and args.sub_goal_speed is None and args.sub_goal_clear is None:
         raise ValueError("--let-go-held needs --sub-goal-speed V or --sub-goal-clear H (without a sub-goal rule no "
                          "sub-goal is held back)")
-    if args.reward_scales.get("let_go") and CURRICULA[args.curriculum]["reward_mode"] == "absolute":
-        raise ValueError(f"--reward-scales let_go {args.reward_scales['let_go']} with --curriculum absolute: its reward "
-                         "has no current object, so nothing is let go after a sub-goal; use a staged curriculum")
-    if args.reward_scales.get("disturb") and CURRICULA[args.curriculum]["reward_mode"] == "absolute":
-        raise ValueError(f"--reward-scales disturb {args.reward_scales['disturb']} with --curriculum absolute: its "
-                         "reward has no current object to tell the other objects by; use a staged curriculum")
+    from stack_env import GATED_ONLY_TERMS  # noqa: PLC0415  (the environment's list, checked before it is built)
+    for name in GATED_ONLY_TERMS:
+        if args.reward_scales.get(name) and CURRICULA[args.curriculum]["reward_mode"] == "absolute":
+            raise ValueError(f"--reward-scales {name} {args.reward_scales[name]} with --curriculum absolute: its reward "
+                             f"has no current object, which {name} is defined by; use a staged curriculum")
     if args.backend == "cpu" and args.device not in ("auto", "cpu"):
         raise ValueError(f"--device {args.device} with --backend cpu: C MuJoCo's environment lives on the CPU; use "
                          "--device cpu (or auto), or --backend warp for a GPU")

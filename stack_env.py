@@ -85,6 +85,9 @@ REWARD_SCALES = {
     "disturb": 0.0,  # beyond the paper: how fast the other active objects slide (docs/cpu_learning.md, "Stage 2")
 }
 
+# Terms defined by the current object of the gated reward (the absolute reward has none): refused with the absolute one.
+GATED_ONLY_TERMS = ("let_go", "disturb")
+
 # --dense-terms progress (beyond the paper): these terms are paid as potential-based shaping, gamma * phi(s') - phi(s)
 # with phi the term's value (Ng et al. 1999: the optimal policy of the rest of the reward is unchanged), so that the
 # switch of the current object at a sub-goal costs its drop once instead of every step after it.
@@ -562,7 +565,7 @@ class StackEnv:
             if (problem := reward_scale_problem(name, value)) is not None:
                 raise ValueError(f"reward_scales[{name!r}]={value!r} is not allowed: {problem}")
             scales[name] = float(value)
-        for name in ("let_go", "disturb"):
+        for name in GATED_ONLY_TERMS:
             if scales[name] and self.reward_mode == "absolute":
                 raise ValueError(f"reward_scales[{name!r}]={scales[name]!r} is not allowed with the absolute reward "
                                  "(it has no current object): use 0, or the gated reward")
@@ -694,7 +697,9 @@ class StackEnv:
         position, success [N], the positions whose object rests in its slot [N, K])."""
         N, K = self.num_envs, self.num_objects
         rows = torch.arange(N, device=self.device)
-        ordered = st["obj_pos"].gather(1, self.order[..., None].expand(N, K, 3))  # object at tower position k
+        by_position = self.order[..., None].expand(N, K, 3)
+        ordered = st["obj_pos"].gather(1, by_position)  # object at tower position k
+        ordered_vel = st["obj_linvel"].gather(1, by_position)
         slots = self._slots()
         active = self._active_mask()
         grasp_point = st["ee"] - st["ee"].new_tensor([0.0, 0.0, GRASP_DROP])
@@ -726,7 +731,7 @@ class StackEnv:
             after_sub_goal = (c > 0) & placed[rows, (c - 1).clamp(min=0)] & ~near_current
             # disturb: the horizontal speeds (m/s) of the active objects other than the current one, summed: a placed
             # object knocked off the tower, or one still to be picked pushed away by the carry, pays while it slides
-            slide = st["obj_linvel"].gather(1, self.order[..., None].expand(N, K, 3))[..., :2].norm(dim=-1)
+            slide = ordered_vel[..., :2].norm(dim=-1)
             others = active & (torch.arange(K, device=self.device)[None] != c[:, None])  # by tower position
             others_speed = (slide * others).sum(1)
         if self.stop_on == "all":
@@ -739,8 +744,7 @@ class StackEnv:
         # centre); the sub-goals of the step that completes the tower, and ends the episode, count as before
         held_back = torch.zeros_like(new_sub_goals)
         if self.sub_goal_speed is not None:
-            speed = st["obj_linvel"].gather(1, self.order[..., None].expand(N, K, 3)).norm(dim=-1)  # by tower position
-            held_back |= speed > self.sub_goal_speed
+            held_back |= ordered_vel.norm(dim=-1) > self.sub_goal_speed  # by tower position
         if self.sub_goal_clear is not None:
             held_back |= st["ee"][:, None, 2] - ordered[..., 2] < self.sub_goal_clear
         new_sub_goals &= ~held_back | success[:, None]
