@@ -186,9 +186,10 @@ def validate(args: Args) -> None:
         if value is not None and CURRICULA[args.curriculum]["reward_mode"] == "absolute":
             raise ValueError(f"{flag} {value} with --curriculum absolute: its reward has no sub-goals in order; use a "
                              f"gated curriculum, or leave {flag} out")
-    if args.let_go_held and args.sub_goal_speed is None and args.sub_goal_clear is None:
-        raise ValueError("--let-go-held needs --sub-goal-speed V or --sub-goal-clear H (without a sub-goal rule no "
-                         "sub-goal is held back)")
+    for name in ("let_go_held", "hold_last_sub_goal"):
+        if getattr(args, name) and args.sub_goal_speed is None and args.sub_goal_clear is None:
+            raise ValueError(f"--{name.replace('_', '-')} needs --sub-goal-speed V or --sub-goal-clear H (without a "
+                             "sub-goal rule no sub-goal is held back)")
     from stack_env import GATED_ONLY_TERMS  # noqa: PLC0415  (the environment's list, checked before it is built)
     for name in GATED_ONLY_TERMS:
         if args.reward_scales.get(name) and CURRICULA[args.curriculum]["reward_mode"] == "absolute":
@@ -263,7 +264,7 @@ HELP_GROUPS = {
                     "current_object", "observe_current", "clip_observations"),
     "reward": ("grasp_scale", "touching_table_scale", "grip_scale", "action_penalty_scale", "box_to_goal_scale",
                "goal_achieved_scale", "reward_scales", "reward_multiplier", "dense_terms",
-               "sub_goal_speed", "sub_goal_clear", "let_go_held"),
+               "sub_goal_speed", "sub_goal_clear", "let_go_held", "hold_last_sub_goal"),
     "curriculum": ("curriculum", "start_stage", "max_stage", "stage_threshold", "stage_window", "start_placed",
                    "start_snapshots", "start_snapshots_of", "start_snapshots_at", "relax_snapshot_grip",
                    "open_snapshot_hand", "start_near_goal", "review_stages", "switch_at", "switch", "horizon",

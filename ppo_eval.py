@@ -69,7 +69,8 @@ def load_policy(args: Args, env_fn: EnvFn = P.make_env) -> tuple[Agent, object, 
     """The --eval checkpoint's deterministic policy, an environment per episode built from its settings, and the
     stage it trained up to."""
     ckpt = P.ppo_io.load_checkpoint(args.eval, "--eval")
-    normal = dataclasses.replace(args, **dict.fromkeys(P.START_STATE_OPTIONS, 0.0))  # an evaluation: normal starts only
+    # an evaluation: normal starts only, and success by the paper's rule (the step that completes the tower)
+    normal = dataclasses.replace(args, **dict.fromkeys(P.START_STATE_OPTIONS, 0.0), hold_last_sub_goal=False)
     env = env_fn(normal, num_envs=min(args.num_envs, args.episodes), seed=args.seed, device=P.ppo_io.resolve_device(args, 0),
                  nthread=P.ppo_io.cpu_share(args.env_threads))
     agent = P.make_agent(args, env).to(torch.device(env.device))

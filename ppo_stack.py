@@ -138,6 +138,12 @@ class Args:
     """beyond the paper, with --sub-goal-speed or --sub-goal-clear: the let_go term also pays while the current object
     rests in its slot with its sub-goal held back by the rule, so that opening the hand on a placed cube pays before
     the lift that counts it (off: let_go pays only after a sub-goal has counted)"""
+    hold_last_sub_goal: bool = False
+    """beyond the paper, training only, with --sub-goal-speed or --sub-goal-clear: the step that completes the tower
+    ends the episode only once the last object's sub-goal passes the same rule (set down, the hand let go and lifted
+    clear), so that the release of the tower's last object, which stage S + 1 needs, is practised at stage S; the stage
+    window and the logged success count by this stricter rule, while --eval and the tools count by the paper's (off:
+    the step that completes the tower ends the episode, the paper's)"""
     distance: Literal["l1", "l2sq"] = "l1"
     """distance in the dense terms: l1 (the release) or l2sq (the paper's text)"""
     start_noise: Literal["release", "paper"] = "release"
@@ -589,7 +595,7 @@ def make_env(args: Args, num_envs: int, seed: int, device: str, nthread: int):
                     start_snapshots_of=args.start_snapshots_of, start_snapshots_at=args.start_snapshots_at,
                     dense_terms=args.dense_terms, gamma=args.gamma, observe_current=args.observe_current,
                     sub_goal_speed=args.sub_goal_speed, sub_goal_clear=args.sub_goal_clear, let_go_held=args.let_go_held,
-                    start_near_goal=args.start_near_goal,
+                    start_near_goal=args.start_near_goal, hold_last_sub_goal=args.hold_last_sub_goal,
                     **CURRICULA[args.curriculum])
 
 

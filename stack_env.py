@@ -398,7 +398,8 @@ class StackEnv:
                  start_snapshots_at: Literal["sub-goal", "placed"] = "sub-goal",
                  dense_terms: Literal["level", "progress"] = "level", gamma: float = 0.99,
                  observe_current: Literal["index", "state"] = "index", sub_goal_speed: float | None = None,
-                 sub_goal_clear: float | None = None, let_go_held: bool = False, start_near_goal: float = 0.0):
+                 sub_goal_clear: float | None = None, let_go_held: bool = False, start_near_goal: float = 0.0,
+                 hold_last_sub_goal: bool = False):
         for name, value, least in (("num_envs", num_envs, 1), ("episode_length", episode_length, 1),
                                    ("substeps", substeps, 1), ("nthread", nthread, 0)):  # nthread 0: all cores
             if not isinstance(value, (int, np.integer)) or value < least:
@@ -409,9 +410,10 @@ class StackEnv:
                 raise ValueError(f"{name}={value!r} is not allowed; use a fraction >= 0 and < 1")
         if not (isinstance(open_snapshot_hand, (int, float)) and 0.0 <= open_snapshot_hand <= 1.0):
             raise ValueError(f"open_snapshot_hand={open_snapshot_hand!r} is not allowed; use a fraction from 0 to 1")
-        if let_go_held and sub_goal_speed is None and sub_goal_clear is None:
-            raise ValueError("let_go_held=True is not allowed without sub_goal_speed or sub_goal_clear (without a "
-                             "sub-goal rule no sub-goal is held back)")
+        for name, value in (("let_go_held", let_go_held), ("hold_last_sub_goal", hold_last_sub_goal)):
+            if value and sub_goal_speed is None and sub_goal_clear is None:
+                raise ValueError(f"{name}=True is not allowed without sub_goal_speed or sub_goal_clear (without a "
+                                 "sub-goal rule no sub-goal is held back)")
         if start_snapshots_of not in ("all", "failed"):
             raise ValueError(f"start_snapshots_of={start_snapshots_of!r} is not allowed; use 'all' or 'failed'")
         if start_snapshots_at not in ("sub-goal", "placed"):
@@ -449,6 +451,7 @@ class StackEnv:
         self.sub_goal_speed = sub_goal_speed  # a sub-goal counts only with the object this slow (m/s); None: any speed
         self.sub_goal_clear = sub_goal_clear  # ... and with the hand this high above it (m); None: at any height
         self.let_go_held = bool(let_go_held)  # let_go also pays on a placed current object whose sub-goal is held back
+        self.hold_last_sub_goal = bool(hold_last_sub_goal)  # ... and the tower's last sub-goal too: success waits for it
         self.physics = make_physics(backend, self.model, self.num_envs, substeps, nthread, device)
         self.device = dev = self.physics.device
         self._scales = torch.zeros(len(REWARD_SCALES), device=dev)  # columns of compute_reward
@@ -741,12 +744,16 @@ class StackEnv:
         new_sub_goals = placed & ~self.ever_placed
         # beyond the paper (gated reward only): a sub-goal held back until its object is set down (sub_goal_speed) and
         # the hand has let go of it and lifted clear (sub_goal_clear: the finger midpoint that far above the object's
-        # centre); the sub-goals of the step that completes the tower, and ends the episode, count as before
+        # centre); the sub-goals of the step that completes the tower, and ends the episode, count as before, unless
+        # hold_last_sub_goal (a training option): then success itself waits until none of them is held back, so that
+        # the release of the tower's last object is practised
         held_back = torch.zeros_like(new_sub_goals)
         if self.sub_goal_speed is not None:
             held_back |= ordered_vel.norm(dim=-1) > self.sub_goal_speed  # by tower position
         if self.sub_goal_clear is not None:
             held_back |= st["ee"][:, None, 2] - ordered[..., 2] < self.sub_goal_clear
+        if self.hold_last_sub_goal:
+            success = success & ~(new_sub_goals & held_back).any(1)
         new_sub_goals &= ~held_back | success[:, None]
         if self.let_go_held:  # beyond the paper: let_go also pays while the current object rests in its slot, its
             # sub-goal held back by a rule: opening the hand on a placed cube pays before the lift that counts it

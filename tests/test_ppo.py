@@ -1166,6 +1166,7 @@ def test_default_minibatches_in_a_training_run(tmp_path):
     (dict(start_snapshots_at="placed"), "--start-snapshots-at placed needs --start-snapshots F > 0"),
     (dict(start_near_goal=1.0), "--start-near-goal 1.0: must be a fraction >= 0 and < 1"),
     (dict(let_go_held=True), "--let-go-held needs --sub-goal-speed V or --sub-goal-clear H"),
+    (dict(hold_last_sub_goal=True), "--hold-last-sub-goal needs --sub-goal-speed V or --sub-goal-clear H"),
     (dict(sub_goal_clear=0.6), r"--sub-goal-clear 0.6: must be a height > 0 and <= 0.5 \(m\)"),
     (dict(sub_goal_clear=0.09, curriculum="absolute"), "--sub-goal-clear 0.09 with --curriculum absolute"),
     (dict(sub_goal_speed=-1.0), r"--sub-goal-speed -1.0: must be a speed > 0 \(m/s\)"),

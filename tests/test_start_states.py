@@ -552,6 +552,53 @@ def test_let_go_held_pays_the_opening_on_a_placed_object_whose_sub_goal_is_held_
         StackEnv(1, 3, let_go_held=True)
 
 
+def test_hold_last_sub_goal_ends_the_episode_only_once_the_last_object_is_let_go():
+    """The tower's objects rest in their slots (at stage 1 the first object; at stage 2 the second on the first), the
+    hand near its start pose, h above the top object's centre after one step (read from MuJoCo). With
+    hold_last_sub_goal and sub_goal_clear above h the step does not end the episode: the top object is on target, its
+    sub-goal and the goal-achieved term unpaid, and it stays current; at stage 2 the first object's sub-goal, clear
+    by the cube's 6 cm more, counts. With sub_goal_clear below h, or without the option, the step succeeds and the
+    last sub-goal is paid. Without a sub-goal rule the option is refused."""
+    slot = (0.45, -0.2, TABLE_TOP + HALF)
+    above = (0.45, -0.2, TABLE_TOP + 3 * HALF)
+
+    def placed(active, **kw):
+        env = StackEnv(1, 3, seed=4, active_objects=active, reward_scales={"sub_goal_bonus": 1.0}, **kw)
+        env.reset()
+        env.goal[0] = torch.tensor(slot)
+        order = env.order[0].tolist()
+        put(env, 0, {order[0]: slot} if active == 1 else {order[0]: slot, order[1]: above})
+        return env, order[active - 1]
+
+    for active in (1, 2):
+        probe, top = placed(active)
+        _, _, terminated, _, _ = probe.step(torch.zeros(1, 9))
+        assert terminated.tolist() == [True]  # the paper's rule: placing the tower's last object succeeds
+        env, top = placed(active, sub_goal_clear=0.5)  # no hold: the step succeeds at any height
+        _, _, terminated, _, infos = env.step(torch.zeros(1, 9))
+        assert terminated.tolist() == [True] and infos["reward_terms"]["sub_goal_bonus"].item() == active
+        # h, the hand's height over the top object after the same step, with the option and an unreachable rule
+        env, top = placed(active, sub_goal_clear=0.5, hold_last_sub_goal=True)
+        _, _, terminated, truncated, infos = env.step(torch.zeros(1, 9))
+        h = finger_midpoint_over(env, 0, top)
+        assert 0.1 < h < 0.3, h
+        assert terminated.tolist() == [False] and truncated.tolist() == [False]
+        assert infos["reward_terms"]["goal_achieved"].item() == 0.0
+        for clear, ends in ((h + 0.01, False), (h - 0.01, True)):
+            env, top = placed(active, sub_goal_clear=clear, hold_last_sub_goal=True)
+            _, _, terminated, _, infos = env.step(torch.zeros(1, 9))
+            assert infos["reward_terms"]["objects_on_target"].item() == active, (active, clear)
+            assert terminated.tolist() == [ends], (active, clear)
+            assert (infos["reward_terms"]["goal_achieved"].item() > 0) is ends
+            assert infos["reward_terms"]["sub_goal_bonus"].item() == (active if ends else active - 1), (active, clear)
+            if not ends:
+                assert abs(finger_midpoint_over(env, 0, top) - h) < 1e-6  # the same state as above
+                assert env.ever_placed[0, :active].tolist() == [True] * (active - 1) + [False]
+                assert env._current_position(env._active_mask()).tolist() == [active - 1]
+    with pytest.raises(ValueError, match="hold_last_sub_goal=True is not allowed without sub_goal_speed or sub_goal_clear"):
+        StackEnv(1, 3, hold_last_sub_goal=True)
+
+
 def test_start_near_goal_puts_the_second_object_of_the_order_near_the_goal_on_a_free_cell():
     """start_near_goal: at stage >= 2 the chosen starts have the second object of the order on a grid cell within
     20 cm (xy) of the goal, drawn among those cells (not always the nearest), every object on a cell of its own; the
@@ -586,7 +633,8 @@ def test_start_near_goal_puts_the_second_object_of_the_order_near_the_goal_on_a_
 
 
 def test_an_evaluation_draws_every_start_normally():
-    """--eval builds its environment with no start-state option, whatever the settings it was given hold."""
+    """--eval builds its environment with no start-state option and with the paper's success rule (no
+    hold_last_sub_goal), whatever the settings it was given hold."""
     import dataclasses
 
     import ppo_eval
@@ -596,11 +644,11 @@ def test_an_evaluation_draws_every_start_normally():
         pass
 
     def env_fn(args, **kwargs):
-        seen.append((args.start_snapshots, args.start_placed, args.start_near_goal))
+        seen.append((args.start_snapshots, args.start_placed, args.start_near_goal, args.hold_last_sub_goal))
         raise Built
 
     args = dataclasses.replace(ppo_stack.Args(), eval="checkpoints/stage2_tower_seed1_last.pt", start_snapshots=0.3,
-                               start_placed=0.2, start_near_goal=0.5)
+                               start_placed=0.2, start_near_goal=0.5, sub_goal_clear=0.09, hold_last_sub_goal=True)
     with pytest.raises(Built):
         ppo_eval.load_policy(args, env_fn)
-    assert seen == [(0.0, 0.0, 0.0)]
+    assert seen == [(0.0, 0.0, 0.0, False)]
