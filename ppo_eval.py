@@ -20,10 +20,15 @@ import torch
 import ppo_stack as P
 from ppo_stack import Agent, Args, EnvFn
 
+SET_DOWN = 0.05  # m/s: the tower's last object this slow on the step that completes it was set down, not passed
+# through its slot (the --sub-goal-speed the stage-2 policy trained with for the objects below it)
 
-def evaluate(args: Args, env_fn: EnvFn = P.make_env) -> dict[int, tuple[int, int, float, float]]:
+
+def evaluate(args: Args, env_fn: EnvFn = P.make_env) -> dict[int, tuple[int, int, float, float, int]]:
     """Success and mean episode length of the deterministic policy at every number of active objects.
-    Returns {S: (successes, episodes, mean_length, mean final end-effector distance)}; the last printed line is for the checkpoint's stage."""
+    Returns {S: (successes, episodes, mean_length, mean final end-effector distance, successes set down)}: set down,
+    the tower's last object moving at most SET_DOWN m/s on the step that completed it (the paper's success also counts
+    an object passing through its slot); the last printed line is for the checkpoint's stage."""
     P.validate(args)
     torch.set_num_threads(P.ppo_io.cpu_share(args.torch_threads))
     if args.video is not None:
@@ -43,15 +48,17 @@ def evaluate(args: Args, env_fn: EnvFn = P.make_env) -> dict[int, tuple[int, int
         render = lambda i: env.render(env_id=i, camera="front", renderer=renderer)  # noqa: E731
     results = {}
     print(f"[eval] {args.eval}: {args.episodes} episodes per stage, trained up to stage {trained_stage}")
-    print(f"{'objects':>8}  {'success':>16}  {'mean_length':>11}  {'ee_to_object':>12}")
+    print(f"{'objects':>8}  {'success':>16}  {'mean_length':>11}  {'ee_to_object':>12}  {'set down':>8}")
     batches = math.ceil(args.episodes / env.num_envs)  # --num-envs below --episodes: the episodes in batches
     for stage in stages:
         parts = [run_episodes(agent, env, args, stage, frames if b == 0 else [], render if b == 0 else None, batch=b)
                  for b in range(batches)]
-        r = {k: torch.cat([p[k] for p in parts])[:args.episodes] for k in ("success", "length", "ee_to_object")}
-        results[stage] = s, n, length, ee_dist = (int(r["success"].sum()), args.episodes, float(r["length"].mean()),
-                                                  float(r["ee_to_object"].nanmean()))
-        print(f"{stage:>8}  {s / n:>6.2f} ({s:>3}/{n:<3})  {length:>11.1f}  {ee_dist:>10.3f} m")
+        r = {k: torch.cat([p[k] for p in parts])[:args.episodes] for k in ("success", "length", "ee_to_object",
+                                                                             "top_speed")}
+        down = int(((r["success"] > 0) & (r["top_speed"] <= SET_DOWN)).sum())
+        results[stage] = s, n, length, ee_dist, _ = (int(r["success"].sum()), args.episodes, float(r["length"].mean()),
+                                                     float(r["ee_to_object"].nanmean()), down)
+        print(f"{stage:>8}  {s / n:>6.2f} ({s:>3}/{n:<3})  {length:>11.1f}  {ee_dist:>10.3f} m  {down:>8}")
     if args.video is not None:
         import imageio
 
@@ -60,7 +67,7 @@ def evaluate(args: Args, env_fn: EnvFn = P.make_env) -> dict[int, tuple[int, int
         else:
             imageio.mimwrite(args.video, frames, fps=60)  # the control rate
         print(f"[eval] wrote {args.video} ({len(frames)} frames of envs 0-{min(4, args.episodes) - 1})")
-    s, n, length, _ = results[trained_stage if trained_stage in results else stages[-1]]
+    s, n, length, _, _ = results[trained_stage if trained_stage in results else stages[-1]]
     print(f"success_rate: {s / n:.2f} ({s}/{n}) mean_length: {length:.1f}")
     return results
 
@@ -87,7 +94,8 @@ def run_episodes(agent: Agent, env, args: Args, stage: int, frames: list,
                  steer: Optional[Callable[[object, torch.Tensor, torch.Tensor], torch.Tensor]] = None
                  ) -> dict[str, torch.Tensor]:
     """One episode per env at `stage` active objects, reset with seed args.seed + stage (+ 100003 per earlier batch). Per env: success, length, the end-effector's distance to
-    the current object and that object's height over its resting height at the episode's end, and the goal.
+    the current object and that object's height over its resting height at the episode's end, the speed of the tower's
+    last object then (top_speed), and the goal.
     With `render`, frames of the first (up to 4) envs, tiled 2 x 2, are appended until their episodes end
     (an env that finished first shows its last frame). `watch(env, done)` is called before every step (tools that
     follow the episodes, e.g. tools/success_by_height.py); `steer(env, action, done)` may replace the policy's
@@ -97,7 +105,7 @@ def run_episodes(agent: Agent, env, args: Args, stage: int, frames: list,
     goal = env.goal.clone()
     n = env.num_envs
     done = torch.zeros(n, dtype=torch.bool, device=obs.device)
-    success, length, ee_dist, lift = (torch.zeros(n, device=obs.device) for _ in range(4))
+    success, length, ee_dist, lift, top_speed = (torch.zeros(n, device=obs.device) for _ in range(5))
     shown = min(4, n) if render is not None else 0
     last = [None] * shown
     for _ in range(env.episode_length + 1):
@@ -115,9 +123,11 @@ def run_episodes(agent: Agent, env, args: Args, stage: int, frames: list,
         length = torch.where(new, infos["episode"]["l"].float(), length)
         ee_dist = torch.where(new, infos["episode"]["ee_to_object"].float(), ee_dist)
         lift = torch.where(new, infos["episode"]["object_lift"].float(), lift)
+        top_speed = torch.where(new, infos["episode"]["top_speed"].float(), top_speed)
         done |= new
         if bool(done.all()):
-            return {"success": success, "length": length, "ee_to_object": ee_dist, "object_lift": lift, "goal": goal}
+            return {"success": success, "length": length, "ee_to_object": ee_dist, "object_lift": lift,
+                    "top_speed": top_speed, "goal": goal}
     raise RuntimeError(f"episodes did not end within the episode length {env.episode_length}")
 
 

@@ -686,10 +686,14 @@ class StackEnv:
         terminated = success & ok
         truncated = ~terminated & ((self.t >= self.episode_length) | unstable)
         current = self._current_object(st)
+        rows = torch.arange(self.num_envs, device=self.device)
         unknown = lambda x: x.masked_fill(unstable, math.nan)  # noqa: E731  (a diverged state's distances)
         episode = {"r": self._episode_return.clone(), "l": self.t.float(), "success": terminated.float(),
                    "stage": self.active_objects.float(), "ee_to_object": unknown((st["ee"] - current).norm(dim=-1)),
-                   "object_lift": unknown(current[:, 2] - (TABLE_TOP + self._h))}
+                   "object_lift": unknown(current[:, 2] - (TABLE_TOP + self._h)),
+                   # the speed (m/s) of the tower's last object: on the step that completes the tower, set down or
+                   # passing through its slot (the paper's success counts both)
+                   "top_speed": unknown(st["obj_linvel"][rows, self.order[rows, self.active_objects - 1]].norm(dim=-1))}
         start_state = first_in_slot if self.start_snapshots_at == "placed" else new_sub_goals
         return (obs, reward, term_matrix, terminated, truncated, unstable.sum(), episode, self._episode_terms.clone(),
                 start_state.any(1))

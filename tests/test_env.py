@@ -640,8 +640,8 @@ def _check_recovery(how, steps_before):
     assert env.t[1].item() == 0  # restarted
     assert torch.equal(obs[[0, 2]], obs_c[[0, 2]]) and torch.equal(reward[[0, 2]], reward_c[[0, 2]])
     ep = infos["episode"]  # the diverged episode's return is what it earned; its distances are unknown, not made up
-    assert torch.isfinite(ep["r"]).all() and ep["ee_to_object"][1].isnan() and ep["object_lift"][1].isnan()
-    assert torch.isfinite(ep["ee_to_object"][[0, 2]]).all() and torch.isfinite(ep["object_lift"][[0, 2]]).all()
+    assert torch.isfinite(ep["r"]).all() and all(ep[k][1].isnan() for k in ("ee_to_object", "object_lift", "top_speed"))
+    assert all(torch.isfinite(ep[k][[0, 2]]).all() for k in ("ee_to_object", "object_lift", "top_speed"))
     obs, reward, *_ = env.step(actions[steps_before + 1])
     assert torch.isfinite(obs).all() and torch.isfinite(reward).all()
 

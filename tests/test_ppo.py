@@ -101,6 +101,7 @@ class FakeStackEnv:
         done = terminated | truncated
         episode = {"l": self.t.float(), "success": terminated.float(), "stage": self.active_objects.float(),
                    "ee_to_object": self.state[:, 0].abs(), "object_lift": self.state[:, 1].abs(),
+                   "top_speed": self.state[:, 2].abs(),
                    **{k: v.clone() for k, v in self.ep.items()}}
         infos = {"final_obs": self.state.clone(), "_final_obs": done, "episode": episode, "_episode": done,
                  "reward_terms": terms, "sim_resets": 0}
@@ -391,6 +392,7 @@ def test_eval_counts_one_episode_per_env_and_ends_with_summary_line(tmp_path, ca
     results = ppo_eval.evaluate(args, env_fn=env_fn)
     assert {k: v[:3] for k, v in results.items()} == {1: (10, 10, 3.0), 2: (0, 10, 8.0), 3: (0, 10, 8.0)}
     assert all(math.isfinite(v[3]) and v[3] >= 0 for v in results.values())  # distance at the episodes' ends
+    assert all(0 <= v[4] <= v[0] for v in results.values())  # set down: some of the successes
     lines = capsys.readouterr().out.strip().splitlines()
     assert lines[-1] == "success_rate: 0.00 (0/10) mean_length: 8.0"  # the checkpoint's stage, 2
 
@@ -1256,7 +1258,7 @@ def test_committed_policy_loads_evaluates_and_still_reaches(name, capsys):
         trained = (args.kl_threshold, args.ent_coef, args.goal_achieved_scale, args.update_epochs, args.gamma)
         assert trained == (preset.kl_threshold, preset.ent_coef, preset.goal_achieved_scale, preset.update_epochs,
                            preset.gamma), trained
-    successes, episodes, length, ee_dist = ppo_eval.evaluate(args)[1]
+    successes, episodes, length, ee_dist, _ = ppo_eval.evaluate(args)[1]
     assert episodes == 8 and 1 <= length <= 150 and args.lr_schedule == "adaptive"
     assert successes >= 6, successes
     assert capsys.readouterr().out.strip().splitlines()[-1].startswith("success_rate: ")
@@ -1270,7 +1272,7 @@ def test_the_committed_observe_current_policy_reads_its_wider_observation_and_re
                                "--episodes", "16", "--eval-stages", "1", "--seed", "3", "--torch-threads", "1",
                                "--env-threads", "1", "--no-compile-env"])
     assert args.observe_current == "state" and ppo_stack.make_env(args, 1, 0, "cpu", 1).obs_dim == 64 + 19
-    successes, episodes, _, _ = ppo_eval.evaluate(args)[1]
+    successes, episodes, _, _, _ = ppo_eval.evaluate(args)[1]
     assert episodes == 16 and successes >= 4, successes
 
 
@@ -1413,7 +1415,7 @@ def test_eval_runs_in_batches_of_num_envs_and_the_multiplier_keeps_its_old_name_
         built.append(kw["num_envs"])
         return ppo_stack.make_env(a, **kw)
 
-    successes, episodes, length, _ = ppo_eval.evaluate(args, env_fn=env_fn)[1]
+    successes, episodes, length, _, _ = ppo_eval.evaluate(args, env_fn=env_fn)[1]
     assert built == [3] and episodes == 7 and 0 <= successes <= 7 and 1 <= length <= 150
     assert "(" + f"{successes:>3}/7" in capsys.readouterr().out
 
@@ -1442,10 +1444,10 @@ def test_the_committed_stage2_run_builds_towers_and_resumes_where_it_stopped(tmp
     assert (args.review_stages, args.reward_scales["let_go"], args.start_snapshots, args.observe_current) == (
         0.25, 5.0, 0.5, "state")
     assert (args.sub_goal_clear, args.sub_goal_speed, args.dense_terms) == (0.09, 0.05, "progress")
-    successes, episodes, _, _ = ppo_eval.evaluate(args)[1]
+    successes, episodes, _, _, _ = ppo_eval.evaluate(args)[1]
     assert episodes == 8 and successes >= 6, successes
     args = ppo_cli.parse_args(base + ["--episodes", "16", "--eval-stages", "2", "--num-envs", "16"])
-    successes, episodes, _, _ = ppo_eval.evaluate(args)[2]
+    successes, episodes, _, _, _ = ppo_eval.evaluate(args)[2]
     assert episodes == 16 and successes >= 10, successes
     ckpt = torch.load(CHAIN, weights_only=False)
     folder = tmp_path / ckpt["args"]["run_name"]

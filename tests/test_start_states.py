@@ -482,6 +482,37 @@ def test_sub_goal_speed_counts_a_sub_goal_only_for_an_object_set_down_in_its_slo
         StackEnv(1, 3, reward_mode="absolute", sub_goal_speed=0.1)
 
 
+def test_the_episode_reads_the_speed_of_the_tower_s_last_object_set_down_or_passing_through():
+    """Stage 1, the object in its slot: at rest in env 0, sliding at 0.5 m/s (set by hand) in env 1. By the paper's
+    rule both steps succeed; the episode's top_speed is ~0 for env 0 and, for env 1, the speed MuJoCo gives after the
+    same step in an env whose episode goes on (hold_last_sub_goal with sub_goal_speed holds the sliding one back)."""
+    speeds = {}
+    for hold in (False, True):
+        env = StackEnv(2, 3, seed=4, active_objects=1, sub_goal_speed=0.05 if hold else None, hold_last_sub_goal=hold)
+        env.reset()
+        m = env.model
+        slot = (0.45, -0.2, TABLE_TOP + HALF)
+        for i in range(2):
+            env.goal[i] = torch.tensor(slot)
+            put(env, i, {env.order[i, 0].item(): slot})
+        j = env.order[1, 0].item()
+        qvel = env.physics._qvel[1].copy()
+        qvel[int(m.joint(f"object{j}").dofadr[0])] = 0.5  # sliding along x
+        env.physics.reset(torch.tensor([1]), torch.from_numpy(env.physics._qpos[1:2].copy()),
+                          torch.from_numpy(qvel[None]), env.targets[1:2].double())
+        _, _, terminated, _, infos = env.step(torch.zeros(2, 9))
+        speeds[hold] = infos["episode"]["top_speed"]
+        assert terminated.tolist() == [True, not hold]
+        if hold:  # env 1 goes on: its object's speed after the step, from MuJoCo
+            d = env.physics.mjdata(1)
+            adr = int(m.joint(f"object{j}").dofadr[0])
+            mujoco_speed = float(np.linalg.norm(d.qvel[adr:adr + 3]))
+            assert 0.2 < mujoco_speed < 0.55, mujoco_speed
+            assert abs(speeds[hold][1].item() - mujoco_speed) < 1e-4
+    assert speeds[False][0].item() < 0.01 and speeds[True][0].item() < 0.01
+    assert abs(speeds[False][1].item() - speeds[True][1].item()) < 1e-6
+
+
 def finger_midpoint_over(env, i, j):
     """How far the finger bodies' midpoint stands above object j's centre in env i, from MuJoCo."""
     d = env.physics.mjdata(i)
