@@ -1474,6 +1474,8 @@ def test_policy_failures_sorts_every_failed_stage2_episode_and_counts_the_evalua
     assert sum(row[2] for row in out["by_distance"]) == 16
     assert successes <= min(out["sub_goal"]) and max(out["in_slot"]) <= 16  # a tower counts both sub-goals
     assert all(counted <= placed for counted, placed in zip(out["sub_goal"], out["in_slot"]))
+    assert all(down <= placed for down, placed in zip(out["set_down"], out["in_slot"]))
+    assert all(math.isfinite(m) and m >= 0 for m in out["entry_speed_median"])  # every position was reached
     for bad, message in (({"stage": 1}, "--stage 1: must be 2 or more"), ({"episodes": 0}, "--episodes 0")):
         with pytest.raises(ValueError, match=message):
             tool.main(tool.Failures(str(CHAIN), **bad))

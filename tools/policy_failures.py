@@ -12,6 +12,7 @@ Beside the kind it marks the failures whose second object of the order was pushe
 started before the first sub-goal counted (the first carry knocked it), and those whose second object ends below the
 table top (knocked off the table); most "pick missed" episodes are these. It then prints, per tower position, in how many episodes its object stood in its slot at some step and in how many
 its sub-goal counted (with --sub-goal-clear a placed object's sub-goal waits for the hand to let go and lift clear),
+how fast its object moved on the step it first stood in its slot (set down, or swung through it in the hand),
 and the success rate by how far (xy) the second object of the order started from the goal: the goal is
 drawn independently of the objects' cells (as in the release), so that object may start beside the tower's site.
 
@@ -21,6 +22,7 @@ drawn independently of the objects' cells (as in the release), so that object ma
 from __future__ import annotations
 
 import dataclasses
+import math
 import sys
 from pathlib import Path
 
@@ -62,6 +64,7 @@ class Watch:
         self.start_second = torch.zeros(n, 2)  # the second object's start xy (read on the first call)
         self.pushed = torch.zeros(n)  # how far (xy) it moved from there while no sub-goal had counted
         self.off_table = torch.zeros(n, dtype=torch.bool)  # below the table top one step before the end
+        self.entry_speed = torch.full((n, K), float("nan"))  # by tower position: its speed when first in its slot
         self.t = 0
 
     def __call__(self, env, done: torch.Tensor) -> None:
@@ -77,7 +80,10 @@ class Watch:
         live = ~done[:, None]
         self.rise = torch.where(live, torch.maximum(self.rise, ordered[..., 2] - (TABLE_TOP + env._h)), self.rise)
         slots = env._slots()
-        self.in_slot = self.in_slot | (live & env._in_slot((ordered - slots).abs(), slots[..., 2], ordered[..., 2]))
+        now = live & env._in_slot((ordered - slots).abs(), slots[..., 2], ordered[..., 2])
+        speed = st["obj_linvel"].gather(1, env.order[..., None].expand(n, K, 3)).norm(dim=-1)
+        self.entry_speed = torch.where(now & ~self.in_slot, speed, self.entry_speed)
+        self.in_slot = self.in_slot | now
         self.sub_goal = self.sub_goal | (live & env.ever_placed)
         last = (env.t == env.episode_length - 1) & ~done
         if last.any():
@@ -105,7 +111,11 @@ def main(c: Failures) -> dict:
     success = r["success"].bool()
     kind = torch.where(success, 0, watch.kind)
     # the step that completes the tower ends the episode before the watch sees it: every position placed and counted
+    top = c.stage - 1  # ... so its last object's entry, if first then, is read from the episode's end (top_speed)
+    first_then = success & ~watch.in_slot[:, top]
+    watch.entry_speed[:, top] = torch.where(first_then, r["top_speed"], watch.entry_speed[:, top])
     watch.in_slot, watch.sub_goal = watch.in_slot | success[:, None], watch.sub_goal | success[:, None]
+    set_down = (watch.entry_speed <= E.SET_DOWN).sum(0)  # NaN (never in its slot) compares false
     print(f"{c.checkpoint}, stage {c.stage}, {c.episodes} episodes (seed {c.seed}):")
     for k, name in enumerate(KINDS):
         count = int((kind == k).sum())
@@ -113,9 +123,14 @@ def main(c: Failures) -> dict:
     pushed, off = watch.pushed > PUSHED, watch.off_table & ~success
     print(f"  the second object pushed > {PUSHED * 100:.0f} cm before the first sub-goal: {int((pushed & ~success).sum())} "
           f"failed, {int((pushed & success).sum())} successful episodes; below the table top at the end: {int(off.sum())}")
-    print("  by tower position: episodes with its object in its slot at some step / with its sub-goal counted:")
+    print("  by tower position: episodes with its object in its slot at some step / with its sub-goal counted; its "
+          f"speed on arriving there: median, and at most {E.SET_DOWN} m/s (set down on arrival, not swung through):")
+    medians = []
     for k in range(c.stage):
-        print(f"    position {k + 1}  {int(watch.in_slot[:, k].sum()):4d} / {int(watch.sub_goal[:, k].sum()):4d}")
+        seen = watch.entry_speed[:, k][~watch.entry_speed[:, k].isnan()]
+        medians.append(float(seen.median()) if len(seen) else math.nan)
+        print(f"    position {k + 1}  {int(watch.in_slot[:, k].sum()):4d} / {int(watch.sub_goal[:, k].sum()):4d}   "
+              f"{medians[-1]:.2f} m/s, set down on arrival in {int(set_down[k])}")
     print("  success by the second object's start distance from the goal (xy):")
     rows = []
     for lo, hi in zip(BINS[:-1], BINS[1:]):
@@ -127,7 +142,8 @@ def main(c: Failures) -> dict:
     return {"kinds": {name: int((kind == k).sum()) for k, name in enumerate(KINDS)}, "by_distance": rows,
             "pushed": {"failed": int((pushed & ~success).sum()), "success": int((pushed & success).sum())},
             "off_table": int(off.sum()),
-            "in_slot": watch.in_slot[:, :c.stage].sum(0).tolist(), "sub_goal": watch.sub_goal[:, :c.stage].sum(0).tolist()}
+            "in_slot": watch.in_slot[:, :c.stage].sum(0).tolist(), "sub_goal": watch.sub_goal[:, :c.stage].sum(0).tolist(),
+            "entry_speed_median": medians, "set_down": set_down[:c.stage].tolist()}
 
 
 if __name__ == "__main__":
