@@ -122,7 +122,8 @@ def plot_run(run_dir: str, out: Optional[str] = None) -> Path:
     axes[1, 0].set_title("episode return (unscaled)", fontsize=10)
     for t, label in (("reward/grasp", "grasp"), ("reward/grip", "grip"), ("reward/touching_table", "touching table"),
                      ("reward/sub_goal_bonus", "sub-goal bonus"), ("reward/objects_on_target", "objects on target"),
-                     ("reward/released", "released"), ("reward/let_go", "let go"), ("reward/disturb", "disturb")):
+                     ("reward/released", "released"), ("reward/let_go", "let go"), ("reward/disturb", "disturb"),
+                     ("reward/arrive", "arrive")):
         if t in series and (t.endswith(("grasp", "grip", "table", "bonus")) or any(series[t][1])):  # the options if paid
             axes[1, 1].plot(*series[t], lw=1.0, label=label)
     axes[1, 1].set_title("reward terms per episode", fontsize=10)

@@ -56,6 +56,7 @@ GRASP_TOL = 0.03  # grasp indicator: hand within 0.03 per axis of the current ob
 CURRENT_STATE_DIM = 13 + 3 + 3
 GRIP_TOL = 0.004  # grip term: finger gap within 4 mm of the object's width ...
 GRIP_RADIUS = 0.02  # ... and the pads' centre within 2 cm of the object's centre (docs/cpu_learning.md: pinches that hold)
+ARRIVE_RADIUS = 0.1  # m: the arrive term charges the current object's speed this near its slot (beyond the paper)
 PLACED_CLEARANCE = 0.09  # start_placed: objects left on the table sit at least this far (m, xy) from the goal
 # start_near_goal: the second object's cell lies within this distance (m, xy) of the goal, where the learned 2-cube
 # policy fails most (docs/cpu_learning.md: success 0.64 within 10 cm, 0.79 at 10-20 cm, 0.92-0.96 beyond)
@@ -83,10 +84,11 @@ REWARD_SCALES = {
     "released": 0.0,  # the release's achieved_and_released (written there, not used): placed and let go
     "let_go": 0.0,  # beyond the paper: the hand opened after a sub-goal (docs/cpu_learning.md, "Stage 2")
     "disturb": 0.0,  # beyond the paper: how fast the other active objects slide (docs/cpu_learning.md, "Stage 2")
+    "arrive": 0.0,  # beyond the paper: how fast the current object moves near its slot ("Set down or passed through")
 }
 
 # Terms defined by the current object of the gated reward (the absolute reward has none): refused with the absolute one.
-GATED_ONLY_TERMS = ("let_go", "disturb")
+GATED_ONLY_TERMS = ("let_go", "disturb", "arrive")
 
 # --dense-terms progress (beyond the paper): these terms are paid as potential-based shaping, gamma * phi(s') - phi(s)
 # with phi the term's value (Ng et al. 1999: the optimal policy of the rest of the reward is unchanged), so that the
@@ -722,6 +724,7 @@ class StackEnv:
             released = (in_slot.any(1) & away).sum(1)
             after_sub_goal = near_current  # no current object, no "last placed" one: the let_go term is 0
             others_speed = torch.zeros(N, device=self.device)  # and no other objects: the disturb term is 0
+            arrive_speed = others_speed  # nor its slot: the arrive term is 0
         else:
             in_place = (self._in_slot((ordered - slots).abs(), slots[..., 2], ordered[..., 2])
                         if self.shape == "cubes" else self._tetrominoes_in_place(ordered))
@@ -741,6 +744,10 @@ class StackEnv:
             slide = ordered_vel[..., :2].norm(dim=-1)
             others = active & (torch.arange(K, device=self.device)[None] != c[:, None])  # by tower position
             others_speed = (slide * others).sum(1)
+            # arrive: the current object's speed (m/s) while it is within ARRIVE_RADIUS of its slot: set down, not
+            # swung through (the paper's success reads one step)
+            near_slot = (ordered[rows, c] - slots[rows, c]).norm(dim=-1) <= ARRIVE_RADIUS
+            arrive_speed = ordered_vel[rows, c].norm(dim=-1) * near_slot
         if self.stop_on == "all":
             success = in_place.all(1)
         else:
@@ -782,6 +789,7 @@ class StackEnv:
             # squeeze pays, not only the last one past the object's faces
             "let_go": after_sub_goal * (self.targets[:, 7:].sum(1) / self._open_gap),
             "disturb": -others_speed,
+            "arrive": -arrive_speed,
         }
         return torch.stack(tuple(raw.values()), 1) * self._scales, new_sub_goals, success, placed
 

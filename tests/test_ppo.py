@@ -1163,6 +1163,7 @@ def test_default_minibatches_in_a_training_run(tmp_path):
     (dict(review_stages=0.5, curriculum="absolute"), "--review-stages 0.5 with --curriculum absolute"),
     (dict(reward_scales={"let_go": 2.0}, curriculum="absolute"), "--reward-scales let_go 2.0 with --curriculum abs"),
     (dict(reward_scales={"disturb": 2.0}, curriculum="absolute"), "--reward-scales disturb 2.0 with --curriculum ab"),
+    (dict(reward_scales={"arrive": 2.0}, curriculum="absolute"), "--reward-scales arrive 2.0 with --curriculum abs"),
     (dict(open_snapshot_hand=0.5), "--open-snapshot-hand 0.5 needs --start-snapshots"),
     (dict(start_snapshots_of="failed"), "--start-snapshots-of failed needs --start-snapshots F > 0"),
     (dict(start_snapshots_at="placed"), "--start-snapshots-at placed needs --start-snapshots F > 0"),

@@ -374,6 +374,55 @@ def test_disturb_pays_the_horizontal_speed_of_the_other_active_objects():
         StackEnv(1, 3, reward_mode="absolute", reward_scales={"disturb": 1.0})
 
 
+def test_arrive_pays_the_speed_of_the_current_object_near_its_slot():
+    """Stage 2, every object slid across the table (MuJoCo's free-joint velocities set by hand). env 0: the current
+    object (the first of the order) 5 cm from its slot; env 1: the same object 20 cm from it. The term, read after
+    one step, is -lambda times the current object's speed as MuJoCo has it then in env 0 (the other objects' speeds,
+    set larger, are not in it) and 0 in env 1, beyond the radius. At rest near its slot it is 0; off by default; the
+    absolute reward refuses it."""
+    from stack_env import ARRIVE_RADIUS
+    env = StackEnv(2, 3, seed=6, active_objects=2, reward_scales={"arrive": 3.0})
+    env.reset()
+    m = env.model
+    adr = {j: (int(m.joint(f"object{j}").qposadr[0]), int(m.joint(f"object{j}").dofadr[0])) for j in range(3)}
+    slot = (0.55, 0.0, TABLE_TOP + HALF)
+    for i, off in ((0, 0.05), (1, 0.20)):
+        env.goal[i] = torch.tensor(slot)
+        current = env.order[i, 0].item()
+        others = [j for j in range(3) if j != current]
+        put(env, i, {current: (slot[0] - off, slot[1], slot[2] + 1e-3), others[0]: (0.40, 0.28, slot[2] + 1e-3),
+                     others[1]: (0.72, -0.28, slot[2] + 1e-3)})
+        qvel = np.zeros(m.nv)
+        qvel[adr[current][1]:adr[current][1] + 2] = (0.4, 0.1)
+        for j in others:
+            qvel[adr[j][1]:adr[j][1] + 2] = (0.0, 0.9)  # faster: would dominate if counted
+        env.physics.reset(torch.tensor([i]), torch.from_numpy(env.physics._qpos[i].copy()[None]),
+                          torch.from_numpy(qvel[None]), env.targets[i:i + 1].double())
+    _, _, _, _, infos = env.step(torch.zeros(2, 9))
+    paid = infos["reward_terms"]["arrive"]
+    for i in range(2):
+        d, current = env.physics.mjdata(i), env.order[i, 0].item()
+        a, v = adr[current]
+        speed = float(np.linalg.norm(d.qvel[v:v + 3]))
+        dist = float(np.linalg.norm(d.qpos[a:a + 3] - np.array(slot)))
+        assert speed > 0.2, "test set-up: the current object still slides after the step"
+        if i == 0:
+            assert dist < ARRIVE_RADIUS
+            assert abs(paid[0].item() + 3.0 * speed) < 1e-4 * 3.0 * speed + 1e-6
+        else:
+            assert dist > ARRIVE_RADIUS and paid[1].item() == 0.0
+    env.reset()
+    for i in range(2):
+        env.goal[i] = torch.tensor(slot)
+        put(env, i, {env.order[i, 0].item(): (slot[0] - 0.05, slot[1], slot[2])})
+    for _ in range(20):  # settled near its slot: nothing moves
+        _, _, _, _, infos = env.step(torch.zeros(2, 9))
+    assert infos["reward_terms"]["arrive"].abs().max() < 1e-2
+    assert StackEnv(1, 3).reward_scales["arrive"] == 0.0  # not a term of the paper's reward: off unless set
+    with pytest.raises(ValueError, match="arrive"):
+        StackEnv(1, 3, reward_mode="absolute", reward_scales={"arrive": 1.0})
+
+
 def test_review_stages_put_a_fraction_of_the_envs_at_the_stages_before_and_never_in_evaluation():
     """--review-stages 0.25 at stage 3 with 16 envs: 4 envs at stages 1 and 2 in turn, 12 at stage 3; at stage 1 and
     without review (as --eval sets it) every env at the stage; a fraction of 1 or more is refused."""
