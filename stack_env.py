@@ -1037,6 +1037,8 @@ class StackEnv:
         for key, attr in self._ADDED_STATE.items():  # older states: episodes begun normally, no potential yet
             if key in state:
                 setattr(self, attr, state[key].to(self.device).clone())
+        pot = self._potential  # a state saved before the last terms existed lacks their columns (none is a potential)
+        self._potential = torch.cat((pot, pot.new_zeros(len(pot), len(REWARD_SCALES) - pot.shape[1])), 1)
         if "in_slot_seen" not in state:  # older states: as their start states', the sub-goals collected
             self.in_slot_seen = self.ever_placed.clone()
         if "start_state_ring" in state:  # older states: an empty ring
