@@ -375,6 +375,11 @@ def _reader(adr: torch.Tensor):
     return lambda x: x[:, adr]
 
 
+def _pad_columns(x: torch.Tensor, n: int) -> torch.Tensor:
+    """x [N, k <= n] with zero columns appended up to n (a saved state from before the last reward terms existed)."""
+    return torch.cat((x, x.new_zeros(len(x), n - x.shape[1])), 1)
+
+
 class StackEnv:
     """`num_envs` stacking scenes with the gymnasium vector-env conventions and same-step autoreset
     (docs/interface.md: the interface, and each option). reward_mode, stop_on, pad_inactive and order are the
@@ -1032,13 +1037,12 @@ class StackEnv:
                 raise ValueError(f"state {k!r} has shape {tuple(state[k].shape)}; this env needs "
                                  f"{tuple(getattr(self, k).shape)} (num_envs and num_objects must match)")
             setattr(self, k, state[k].to(self.device).clone())
-        terms = state["episode_terms"].to(self.device)  # a state saved before the last terms existed lacks them
-        self._episode_terms = torch.cat((terms, terms.new_zeros(len(terms), len(self.reward_scales) - terms.shape[1])), 1)
+        # a state saved before the last terms existed lacks their columns: zeros (none of them is a potential)
+        self._episode_terms = _pad_columns(state["episode_terms"].to(self.device), len(REWARD_SCALES))
         for key, attr in self._ADDED_STATE.items():  # older states: episodes begun normally, no potential yet
             if key in state:
                 setattr(self, attr, state[key].to(self.device).clone())
-        pot = self._potential  # a state saved before the last terms existed lacks their columns (none is a potential)
-        self._potential = torch.cat((pot, pot.new_zeros(len(pot), len(REWARD_SCALES) - pot.shape[1])), 1)
+        self._potential = _pad_columns(self._potential, len(REWARD_SCALES))
         if "in_slot_seen" not in state:  # older states: as their start states', the sub-goals collected
             self.in_slot_seen = self.ever_placed.clone()
         if "start_state_ring" in state:  # older states: an empty ring

@@ -333,6 +333,17 @@ def test_let_go_pays_the_finger_targets_opening_while_the_last_placed_object_res
         StackEnv(1, 3, reward_mode="absolute", reward_scales={"let_go": 1.0})
 
 
+def settled_term_is_zero_off_by_default_and_gated(env, term):
+    """A speed term of an env left to settle for 20 steps is 0 (within 1e-2); it is off unless set (not a term of the
+    paper's reward), and the absolute reward refuses it."""
+    for _ in range(20):
+        _, _, _, _, infos = env.step(torch.zeros(env.num_envs, 9))
+    assert infos["reward_terms"][term].abs().max() < 1e-2
+    assert StackEnv(1, 3).reward_scales[term] == 0.0
+    with pytest.raises(ValueError, match=term):
+        StackEnv(1, 3, reward_mode="absolute", reward_scales={term: 1.0})
+
+
 def test_disturb_pays_the_horizontal_speed_of_the_other_active_objects():
     """Stage 2, every object on the table, each pushed across it (MuJoCo's free-joint velocities set by hand, a
     different speed per object). env 0: no sub-goal yet, so the current object is the first of the order; env 1: the
@@ -366,12 +377,7 @@ def test_disturb_pays_the_horizontal_speed_of_the_other_active_objects():
         assert abs(paid[i].item() + 3.0 * (speed[other] + speed[current])) > 1.0  # the current object is left out
         assert abs(paid[i].item() + 3.0 * (speed[other] + speed[inactive])) > 0.2  # and the inactive one
     env.reset()
-    for _ in range(20):  # settled on the table: nothing slides
-        _, _, _, _, infos = env.step(torch.zeros(2, 9))
-    assert infos["reward_terms"]["disturb"].abs().max() < 1e-2
-    assert StackEnv(1, 3).reward_scales["disturb"] == 0.0  # not a term of the paper's reward: off unless set
-    with pytest.raises(ValueError, match="disturb"):
-        StackEnv(1, 3, reward_mode="absolute", reward_scales={"disturb": 1.0})
+    settled_term_is_zero_off_by_default_and_gated(env, "disturb")  # settled on the table: nothing slides
 
 
 def test_arrive_pays_the_speed_of_the_current_object_near_its_slot():
@@ -415,12 +421,7 @@ def test_arrive_pays_the_speed_of_the_current_object_near_its_slot():
     for i in range(2):
         env.goal[i] = torch.tensor(slot)
         put(env, i, {env.order[i, 0].item(): (slot[0] - 0.05, slot[1], slot[2])})
-    for _ in range(20):  # settled near its slot: nothing moves
-        _, _, _, _, infos = env.step(torch.zeros(2, 9))
-    assert infos["reward_terms"]["arrive"].abs().max() < 1e-2
-    assert StackEnv(1, 3).reward_scales["arrive"] == 0.0  # not a term of the paper's reward: off unless set
-    with pytest.raises(ValueError, match="arrive"):
-        StackEnv(1, 3, reward_mode="absolute", reward_scales={"arrive": 1.0})
+    settled_term_is_zero_off_by_default_and_gated(env, "arrive")  # settled near its slot: nothing moves
 
 
 def test_review_stages_put_a_fraction_of_the_envs_at_the_stages_before_and_never_in_evaluation():
