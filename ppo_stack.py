@@ -142,8 +142,9 @@ class Args:
     """beyond the paper, training only, with --sub-goal-speed or --sub-goal-clear: the step that completes the tower
     ends the episode only once the last object's sub-goal passes the same rule (set down, the hand let go and lifted
     clear), so that the release of the tower's last object, which stage S + 1 needs, is practised at stage S; the stage
-    window and the logged success count by this stricter rule, while --eval and the tools count by the paper's (off:
-    the step that completes the tower ends the episode, the paper's)"""
+    window and the logged success count by this stricter rule, while --eval and the tools count by the paper's; a
+    stage-1 goal in the air, where nothing can be let go, keeps the paper's rule (off: the step that completes the
+    tower ends the episode, the paper's)"""
     distance: Literal["l1", "l2sq"] = "l1"
     """distance in the dense terms: l1 (the release) or l2sq (the paper's text)"""
     start_noise: Literal["release", "paper"] = "release"

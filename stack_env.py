@@ -768,8 +768,10 @@ class StackEnv:
             held_back |= ordered_vel.norm(dim=-1) > self.sub_goal_speed  # by tower position
         if self.sub_goal_clear is not None:
             held_back |= st["ee"][:, None, 2] - ordered[..., 2] < self.sub_goal_clear
-        if self.hold_last_sub_goal:
-            success = success & ~(new_sub_goals & held_back).any(1)
+        if self.hold_last_sub_goal:  # where a tower can stand: not a stage-1 goal in the air (the release draws one up
+            # to 0.45 m), where no object can be let go and be in its slot; there the paper's rule stays
+            standing = self.goal[:, 2] - (TABLE_TOP + self._h) <= SUCCESS_TOL
+            success = success & ~((new_sub_goals & held_back).any(1) & standing)
         new_sub_goals &= ~held_back | success[:, None]
         if self.let_go_held:  # beyond the paper: let_go also pays while the current object rests in its slot, its
             # sub-goal held back by a rule: opening the hand on a placed cube pays before the lift that counts it

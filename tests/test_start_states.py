@@ -639,7 +639,8 @@ def test_hold_last_sub_goal_ends_the_episode_only_once_the_last_object_is_let_go
     hold_last_sub_goal and sub_goal_clear above h the step does not end the episode: the top object is on target, its
     sub-goal and the goal-achieved term unpaid, and it stays current; at stage 2 the first object's sub-goal, clear
     by the cube's 6 cm more, counts. With sub_goal_clear below h, or without the option, the step succeeds and the
-    last sub-goal is paid. Without a sub-goal rule the option is refused."""
+    last sub-goal is paid. A stage-1 goal in the air keeps the paper's rule. Without a sub-goal rule the option is
+    refused."""
     slot = (0.45, -0.2, TABLE_TOP + HALF)
     above = (0.45, -0.2, TABLE_TOP + 3 * HALF)
 
@@ -676,6 +677,16 @@ def test_hold_last_sub_goal_ends_the_episode_only_once_the_last_object_is_let_go
                 assert abs(finger_midpoint_over(env, 0, top) - h) < 1e-6  # the same state as above
                 assert env.ever_placed[0, :active].tolist() == [True] * (active - 1) + [False]
                 assert env._current_position(env._active_mask()).tolist() == [active - 1]
+    # a stage-1 goal in the air (the release's, up to 0.45 m), where no object can be let go and stay in its slot:
+    # the object held there, falling from it, keeps the paper's rule, while 3 cm lower the rule holds it back
+    for z, ends in ((TABLE_TOP + HALF + 0.2, True), (TABLE_TOP + HALF + 0.02, False)):
+        env = StackEnv(1, 3, seed=4, active_objects=1, sub_goal_speed=0.05, hold_last_sub_goal=True)
+        env.reset()
+        env.goal[0] = torch.tensor((0.45, -0.2, z))
+        put(env, 0, {env.order[0, 0].item(): (0.45, -0.2, z)})
+        _, _, terminated, _, infos = env.step(torch.zeros(1, 9))
+        assert infos["reward_terms"]["objects_on_target"].item() == 1.0, z
+        assert terminated.tolist() == [ends], z
     with pytest.raises(ValueError, match="hold_last_sub_goal=True is not allowed without sub_goal_speed or sub_goal_clear"):
         StackEnv(1, 3, hold_last_sub_goal=True)
 
