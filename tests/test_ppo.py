@@ -1464,8 +1464,9 @@ def test_the_committed_stage2_run_builds_towers_and_resumes_where_it_stopped(tmp
 
 def test_policy_failures_sorts_every_failed_stage2_episode_and_counts_the_evaluation_s_successes():
     """tools/policy_failures.py on the committed stage-2 run, 16 episodes: its successes are --eval's (the same starts),
-    every episode falls in one kind and one distance band; a stage without a second object and no episodes are
-    refused before work."""
+    every episode falls in one kind and one distance band; by the paper's rule no step sees the tower complete and the
+    episode go on, by training's --hold-last-sub-goal rule some do; a stage without a second object, no episodes and
+    the stricter rule for a checkpoint without a sub-goal rule are refused before work."""
     import policy_failures as tool  # tools/ is on the path (conftest.py)
     out = tool.main(tool.Failures(str(CHAIN), episodes=16, seed=3))
     args = ppo_cli.parse_args(["--eval", str(CHAIN), "--seed", "3", "--episodes", "16", "--eval-stages", "2",
@@ -1477,6 +1478,14 @@ def test_policy_failures_sorts_every_failed_stage2_episode_and_counts_the_evalua
     assert all(counted <= placed for counted, placed in zip(out["sub_goal"], out["in_slot"]))
     assert all(down <= placed for down, placed in zip(out["set_down"], out["in_slot"]))
     assert all(math.isfinite(m) and m >= 0 for m in out["entry_speed_median"])  # every position was reached
+    assert out["complete_episodes"] == 0  # the paper's rule ends the episode on the step the tower stands complete
+    # training's stricter rule: the same starts, the tower stands complete while its last cube is held, none succeeds
+    # before that cube's sub-goal counts
+    held = tool.main(tool.Failures(str(CHAIN), episodes=16, seed=3, hold_last_sub_goal=True))
+    assert held["complete_episodes"] >= 1 and max(held["complete_steps"]) >= 2
+    assert held["kinds"]["success"] <= held["sub_goal"][1] and sum(held["kinds"].values()) == 16
     for bad, message in (({"stage": 1}, "--stage 1: must be 2 or more"), ({"episodes": 0}, "--episodes 0")):
         with pytest.raises(ValueError, match=message):
             tool.main(tool.Failures(str(CHAIN), **bad))
+    with pytest.raises(ValueError, match="--hold-last-sub-goal: CHECKPOINT .* no sub-goal is held back"):
+        tool.main(tool.Failures(str(COMMITTED_POLICY), hold_last_sub_goal=True))

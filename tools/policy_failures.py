@@ -13,7 +13,9 @@ started before the first sub-goal counted (the first carry knocked it), and thos
 table top (knocked off the table); most "pick missed" episodes are these. It then prints, per tower position, in how many episodes its object stood in its slot at some step and in how many
 its sub-goal counted (with --sub-goal-clear a placed object's sub-goal waits for the hand to let go and lift clear),
 how fast its object moved on the step it first stood in its slot (set down, or swung through it in the hand),
-and the success rate by how far (xy) the second object of the order started from the goal: the goal is
+in how many episodes the tower stood complete in its slots on a step that did not end the episode, and for how many
+steps (0 by the paper's rule, which ends the episode there; with --hold-last-sub-goal, training's rule, the
+episode goes on until the last object is let go and the hand lifted clear), and the success rate by how far (xy) the second object of the order started from the goal: the goal is
 drawn independently of the objects' cells (as in the release), so that object may start beside the tower's site.
 
     python tools/policy_failures.py checkpoints/stage2_tower_seed1_last.pt --episodes 500 --seed 7
@@ -50,6 +52,9 @@ class Failures:
     seed: int = 7
     stage: int = 2
     """active objects (2 or more: the tower has a second object)"""
+    hold_last_sub_goal: bool = False
+    """roll out under training's --hold-last-sub-goal rule rather than the paper's (the checkpoint needs a sub-goal
+    rule): success then waits until the tower's last object is set down, let go and the hand lifted clear"""
 
 
 class Watch:
@@ -65,6 +70,7 @@ class Watch:
         self.pushed = torch.zeros(n)  # how far (xy) it moved from there while no sub-goal had counted
         self.off_table = torch.zeros(n, dtype=torch.bool)  # below the table top one step before the end
         self.entry_speed = torch.full((n, K), float("nan"))  # by tower position: its speed when first in its slot
+        self.complete = torch.zeros(n)  # steps at which the tower stood complete and the episode went on
         self.t = 0
 
     def __call__(self, env, done: torch.Tensor) -> None:
@@ -84,6 +90,7 @@ class Watch:
         speed = st["obj_linvel"].gather(1, env.order[..., None].expand(n, K, 3)).norm(dim=-1)
         self.entry_speed = torch.where(now & ~self.in_slot, speed, self.entry_speed)
         self.in_slot = self.in_slot | now
+        self.complete += (live[:, 0] & (now | ~env._active_mask()).all(1)).float()
         self.sub_goal = self.sub_goal | (live & env.ever_placed)
         last = (env.t == env.episode_length - 1) & ~done
         if last.any():
@@ -104,8 +111,13 @@ def main(c: Failures) -> dict:
         raise ValueError(f"--stage {c.stage}: must be 2 or more (the tower needs a second object)")
     args = ppo_cli.tool_eval_args(c.checkpoint, ["--episodes", str(c.episodes), "--seed", str(c.seed),
                                                  "--no-compile-env"], stage=c.stage)  # eager: no compile wait
+    if c.hold_last_sub_goal and args.sub_goal_speed is None and args.sub_goal_clear is None:
+        raise ValueError(f"--hold-last-sub-goal: CHECKPOINT {c.checkpoint} was trained without --sub-goal-speed or "
+                         "--sub-goal-clear, so no sub-goal is held back; leave the flag out")
     torch.set_num_threads(P.ppo_io.cpu_share(args.torch_threads))
-    agent, env, _ = E.load_policy(args)
+    # load_policy builds the paper's rule; training's stricter one on request
+    agent, env, _ = E.load_policy(args, env_fn=lambda a, **kw: P.make_env(
+        dataclasses.replace(a, hold_last_sub_goal=c.hold_last_sub_goal), **kw))
     watch = Watch(env.num_envs, env.num_objects)
     r = E.run_episodes(agent, env, args, c.stage, frames=[], watch=watch)
     success = r["success"].bool()
@@ -116,7 +128,8 @@ def main(c: Failures) -> dict:
     watch.entry_speed[:, top] = torch.where(first_then, r["top_speed"], watch.entry_speed[:, top])
     watch.in_slot, watch.sub_goal = watch.in_slot | success[:, None], watch.sub_goal | success[:, None]
     set_down = (watch.entry_speed <= E.SET_DOWN).sum(0)  # NaN (never in its slot) compares false
-    print(f"{c.checkpoint}, stage {c.stage}, {c.episodes} episodes (seed {c.seed}):")
+    rule = "training's --hold-last-sub-goal rule" if c.hold_last_sub_goal else "the paper's rule"
+    print(f"{c.checkpoint}, stage {c.stage}, {c.episodes} episodes (seed {c.seed}), success by {rule}:")
     for k, name in enumerate(KINDS):
         count = int((kind == k).sum())
         print(f"  {name:15s} {count:4d}  ({count / c.episodes:.3f})")
@@ -131,6 +144,9 @@ def main(c: Failures) -> dict:
         medians.append(float(seen.median()) if len(seen) else math.nan)
         print(f"    position {k + 1}  {int(watch.in_slot[:, k].sum()):4d} / {int(watch.sub_goal[:, k].sum()):4d}   "
               f"{medians[-1]:.2f} m/s, set down on arrival in {int(set_down[k])}")
+    stood = watch.complete > 0
+    print(f"  the tower complete in its slots on a step that did not end the episode: in {int(stood.sum())} episodes, "
+          f"for {float(watch.complete[stood].mean()) if stood.any() else 0.0:.1f} steps (mean over those)")
     print("  success by the second object's start distance from the goal (xy):")
     rows = []
     for lo, hi in zip(BINS[:-1], BINS[1:]):
@@ -143,7 +159,8 @@ def main(c: Failures) -> dict:
             "pushed": {"failed": int((pushed & ~success).sum()), "success": int((pushed & success).sum())},
             "off_table": int(off.sum()),
             "in_slot": watch.in_slot[:, :c.stage].sum(0).tolist(), "sub_goal": watch.sub_goal[:, :c.stage].sum(0).tolist(),
-            "entry_speed_median": medians, "set_down": set_down[:c.stage].tolist()}
+            "entry_speed_median": medians, "set_down": set_down[:c.stage].tolist(),
+            "complete_episodes": int(stood.sum()), "complete_steps": watch.complete.tolist()}
 
 
 if __name__ == "__main__":
