@@ -1462,6 +1462,30 @@ def test_the_committed_stage2_run_builds_towers_and_resumes_where_it_stopped(tmp
     assert out["history"][0]["stage"] == 2
 
 
+def test_stage2_probe_after_tower_releases_from_the_complete_tower_at_rest():
+    """tools/stage2_probe.py --after tower on the committed stage-2 run: the release starts on a step at which both
+    cubes stand in their slots (within the tolerance box) with the second at rest, at the same step with and without
+    it; the rising release lifts the hand; success by the stricter rule needs the tower; a checkpoint without a
+    sub-goal rule is refused before work."""
+    import stage2_probe as tool  # tools/ is on the path (conftest.py)
+    from stack_env import SUCCESS_TOL
+    out = tool.main(tool.Probe(str(CHAIN), episodes=16, seed=7, release_steps=(0, 12), rise=0.12, after="tower"))
+    began = out[0]["placed_first"]
+    assert began.sum() >= 4, "test set-up: the policy should complete its tower in most episodes"
+    assert torch.equal(began, out[12]["placed_first"])  # the policy's own steps up to the release's start
+    box = SUCCESS_TOL * 3 ** 0.5  # the tolerance box's half-diagonal
+    first, second = out[0]["trace"][0][:, 1], out[0]["trace"][0][:, 5]
+    assert len(first) == int(began.sum()) and first.max() <= box and second.max() <= box
+    held = out[0]["held"]
+    assert held[began].isfinite().all() and held[~began].isnan().all()
+    assert held[began, 1].min() > -0.01  # the second cube's bottom is not inside the first
+    height = float(out[12]["trace"][10][:, 3].mean()), float(out[0]["trace"][10][:, 3].mean())
+    assert height[0] > height[1] + 0.01, height
+    assert all(int(r["success"].sum()) <= int(began.sum()) for r in out.values())
+    with pytest.raises(ValueError, match="--after tower: CHECKPOINT .* use --after first"):
+        tool.main(tool.Probe(str(COMMITTED_POLICY), after="tower"))
+
+
 def test_policy_failures_sorts_every_failed_stage2_episode_and_counts_the_evaluation_s_successes():
     """tools/policy_failures.py on the committed stage-2 run, 16 episodes: its successes are --eval's (the same starts),
     every episode falls in one kind and one distance band; by the paper's rule no step sees the tower complete and the
