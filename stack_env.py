@@ -406,7 +406,7 @@ class StackEnv:
                  dense_terms: Literal["level", "progress"] = "level", gamma: float = 0.99,
                  observe_current: Literal["index", "state"] = "index", sub_goal_speed: float | None = None,
                  sub_goal_clear: float | None = None, let_go_held: bool = False, start_near_goal: float = 0.0,
-                 hold_last_sub_goal: bool = False):
+                 hold_last_sub_goal: bool = False, released_axes: Literal["every", "any"] = "every"):
         for name, value, least in (("num_envs", num_envs, 1), ("episode_length", episode_length, 1),
                                    ("substeps", substeps, 1), ("nthread", nthread, 0)):  # nthread 0: all cores
             if not isinstance(value, (int, np.integer)) or value < least:
@@ -459,6 +459,7 @@ class StackEnv:
         self.sub_goal_clear = sub_goal_clear  # ... and with the hand this high above it (m); None: at any height
         self.let_go_held = bool(let_go_held)  # let_go also pays on a placed current object whose sub-goal is held back
         self.hold_last_sub_goal = bool(hold_last_sub_goal)  # ... and the tower's last sub-goal too: success waits for it
+        self.released_axes = released_axes  # the released term: the grasp point away on every axis, or on any
         self.physics = make_physics(backend, self.model, self.num_envs, substeps, nthread, device)
         self.device = dev = self.physics.device
         self._scales = torch.zeros(len(REWARD_SCALES), device=dev)  # columns of compute_reward
@@ -598,6 +599,13 @@ class StackEnv:
             "obj_linvel": obj_v[..., :3], "obj_angvel": quat_rotate(obj_quat, obj_v[..., 3:]),
         }
 
+    def _away(self, offset: torch.Tensor) -> torch.Tensor:
+        """[..., 3] offsets of the grasp point from objects -> [...]: the hand has let the object go, by the release's
+        rule (more than GRASP_TOL on every axis) or, with released_axes "any", on at least one: a cube let go right
+        under the hand (the tower's lower cube while the next one is carried onto it) counts too."""
+        far = offset.abs() > GRASP_TOL
+        return far.all(-1) if self.released_axes == "every" else far.any(-1)
+
     def _slots(self) -> torch.Tensor:
         """Tower slot k of each env: goal + (0, 0, k * object height). [N, K, 3]"""
         return self.goal[:, None, :] + self._slot_offsets
@@ -725,7 +733,7 @@ class StackEnv:
             box_to_goal = self._dist(st["obj_pos"] - self.goal[:, None]).mean(1)
             ee_to_box = self._dist(st["obj_pos"] - st["ee"][:, None]).mean(1)
             near_current = pads_on = torch.zeros(N, dtype=torch.bool, device=self.device)
-            away = ((grasp_point[:, None] - st["obj_pos"]).abs() > GRASP_TOL).all(-1)  # [N, object]
+            away = self._away(grasp_point[:, None] - st["obj_pos"])  # [N, object]
             released = (in_slot.any(1) & away).sum(1)
             after_sub_goal = near_current  # no current object, no "last placed" one: the let_go term is 0
             others_speed = torch.zeros(N, device=self.device)  # and no other objects: the disturb term is 0
@@ -740,8 +748,8 @@ class StackEnv:
             near_current = ((grasp_point - ordered[rows, c]).abs() <= GRASP_TOL).all(-1)
             pads_on = (st["grip"] - ordered[rows, c]).norm(dim=-1) <= GRIP_RADIUS
             # the release's achieved_and_released: a placed object with the grasp point more than GRASP_TOL from it
-            # on every axis (the hand has let it go)
-            released = (placed & ((grasp_point[:, None] - ordered).abs() > GRASP_TOL).all(-1)).sum(1)
+            # on every axis (the hand has let it go); released_axes "any": on at least one axis
+            released = (placed & self._away(grasp_point[:, None] - ordered)).sum(1)
             # let_go: the object of the last sub-goal rests in its slot and the hand is not at the current object
             after_sub_goal = (c > 0) & placed[rows, (c - 1).clamp(min=0)] & ~near_current
             # disturb: the horizontal speeds (m/s) of the active objects other than the current one, summed: a placed
