@@ -264,7 +264,7 @@ HELP_GROUPS = {
                     "current_object", "observe_current", "clip_observations"),
     "reward": ("grasp_scale", "touching_table_scale", "grip_scale", "action_penalty_scale", "box_to_goal_scale",
                "goal_achieved_scale", "reward_scales", "reward_multiplier", "dense_terms",
-               "sub_goal_speed", "sub_goal_clear", "let_go_held", "hold_last_sub_goal", "released_axes"),
+               "sub_goal_speed", "sub_goal_clear", "let_go_held", "hold_last_sub_goal", "released_rule"),
     "curriculum": ("curriculum", "start_stage", "max_stage", "stage_threshold", "stage_window", "start_placed",
                    "start_snapshots", "start_snapshots_of", "start_snapshots_at", "relax_snapshot_grip",
                    "open_snapshot_hand", "start_near_goal", "review_stages", "switch_at", "switch", "horizon",

@@ -145,10 +145,10 @@ class Args:
     window and the logged success count by this stricter rule, while --eval and the tools count by the paper's; a
     stage-1 goal in the air, where nothing can be let go, keeps the paper's rule (off: the step that completes the
     tower ends the episode, the paper's)"""
-    released_axes: Literal["every", "any"] = "every"
-    """which placed objects the released term counts as let go: every (the release's: the grasp point more than 0.03 m
-    from the object on every axis) or any (on at least one axis, beyond the paper: a cube let go right under the hand,
-    the tower's lower cube while the next one is carried onto it, counts too)"""
+    released_rule: Literal["release", "above"] = "release"
+    """which placed objects the released term counts as let go: release (the release's test: the grasp point more than
+    0.03 m from the object on every axis) or above (beyond the paper: also those with the finger midpoint 0.09 m over
+    their centre, which the pads cannot hold: the tower's lower cube while the next one is carried onto it)"""
     distance: Literal["l1", "l2sq"] = "l1"
     """distance in the dense terms: l1 (the release) or l2sq (the paper's text)"""
     start_noise: Literal["release", "paper"] = "release"
@@ -601,7 +601,7 @@ def make_env(args: Args, num_envs: int, seed: int, device: str, nthread: int):
                     dense_terms=args.dense_terms, gamma=args.gamma, observe_current=args.observe_current,
                     sub_goal_speed=args.sub_goal_speed, sub_goal_clear=args.sub_goal_clear, let_go_held=args.let_go_held,
                     start_near_goal=args.start_near_goal, hold_last_sub_goal=args.hold_last_sub_goal,
-                    released_axes=args.released_axes,
+                    released_rule=args.released_rule,
                     **CURRICULA[args.curriculum])
 
 

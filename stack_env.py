@@ -52,6 +52,9 @@ RELEASE_HEIGHT = 0.193  # release: goals (the first slot) and spawned objects at
 SUCCESS_TOL = 0.03  # per axis (docs/reference.md "success of an object")
 TOUCH_TABLE_MARGIN = 0.08  # release: penalty when finger midpoint z <= table top + 0.08
 GRASP_TOL = 0.03  # grasp indicator: hand within 0.03 per axis of the current object
+# released_rule "above" (beyond the paper): a finger midpoint this far (m) over an object's centre has let it go (the
+# pads' lower edge, 5.4 cm below the midpoint, 6 mm over a cube's top; the same height as --sub-goal-clear 0.09)
+RELEASED_CLEARANCE = 0.09
 # observe_current="state" (beyond the paper) appends the current object's 13 values, object - hand and slot - object
 CURRENT_STATE_DIM = 13 + 3 + 3
 GRIP_TOL = 0.004  # grip term: finger gap within 4 mm of the object's width ...
@@ -406,7 +409,7 @@ class StackEnv:
                  dense_terms: Literal["level", "progress"] = "level", gamma: float = 0.99,
                  observe_current: Literal["index", "state"] = "index", sub_goal_speed: float | None = None,
                  sub_goal_clear: float | None = None, let_go_held: bool = False, start_near_goal: float = 0.0,
-                 hold_last_sub_goal: bool = False, released_axes: Literal["every", "any"] = "every"):
+                 hold_last_sub_goal: bool = False, released_rule: Literal["release", "above"] = "release"):
         for name, value, least in (("num_envs", num_envs, 1), ("episode_length", episode_length, 1),
                                    ("substeps", substeps, 1), ("nthread", nthread, 0)):  # nthread 0: all cores
             if not isinstance(value, (int, np.integer)) or value < least:
@@ -459,7 +462,7 @@ class StackEnv:
         self.sub_goal_clear = sub_goal_clear  # ... and with the hand this high above it (m); None: at any height
         self.let_go_held = bool(let_go_held)  # let_go also pays on a placed current object whose sub-goal is held back
         self.hold_last_sub_goal = bool(hold_last_sub_goal)  # ... and the tower's last sub-goal too: success waits for it
-        self.released_axes = released_axes  # the released term: the grasp point away on every axis, or on any
+        self.released_rule = released_rule  # the released term's "let go": the release's test, or it or the hand above
         self.physics = make_physics(backend, self.model, self.num_envs, substeps, nthread, device)
         self.device = dev = self.physics.device
         self._scales = torch.zeros(len(REWARD_SCALES), device=dev)  # columns of compute_reward
@@ -599,12 +602,15 @@ class StackEnv:
             "obj_linvel": obj_v[..., :3], "obj_angvel": quat_rotate(obj_quat, obj_v[..., 3:]),
         }
 
-    def _away(self, offset: torch.Tensor) -> torch.Tensor:
-        """[..., 3] offsets of the grasp point from objects -> [...]: the hand has let the object go, by the release's
-        rule (more than GRASP_TOL on every axis) or, with released_axes "any", on at least one: a cube let go right
-        under the hand (the tower's lower cube while the next one is carried onto it) counts too."""
-        far = offset.abs() > GRASP_TOL
-        return far.all(-1) if self.released_axes == "every" else far.any(-1)
+    def _let_go(self, offset: torch.Tensor, above: torch.Tensor) -> torch.Tensor:
+        """offset [..., 3] of the grasp point from objects, above [...] the finger midpoint's height over their centres
+        -> [...]: the hand has let the object go, by the release's test (more than GRASP_TOL from it on every axis)
+        or, with released_rule "above", also with the midpoint RELEASED_CLEARANCE over its centre, where the pads
+        cannot hold it: a cube let go under the hand (the tower's lower cube while the next one is carried onto it, or
+        a top cube the hand rose straight up from) counts too. (More than GRASP_TOL on any one axis would not do: the
+        grasp point of a hand holding a cube by the pads' upper part stands more than 3 cm over the cube's centre.)"""
+        away = (offset.abs() > GRASP_TOL).all(-1)
+        return away if self.released_rule == "release" else away | (above >= RELEASED_CLEARANCE)
 
     def _slots(self) -> torch.Tensor:
         """Tower slot k of each env: goal + (0, 0, k * object height). [N, K, 3]"""
@@ -733,7 +739,7 @@ class StackEnv:
             box_to_goal = self._dist(st["obj_pos"] - self.goal[:, None]).mean(1)
             ee_to_box = self._dist(st["obj_pos"] - st["ee"][:, None]).mean(1)
             near_current = pads_on = torch.zeros(N, dtype=torch.bool, device=self.device)
-            away = self._away(grasp_point[:, None] - st["obj_pos"])  # [N, object]
+            away = self._let_go(grasp_point[:, None] - st["obj_pos"], st["ee"][:, None, 2] - st["obj_pos"][..., 2])
             released = (in_slot.any(1) & away).sum(1)
             after_sub_goal = near_current  # no current object, no "last placed" one: the let_go term is 0
             others_speed = torch.zeros(N, device=self.device)  # and no other objects: the disturb term is 0
@@ -748,8 +754,8 @@ class StackEnv:
             near_current = ((grasp_point - ordered[rows, c]).abs() <= GRASP_TOL).all(-1)
             pads_on = (st["grip"] - ordered[rows, c]).norm(dim=-1) <= GRIP_RADIUS
             # the release's achieved_and_released: a placed object with the grasp point more than GRASP_TOL from it
-            # on every axis (the hand has let it go); released_axes "any": on at least one axis
-            released = (placed & self._away(grasp_point[:, None] - ordered)).sum(1)
+            # on every axis (the hand has let it go); released_rule "above": or the hand lifted clear over it
+            released = (placed & self._let_go(grasp_point[:, None] - ordered, st["ee"][:, None, 2] - ordered[..., 2])).sum(1)
             # let_go: the object of the last sub-goal rests in its slot and the hand is not at the current object
             after_sub_goal = (c > 0) & placed[rows, (c - 1).clamp(min=0)] & ~near_current
             # disturb: the horizontal speeds (m/s) of the active objects other than the current one, summed: a placed

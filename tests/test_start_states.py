@@ -57,28 +57,33 @@ def test_released_pays_each_placed_object_the_hand_is_away_from_on_every_axis():
     assert StackEnv(1, 3).reward_scales["released"] == 0.0  # not a term of the paper's reward: off unless set
 
 
-def test_released_axes_any_counts_an_object_let_go_under_the_hand():
-    """env 0: the first object in its slot right under the grasp point (within 5 mm across x and y, more than 5 cm
-    below it): not let go by the release's every-axis rule, let go by released_axes "any". env 1: the object in its
-    slot 1 cm under the grasp point (held): let go by neither. A bad choice is refused."""
+def test_released_rule_above_counts_an_object_the_hand_has_risen_clear_of():
+    """env 0: the first object in its slot on the table right under the grasp point (within 5 mm across x and y, the
+    finger midpoint more than 9 cm over its centre): not let go by the release's every-axis test, let go by
+    released_rule "above". env 1: the object in its slot with its centre 2.5 cm under the grasp point, between the
+    open fingers (the midpoint less than 8 cm over it after the step, where the pads can hold it): let go by
+    neither. A bad
+    choice is refused."""
     paid = {}
-    for axes in ("every", "any"):
-        env = StackEnv(2, 3, seed=4, active_objects=2, reward_scales={"released": 2.0}, released_axes=axes)
+    for rule in ("release", "above"):
+        env = StackEnv(2, 3, seed=4, active_objects=2, reward_scales={"released": 2.0}, released_rule=rule)
         env.reset()
         for i in range(2):
             gp = grasp_point(env, i)
-            slot = np.array([gp[0] + 0.005, gp[1] - 0.005, TABLE_TOP + HALF if i == 0 else gp[2] - 0.01])
-            assert i == 1 or gp[2] - slot[2] > 0.05, "test set-up: the hand above the slot"
+            slot = np.array([gp[0] + 0.005, gp[1] - 0.005, TABLE_TOP + HALF if i == 0 else gp[2] - 0.025])
+            assert i == 1 or gp[2] + 0.04 - slot[2] > 0.10, "test set-up: the hand clear over the slot"
             env.goal[i] = torch.tensor(slot, dtype=torch.float32)
             order = env.order[i].tolist()
             put(env, i, {order[0]: slot, order[1]: (0.72, 0.28, TABLE_TOP + HALF + 1e-3),
                          order[2]: (0.72, -0.28, TABLE_TOP + HALF + 1e-3)})
         _, _, _, _, infos = env.step(torch.zeros(2, 9))
-        assert infos["reward_terms"]["objects_on_target"].tolist() == [1.0, 1.0], axes
-        paid[axes] = infos["reward_terms"]["released"].tolist()
-    assert paid == {"every": [0.0, 0.0], "any": [2.0, 0.0]}, paid
-    with pytest.raises(ValueError, match="released_axes"):
-        StackEnv(1, 3, released_axes="some")
+        assert infos["reward_terms"]["objects_on_target"].tolist() == [1.0, 1.0], rule
+        over = grasp_point(env, 1)[2] + 0.04 - env.physics.mjdata(1).body(f"object{env.order[1, 0]}").xpos[2]
+        assert over < 0.08, "test set-up: env 1's object stays between the fingers, under the 9 cm"
+        paid[rule] = infos["reward_terms"]["released"].tolist()
+    assert paid == {"release": [0.0, 0.0], "above": [2.0, 0.0]}, paid
+    with pytest.raises(ValueError, match="released_rule"):
+        StackEnv(1, 3, released_rule="any")
 
 
 def test_start_snapshots_restart_a_stored_sub_goal_state_with_its_bonus_collected():
