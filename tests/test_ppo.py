@@ -1462,6 +1462,32 @@ def test_the_committed_stage2_run_builds_towers_and_resumes_where_it_stopped(tmp
     assert out["history"][0]["stage"] == 2
 
 
+LET_GO = COMMITTED_POLICY.parent / "stage2_let_go_seed1_last.pt"
+
+
+def test_the_committed_let_go_run_keeps_its_settings_and_stage_1_and_resumes(tmp_path):
+    """The let-go run (README, Checkpoints; a full checkpoint, the join point of that chain): it loads with the
+    settings it trained with (training's stricter rule, the per-step stream on let-go cubes, the released rule
+    "above"), still succeeds at stage 1 (496 of 500 at seed 7, so at least 6 of 8 here), and --resume from a copy in
+    a folder of its run's name continues it from its step at stage 2."""
+    base = ["--eval", str(LET_GO), "--seed", "3", "--torch-threads", "1", "--env-threads", "1", "--no-compile-env"]
+    args = ppo_cli.parse_args(base + ["--episodes", "8", "--eval-stages", "1"])
+    assert (args.hold_last_sub_goal, args.released_rule, args.goal_achieved_scale) == (True, "above", 1000.0)
+    assert (args.reward_scales["released"], args.reward_scales["objects_on_target"]) == (11.0, 1.0)
+    successes, episodes, _, _, _ = ppo_eval.evaluate(args)[1]
+    assert episodes == 8 and successes >= 6, successes
+    ckpt = torch.load(LET_GO, weights_only=False)
+    folder = tmp_path / ckpt["args"]["run_name"]
+    folder.mkdir()
+    shutil.copy(LET_GO, folder / "last.pt")
+    step = ckpt["global_step"]
+    train(ppo_cli.parse_args(["--resume", str(folder / "last.pt"), "--total-timesteps", str(step + 1),
+                              "--no-compile-env", "--torch-threads", "1", "--env-threads", "1"]))
+    after = torch.load(folder / "last.pt", weights_only=False)
+    assert after["global_step"] == step + 256 * 150 and after["curriculum"]["stage"] == 2
+    assert after["args"]["released_rule"] == "above" and after["args"]["hold_last_sub_goal"]
+
+
 def test_stage2_probe_after_tower_releases_from_the_complete_tower_at_rest():
     """tools/stage2_probe.py --after tower on the committed stage-2 run: the release starts on a step at which both
     cubes stand in their slots (within the tolerance box) with the second at rest, at the same step with and without
