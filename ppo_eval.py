@@ -72,12 +72,15 @@ def evaluate(args: Args, env_fn: EnvFn = P.make_env) -> dict[int, tuple[int, int
     return results
 
 
-def load_policy(args: Args, env_fn: EnvFn = P.make_env) -> tuple[Agent, object, int]:
+def load_policy(args: Args, env_fn: EnvFn = P.make_env, hold_last_sub_goal: bool = False
+                ) -> tuple[Agent, object, int]:
     """The --eval checkpoint's deterministic policy, an environment per episode built from its settings, and the
-    stage it trained up to."""
+    stage it trained up to. Success counts by the paper's rule, or with hold_last_sub_goal (the tools' look at a
+    checkpoint with a sub-goal rule) by training's stricter --hold-last-sub-goal rule."""
     ckpt = P.ppo_io.load_checkpoint(args.eval, "--eval")
     # an evaluation: normal starts only, and success by the paper's rule (the step that completes the tower)
-    normal = dataclasses.replace(args, **dict.fromkeys(P.START_STATE_OPTIONS, 0.0), hold_last_sub_goal=False)
+    normal = dataclasses.replace(args, **dict.fromkeys(P.START_STATE_OPTIONS, 0.0),
+                                 hold_last_sub_goal=hold_last_sub_goal)
     env = env_fn(normal, num_envs=min(args.num_envs, args.episodes), seed=args.seed, device=P.ppo_io.resolve_device(args, 0),
                  nthread=P.ppo_io.cpu_share(args.env_threads))
     agent = P.make_agent(args, env).to(torch.device(env.device))

@@ -602,15 +602,15 @@ class StackEnv:
             "obj_linvel": obj_v[..., :3], "obj_angvel": quat_rotate(obj_quat, obj_v[..., 3:]),
         }
 
-    def _let_go(self, offset: torch.Tensor, above: torch.Tensor) -> torch.Tensor:
-        """offset [..., 3] of the grasp point from objects, above [...] the finger midpoint's height over their centres
-        -> [...]: the hand has let the object go, by the release's test (more than GRASP_TOL from it on every axis)
+    def _let_go(self, offset: torch.Tensor) -> torch.Tensor:
+        """offset [..., 3] of the grasp point (the finger midpoint GRASP_DROP lower) from objects -> [...]: the hand has
+        let the object go, by the release's test (more than GRASP_TOL from it on every axis)
         or, with released_rule "above", also with the midpoint RELEASED_CLEARANCE over its centre, where the pads
         cannot hold it: a cube let go under the hand (the tower's lower cube while the next one is carried onto it, or
         a top cube the hand rose straight up from) counts too. (More than GRASP_TOL on any one axis would not do: the
         grasp point of a hand holding a cube by the pads' upper part stands more than 3 cm over the cube's centre.)"""
         away = (offset.abs() > GRASP_TOL).all(-1)
-        return away if self.released_rule == "release" else away | (above >= RELEASED_CLEARANCE)
+        return away if self.released_rule == "release" else away | (offset[..., 2] + GRASP_DROP >= RELEASED_CLEARANCE)
 
     def _slots(self) -> torch.Tensor:
         """Tower slot k of each env: goal + (0, 0, k * object height). [N, K, 3]"""
@@ -739,7 +739,7 @@ class StackEnv:
             box_to_goal = self._dist(st["obj_pos"] - self.goal[:, None]).mean(1)
             ee_to_box = self._dist(st["obj_pos"] - st["ee"][:, None]).mean(1)
             near_current = pads_on = torch.zeros(N, dtype=torch.bool, device=self.device)
-            away = self._let_go(grasp_point[:, None] - st["obj_pos"], st["ee"][:, None, 2] - st["obj_pos"][..., 2])
+            away = self._let_go(grasp_point[:, None] - st["obj_pos"])  # [N, object]
             released = (in_slot.any(1) & away).sum(1)
             after_sub_goal = near_current  # no current object, no "last placed" one: the let_go term is 0
             others_speed = torch.zeros(N, device=self.device)  # and no other objects: the disturb term is 0
@@ -755,7 +755,7 @@ class StackEnv:
             pads_on = (st["grip"] - ordered[rows, c]).norm(dim=-1) <= GRIP_RADIUS
             # the release's achieved_and_released: a placed object with the grasp point more than GRASP_TOL from it
             # on every axis (the hand has let it go); released_rule "above": or the hand lifted clear over it
-            released = (placed & self._let_go(grasp_point[:, None] - ordered, st["ee"][:, None, 2] - ordered[..., 2])).sum(1)
+            released = (placed & self._let_go(grasp_point[:, None] - ordered)).sum(1)
             # let_go: the object of the last sub-goal rests in its slot and the hand is not at the current object
             after_sub_goal = (c > 0) & placed[rows, (c - 1).clamp(min=0)] & ~near_current
             # disturb: the horizontal speeds (m/s) of the active objects other than the current one, summed: a placed

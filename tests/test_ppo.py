@@ -1424,6 +1424,19 @@ def test_eval_runs_in_batches_of_num_envs_and_the_multiplier_keeps_its_old_name_
 CHAIN = COMMITTED_POLICY.parent / "stage2_tower_seed1_last.pt"
 
 
+def resume_one_update(checkpoint: Path, tmp_path: Path) -> tuple[dict, int, dict]:
+    """--resume a committed full checkpoint, copied into a folder of its run's name, for one more update: the run's
+    output, the checkpoint's step and the last.pt written after it."""
+    ckpt = torch.load(checkpoint, weights_only=False)
+    folder = tmp_path / ckpt["args"]["run_name"]
+    folder.mkdir()
+    shutil.copy(checkpoint, folder / "last.pt")
+    out = train(ppo_cli.parse_args(["--resume", str(folder / "last.pt"), "--total-timesteps",
+                                    str(ckpt["global_step"] + 1), "--no-compile-env", "--torch-threads", "1",
+                                    "--env-threads", "1"]))
+    return out, ckpt["global_step"], torch.load(folder / "last.pt", weights_only=False)
+
+
 def test_reward_scales_given_after_a_checkpoint_that_set_some_replace_only_the_terms_named():
     """A checkpoint trained with --reward-scales: --init-from it with --reward-scales TERM VALUE (the form used
     without a checkpoint) changes the named term and keeps the others; --resume refuses the change, naming it."""
@@ -1450,14 +1463,7 @@ def test_the_committed_stage2_run_builds_towers_and_resumes_where_it_stopped(tmp
     args = ppo_cli.parse_args(base + ["--episodes", "16", "--eval-stages", "2", "--num-envs", "16"])
     successes, episodes, _, _, _ = ppo_eval.evaluate(args)[2]
     assert episodes == 16 and successes >= 10, successes
-    ckpt = torch.load(CHAIN, weights_only=False)
-    folder = tmp_path / ckpt["args"]["run_name"]
-    folder.mkdir()
-    shutil.copy(CHAIN, folder / "last.pt")
-    step = ckpt["global_step"]
-    out = train(ppo_cli.parse_args(["--resume", str(folder / "last.pt"), "--total-timesteps", str(step + 1),
-                                    "--no-compile-env", "--torch-threads", "1", "--env-threads", "1"]))
-    after = torch.load(folder / "last.pt", weights_only=False)
+    out, step, after = resume_one_update(CHAIN, tmp_path)
     assert after["global_step"] == step + 256 * 150 and after["curriculum"]["stage"] == 2
     assert out["history"][0]["stage"] == 2
 
@@ -1476,14 +1482,7 @@ def test_the_committed_let_go_run_keeps_its_settings_and_stage_1_and_resumes(tmp
     assert (args.reward_scales["released"], args.reward_scales["objects_on_target"]) == (11.0, 1.0)
     successes, episodes, _, _, _ = ppo_eval.evaluate(args)[1]
     assert episodes == 8 and successes >= 6, successes
-    ckpt = torch.load(LET_GO, weights_only=False)
-    folder = tmp_path / ckpt["args"]["run_name"]
-    folder.mkdir()
-    shutil.copy(LET_GO, folder / "last.pt")
-    step = ckpt["global_step"]
-    train(ppo_cli.parse_args(["--resume", str(folder / "last.pt"), "--total-timesteps", str(step + 1),
-                              "--no-compile-env", "--torch-threads", "1", "--env-threads", "1"]))
-    after = torch.load(folder / "last.pt", weights_only=False)
+    _, step, after = resume_one_update(LET_GO, tmp_path)
     assert after["global_step"] == step + 256 * 150 and after["curriculum"]["stage"] == 2
     assert after["args"]["released_rule"] == "above" and after["args"]["hold_last_sub_goal"]
 

@@ -115,9 +115,7 @@ def main(c: Failures) -> dict:
         raise ValueError(f"--hold-last-sub-goal: CHECKPOINT {c.checkpoint} was trained without --sub-goal-speed or "
                          "--sub-goal-clear, so no sub-goal is held back; leave the flag out")
     torch.set_num_threads(P.ppo_io.cpu_share(args.torch_threads))
-    # load_policy builds the paper's rule; training's stricter one on request
-    agent, env, _ = E.load_policy(args, env_fn=lambda a, **kw: P.make_env(
-        dataclasses.replace(a, hold_last_sub_goal=c.hold_last_sub_goal), **kw))
+    agent, env, _ = E.load_policy(args, hold_last_sub_goal=c.hold_last_sub_goal)
     watch = Watch(env.num_envs, env.num_objects)
     r = E.run_episodes(agent, env, args, c.stage, frames=[], watch=watch)
     success = r["success"].bool()

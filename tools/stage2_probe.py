@@ -20,9 +20,9 @@ and the gap between its bottom and the first object's top.
 from __future__ import annotations
 
 import dataclasses
-from typing import Literal
 import sys
 from pathlib import Path
+from typing import Literal
 
 import torch
 import tyro
@@ -129,9 +129,8 @@ def main(p: Probe) -> dict[int, dict]:
     rule = "training's --hold-last-sub-goal rule" if tower else "the paper's rule"
     start = "tower complete, its second object at rest" if tower else "first object placed"
     out = {}
-    for k in p.release_steps:  # load_policy builds the paper's rule; training's stricter one for --after tower
-        agent, env, _ = E.load_policy(args, env_fn=lambda a, **kw: P.make_env(
-            dataclasses.replace(a, hold_last_sub_goal=tower), **kw))
+    for k in p.release_steps:
+        agent, env, _ = E.load_policy(args, hold_last_sub_goal=tower)
         r = out[k] = rollout(agent, env, args, k, p.rise, p.after)
         print(f"release steps {k}: stage-2 success by {rule} {int(r['success'].sum())}/{p.episodes}, {start} in "
               f"{int(r['placed_first'].sum())}")
