@@ -186,6 +186,12 @@ def validate(args: Args) -> None:
         if value is not None and CURRICULA[args.curriculum]["reward_mode"] == "absolute":
             raise ValueError(f"{flag} {value} with --curriculum absolute: its reward has no sub-goals in order; use a "
                              f"gated curriculum, or leave {flag} out")
+    from stack_env import PROGRESS_TERMS, progress_terms_problem  # noqa: PLC0415  (the environment's check)
+    if (problem := progress_terms_problem(args.progress_terms)) is not None:
+        raise ValueError(f"--progress-terms {' '.join(args.progress_terms)}: {problem}")
+    if args.dense_terms == "level" and tuple(args.progress_terms) != PROGRESS_TERMS:
+        raise ValueError(f"--progress-terms {' '.join(args.progress_terms)} with --dense-terms level: no term is paid "
+                         "as progress; add --dense-terms progress")
     for name in ("let_go_held", "hold_last_sub_goal"):
         if getattr(args, name) and args.sub_goal_speed is None and args.sub_goal_clear is None:
             raise ValueError(f"--{name.replace('_', '-')} needs --sub-goal-speed V or --sub-goal-clear H (without a "
@@ -263,7 +269,7 @@ HELP_GROUPS = {
                     "start_noise", "joint_penalty", "air_goal_single", "table_threshold", "orientation_ref", "heights",
                     "current_object", "observe_current", "clip_observations"),
     "reward": ("grasp_scale", "touching_table_scale", "grip_scale", "action_penalty_scale", "box_to_goal_scale",
-               "goal_achieved_scale", "reward_scales", "reward_multiplier", "dense_terms",
+               "goal_achieved_scale", "reward_scales", "reward_multiplier", "dense_terms", "progress_terms",
                "sub_goal_speed", "sub_goal_clear", "let_go_held", "hold_last_sub_goal", "released_rule"),
     "curriculum": ("curriculum", "start_stage", "max_stage", "stage_threshold", "stage_window", "start_placed",
                    "start_snapshots", "start_snapshots_of", "start_snapshots_at", "relax_snapshot_grip",

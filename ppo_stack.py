@@ -125,6 +125,10 @@ class Args:
     """beyond the paper: level (the paper's: the distance, grasp, grip and let_go terms paid at their value every step)
     or progress (potential-based shaping: gamma * value(s') - value(s), so that the switch of the current object at a
     sub-goal costs its drop once, not every step after it)"""
+    progress_terms: tuple[str, ...] = ("box_to_goal", "ee_to_box", "grasp", "grip", "let_go")  # stack_env's default
+    """beyond the paper, with --dense-terms progress: the terms paid as progress; adding objects_on_target and released
+    pays the placed and let-go objects once, when they come, instead of every step they stay, so that no stream pays
+    for holding (default: the distance, grasp, grip and let_go terms)"""
     sub_goal_speed: Optional[float] = None
     """beyond the paper: a sub-goal (its bonus, and the switch to the next object) counts only once the object rests in
     its slot moving at most this fast (m/s); the sub-goals of the step that completes the tower count as before;
@@ -601,7 +605,7 @@ def make_env(args: Args, num_envs: int, seed: int, device: str, nthread: int):
                     dense_terms=args.dense_terms, gamma=args.gamma, observe_current=args.observe_current,
                     sub_goal_speed=args.sub_goal_speed, sub_goal_clear=args.sub_goal_clear, let_go_held=args.let_go_held,
                     start_near_goal=args.start_near_goal, hold_last_sub_goal=args.hold_last_sub_goal,
-                    released_rule=args.released_rule,
+                    released_rule=args.released_rule, progress_terms=args.progress_terms,
                     **CURRICULA[args.curriculum])
 
 

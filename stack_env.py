@@ -97,6 +97,23 @@ GATED_ONLY_TERMS = ("let_go", "disturb", "arrive")
 # with phi the term's value (Ng et al. 1999: the optimal policy of the rest of the reward is unchanged), so that the
 # switch of the current object at a sub-goal costs its drop once instead of every step after it.
 PROGRESS_TERMS = ("box_to_goal", "ee_to_box", "grasp", "grip", "let_go")
+# The events, paid once on the step they happen, have no level to take the progress of.
+EVENT_TERMS = ("goal_achieved", "sub_goal_bonus")
+
+
+def progress_terms_problem(names) -> str | None:
+    """Why a set of terms cannot be paid as progress, or None (StackEnv and the trainer's --progress-terms)."""
+    names = tuple(names)
+    if not names:
+        return "name at least one term (none paid as progress is --dense-terms level)"
+    for name in names:
+        if name not in REWARD_SCALES:
+            return f"{name} is not a reward term; use names from {', '.join(REWARD_SCALES)}"
+        if name in EVENT_TERMS:
+            return f"{name} is paid once, on the step it happens; it has no level to pay the progress of"
+    if len(set(names)) < len(names):
+        return f"{', '.join(names)} names a term twice"
+    return None
 
 ARM_JOINTS = tuple(f"joint{i}" for i in range(1, 8))
 FINGER_JOINTS = ("finger_joint1", "finger_joint2")
@@ -409,7 +426,8 @@ class StackEnv:
                  dense_terms: Literal["level", "progress"] = "level", gamma: float = 0.99,
                  observe_current: Literal["index", "state"] = "index", sub_goal_speed: float | None = None,
                  sub_goal_clear: float | None = None, let_go_held: bool = False, start_near_goal: float = 0.0,
-                 hold_last_sub_goal: bool = False, released_rule: Literal["release", "above"] = "release"):
+                 hold_last_sub_goal: bool = False, released_rule: Literal["release", "above"] = "release",
+                 progress_terms: tuple[str, ...] = PROGRESS_TERMS):
         for name, value, least in (("num_envs", num_envs, 1), ("episode_length", episode_length, 1),
                                    ("substeps", substeps, 1), ("nthread", nthread, 0)):  # nthread 0: all cores
             if not isinstance(value, (int, np.integer)) or value < least:
@@ -438,6 +456,11 @@ class StackEnv:
             if value is not None and reward_mode == "absolute":
                 raise ValueError(f"{name}={value!r} is not allowed with the absolute reward (it has no sub-goals in "
                                  "order); use the gated reward, or None")
+        if (problem := progress_terms_problem(progress_terms)) is not None:
+            raise ValueError(f"progress_terms={tuple(progress_terms)!r} is not allowed: {problem}")
+        if dense_terms == "level" and tuple(progress_terms) != PROGRESS_TERMS:
+            raise ValueError(f"progress_terms={tuple(progress_terms)!r} is not allowed with dense_terms='level' (no "
+                             "term is paid as progress); use dense_terms='progress'")
         if not (isinstance(gamma, (int, float)) and 0.0 < gamma <= 1.0):
             raise ValueError(f"gamma={gamma!r} is not allowed; use a discount > 0 and <= 1")
         if obs_clip is not None and not (math.isfinite(obs_clip) and obs_clip > 0):
@@ -457,6 +480,7 @@ class StackEnv:
         self.air_goal_single, self.heights, self.current_object = air_goal_single, heights, current_object
         self.table_threshold, self.orientation_ref = table_threshold, orientation_ref
         self.dense_terms, self.gamma = dense_terms, float(gamma)  # gamma: the progress form's discount (the trainer's)
+        self.progress_terms = tuple(progress_terms)  # the terms dense_terms="progress" pays as progress
         self.observe_current = observe_current  # "state": the current object's values appended to the observation
         self.sub_goal_speed = sub_goal_speed  # a sub-goal counts only with the object this slow (m/s); None: any speed
         self.sub_goal_clear = sub_goal_clear  # ... and with the hand this high above it (m); None: at any height
@@ -494,7 +518,7 @@ class StackEnv:
         self._obs = zeros(N, self.obs_dim)
         # dense_terms="progress": each progress term's weighted value on the last step (its potential), and whether
         # the episode has had no step yet (its first step pays 0: the start state's potential is not measured)
-        self._progress = torch.tensor([k in PROGRESS_TERMS for k in REWARD_SCALES], device=dev)
+        self._progress = torch.tensor([k in self.progress_terms for k in REWARD_SCALES], device=dev)
         self._potential = zeros(N, len(REWARD_SCALES))
         self._fresh = torch.ones(N, dtype=torch.bool, device=dev)
         # Start states (options beyond the paper), at stage S >= 2: a fraction start_snapshots of the resets restarts a

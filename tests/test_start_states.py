@@ -501,6 +501,43 @@ def test_progress_terms_pay_gamma_times_the_new_value_minus_the_old_and_the_rest
         StackEnv(1, 3, dense_terms="progress", gamma=0.0)
 
 
+def test_progress_terms_can_pay_placed_and_let_go_objects_once_instead_of_every_step():
+    """progress_terms with objects_on_target and released: the first object of the order is put in its slot with the
+    hand far away (placed and let go), the other objects far off, and zero actions hold the state. The level env pays
+    11 + 5 on every step; the progress env pays 0.9 * 16 on the step after the object arrives and (0.9 - 1) * 16 on
+    every step it stays, so that holding a placed object earns nothing; the default terms are paid as before. A bad
+    set of terms is refused, naming it."""
+    from stack_env import PROGRESS_TERMS
+    extra = PROGRESS_TERMS + ("objects_on_target", "released")
+    kw = dict(seed=4, active_objects=2, reward_scales={"objects_on_target": 11.0, "released": 5.0})
+    level = StackEnv(1, 3, dense_terms="progress", gamma=0.9, **kw)
+    progress = StackEnv(1, 3, dense_terms="progress", gamma=0.9, progress_terms=extra, **kw)
+    paid = {"level": [], "progress": []}
+    for name, env in (("level", level), ("progress", progress)):
+        env.reset()
+        env.step(torch.zeros(1, 9))  # the first step: no potential measured before it
+        slot = np.array([0.45, -0.2, TABLE_TOP + HALF])
+        env.goal[0] = torch.tensor(slot, dtype=torch.float32)
+        order = env.order[0].tolist()
+        put(env, 0, {order[0]: slot, order[1]: (0.72, 0.28, TABLE_TOP + HALF + 1e-3),
+                     order[2]: (0.72, -0.28, TABLE_TOP + HALF + 1e-3)})
+        for _ in range(4):
+            terms = env.step(torch.zeros(1, 9))[4]["reward_terms"]
+            paid[name].append((terms["objects_on_target"] + terms["released"]).item())
+    assert paid["level"] == pytest.approx([16.0] * 4, abs=1e-6)  # the set-up: placed and let go on every step
+    assert paid["progress"] == pytest.approx([0.9 * 16.0] + [-0.1 * 16.0] * 3, abs=1e-4)
+    assert progress._progress.sum() == len(PROGRESS_TERMS) + 2 and level._progress.sum() == len(PROGRESS_TERMS)
+    for bad, message in ((("goal_achieved",), "paid once"), (("speed",), "not a reward term"),
+                         (("grasp", "grasp"), "names a term twice"), ((), "at least one")):
+        with pytest.raises(ValueError, match=message):
+            StackEnv(1, 3, dense_terms="progress", progress_terms=bad)
+    with pytest.raises(ValueError, match="dense_terms='level'"):
+        StackEnv(1, 3, progress_terms=extra)
+    with pytest.raises(ValueError, match="--progress-terms released with --dense-terms level"):
+        ppo_stack.validate(ppo_stack.Args(progress_terms=("released",)))
+    assert ppo_stack.Args().progress_terms == PROGRESS_TERMS  # the trainer's default is the environment's
+
+
 def test_observe_current_state_appends_the_current_object_s_values_and_its_slot():
     """observe_current="state": the observation is the release's 64 values and 19 more: the current object's 13
     (position, quaternion, linear and angular velocity, as its own block), its position less the hand's and its tower
