@@ -55,7 +55,7 @@ INIT_MUST_KEEP = ("num_objects", "shapes", "random_orientation", "observe_curren
                   "normalize_value", "separate_critic")
 SEED_MAX = 2**32 - 1  # numpy's np.random.seed takes 0 to 2**32 - 1
 INIT_LOGSTD = (-10.0, 5.0)  # the allowed initial log standard deviations
-EVAL_MAY_CHANGE = ("episodes", "eval_stages", "video", "seed", "num_envs", "torch_threads", "env_threads", "backend", "device",
+EVAL_MAY_CHANGE = ("episodes", "eval_stages", "eval_rule", "video", "seed", "num_envs", "torch_threads", "env_threads", "backend", "device",
                    "compile_env")
 
 
@@ -228,6 +228,12 @@ def validate(args: Args) -> None:
         if args.eval is None or bad or not args.eval_stages:
             raise ValueError(f"--eval-stages {' '.join(map(str, args.eval_stages))}: needs --eval PATH and numbers of "
                              f"active objects from {', '.join(map(str, allowed))} (curriculum {args.curriculum})")
+    _choices("eval-rule", args.eval_rule, ("paper", "standing"))
+    if args.eval_rule != "paper" and args.eval is None:
+        raise ValueError(f"--eval-rule {args.eval_rule} needs --eval PATH (training's rule is --hold-last-sub-goal)")
+    if args.eval_rule == "standing" and args.sub_goal_speed is None and args.sub_goal_clear is None:
+        raise ValueError(f"--eval-rule standing: {args.eval} trained without a sub-goal rule (--sub-goal-speed, "
+                         "--sub-goal-clear), which the standing rule holds the last object to; use --eval-rule paper")
     if args.video is not None and args.eval is None:
         raise ValueError(f"--video {args.video} needs --eval PATH")
     if args.video is not None:
@@ -264,7 +270,7 @@ def memory_check(args: Args) -> None:
 HELP_GROUPS = {
     "run": ("preset", "exp_name", "run_name", "runs_dir", "seed", "total_timesteps", "save_interval", "resume",
             "init_from"),
-    "evaluation": ("eval", "episodes", "eval_stages", "video", "plot"),
+    "evaluation": ("eval", "episodes", "eval_stages", "eval_rule", "video", "plot"),
     "environment": ("num_envs", "num_objects", "shapes", "random_orientation", "episode_length", "distance",
                     "start_noise", "joint_penalty", "air_goal_single", "table_threshold", "orientation_ref", "heights",
                     "current_object", "observe_current", "clip_observations"),
@@ -364,7 +370,7 @@ def parse_args(argv: Optional[list[str]] = None) -> Args:
             if term in scales:
                 saved[field] = scales.pop(term)
         saved["reward_scales"] = scales
-        saved.update(dict.fromkeys(CHECKPOINT_FLAGS), video=None, eval_stages=None)
+        saved.update(dict.fromkeys(CHECKPOINT_FLAGS), video=None, eval_stages=None, eval_rule="paper")
         if saved.get("hidden") is not None:
             saved["hidden"] = tuple(saved["hidden"])
         if known.init_from:  # a new run: its own name, length and counters; it starts where the checkpoint stood

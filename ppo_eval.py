@@ -28,12 +28,13 @@ def evaluate(args: Args, env_fn: EnvFn = P.make_env) -> dict[int, tuple[int, int
     """Success and mean episode length of the deterministic policy at every number of active objects.
     Returns {S: (successes, episodes, mean_length, mean final end-effector distance, successes set down)}: set down,
     the tower's last object moving at most SET_DOWN m/s on the step that completed it (the paper's success also counts
-    an object passing through its slot); the last printed line is for the checkpoint's stage."""
+    an object passing through its slot); success by the paper's rule, or with --eval-rule standing by training's
+    stricter one; the last printed line is for the checkpoint's stage."""
     P.validate(args)
     torch.set_num_threads(P.ppo_io.cpu_share(args.torch_threads))
     if args.video is not None:
         os.environ.setdefault("MUJOCO_GL", "egl")  # offscreen rendering on a headless machine
-    agent, env, trained_stage = load_policy(args, env_fn)
+    agent, env, trained_stage = load_policy(args, env_fn, hold_last_sub_goal=args.eval_rule == "standing")
     stages = range(1, args.num_objects + 1) if args.curriculum in P.STAGED_CURRICULA else [args.num_objects]
     if args.eval_stages is not None:
         stages = sorted(set(args.eval_stages))
@@ -47,7 +48,9 @@ def evaluate(args: Args, env_fn: EnvFn = P.make_env) -> dict[int, tuple[int, int
         renderer = mujoco.Renderer(env.model, size, size)  # one renderer for the whole video
         render = lambda i: env.render(env_id=i, camera="front", renderer=renderer)  # noqa: E731
     results = {}
-    print(f"[eval] {args.eval}: {args.episodes} episodes per stage, trained up to stage {trained_stage}")
+    rule = "the paper's" if args.eval_rule == "paper" else "the standing rule (set down, let go, the hand clear)"
+    print(f"[eval] {args.eval}: {args.episodes} episodes per stage, trained up to stage {trained_stage}; success by "
+          f"{rule}")
     print(f"{'objects':>8}  {'success':>16}  {'mean_length':>11}  {'ee_to_object':>12}  {'set down':>8}")
     batches = math.ceil(args.episodes / env.num_envs)  # --num-envs below --episodes: the episodes in batches
     for stage in stages:
@@ -78,7 +81,8 @@ def load_policy(args: Args, env_fn: EnvFn = P.make_env, hold_last_sub_goal: bool
     stage it trained up to. Success counts by the paper's rule, or with hold_last_sub_goal (the tools' look at a
     checkpoint with a sub-goal rule) by training's stricter --hold-last-sub-goal rule."""
     ckpt = P.ppo_io.load_checkpoint(args.eval, "--eval")
-    # an evaluation: normal starts only, and success by the paper's rule (the step that completes the tower)
+    # an evaluation: normal starts only, and success by the paper's rule (the step that completes the tower) unless
+    # hold_last_sub_goal
     normal = dataclasses.replace(args, **dict.fromkeys(P.START_STATE_OPTIONS, 0.0),
                                  hold_last_sub_goal=hold_last_sub_goal)
     env = env_fn(normal, num_envs=min(args.num_envs, args.episodes), seed=args.seed, device=P.ppo_io.resolve_device(args, 0),

@@ -93,6 +93,11 @@ class Args:
     """episodes per number of active objects in --eval"""
     eval_stages: Optional[tuple[int, ...]] = None
     """with --eval: the numbers of active objects to evaluate (None: every one, 1 to --num-objects)"""
+    eval_rule: Literal["paper", "standing"] = "paper"
+    """with --eval: when an episode succeeds; paper (the step every active object is within 3 cm of its slot, also one
+    carried through it) or standing (beyond the paper: training's --hold-last-sub-goal rule, for a checkpoint with a
+    sub-goal rule: the tower's last object also set down, let go and the hand lifted clear; a stage-1 goal in the air
+    keeps the paper's rule)"""
     video: Optional[str] = None
     """with --eval: an mp4 or GIF (front camera, 2 x 2 envs) of one episode per number of active objects"""
     plot: Optional[str] = None
