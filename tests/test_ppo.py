@@ -1468,23 +1468,48 @@ def test_the_committed_stage2_run_builds_towers_and_resumes_where_it_stopped(tmp
     assert out["history"][0]["stage"] == 2
 
 
-LET_GO = COMMITTED_POLICY.parent / "stage2_let_go_seed1_last.pt"
+STANDING = COMMITTED_POLICY.parent / "stage2_standing_seed1_last.pt"
 
 
-def test_the_committed_let_go_run_keeps_its_settings_and_stage_1_and_resumes(tmp_path):
-    """The let-go run (README, Checkpoints; a full checkpoint, the join point of that chain): it loads with the
-    settings it trained with (training's stricter rule, the per-step stream on let-go cubes, the released rule
-    "above"), still succeeds at stage 1 (496 of 500 at seed 7, so at least 6 of 8 here), and --resume from a copy in
-    a folder of its run's name continues it from its step at stage 2."""
-    base = ["--eval", str(LET_GO), "--seed", "3", "--torch-threads", "1", "--env-threads", "1", "--no-compile-env"]
+def test_the_committed_standing_run_keeps_its_settings_and_stage_1_and_resumes(tmp_path):
+    """The standing-tower run (README, Checkpoints; a full checkpoint, the join point of that chain): it loads with
+    the settings it trained with (training's stricter rule, the released rule "above", the placed and let-go objects
+    paid as progress), still succeeds at stage 1 (495 of 500 at seed 7, so at least 6 of 8 here), and --resume from
+    a copy in a folder of its run's name continues it from its step at stage 2."""
+    base = ["--eval", str(STANDING), "--seed", "3", "--torch-threads", "1", "--env-threads", "1", "--no-compile-env"]
     args = ppo_cli.parse_args(base + ["--episodes", "8", "--eval-stages", "1"])
     assert (args.hold_last_sub_goal, args.released_rule, args.goal_achieved_scale) == (True, "above", 1000.0)
     assert (args.reward_scales["released"], args.reward_scales["objects_on_target"]) == (11.0, 1.0)
+    assert args.dense_terms == "progress" and {"objects_on_target", "released"} <= set(args.progress_terms)
     successes, episodes, _, _, _ = ppo_eval.evaluate(args)[1]
     assert episodes == 8 and successes >= 6, successes
-    _, step, after = resume_one_update(LET_GO, tmp_path)
+    _, step, after = resume_one_update(STANDING, tmp_path)
     assert after["global_step"] == step + 256 * 150 and after["curriculum"]["stage"] == 2
     assert after["args"]["released_rule"] == "above" and after["args"]["hold_last_sub_goal"]
+    assert tuple(after["args"]["progress_terms"]) == tuple(args.progress_terms)
+
+
+def test_eval_rule_standing_counts_only_towers_the_paper_s_rule_counts_and_each_set_down():
+    """--eval-rule standing (training's --hold-last-sub-goal rule in --eval) against the paper's rule on the same
+    starts (deterministic, stage 2): every standing success is a paper's success too (the tower was complete first),
+    its episode runs longer (the release and the lift take steps) and its last cube is at rest at the end; the
+    standing rule counts fewer; evaluate() prints the same count; a checkpoint without a sub-goal rule is refused."""
+    base = ["--eval", str(STANDING), "--seed", "7", "--torch-threads", "1", "--env-threads", "1", "--no-compile-env",
+            "--episodes", "16", "--eval-stages", "2"]
+    out = {}
+    for rule in ("paper", "standing"):
+        args = ppo_cli.parse_args(base + ["--eval-rule", rule])
+        agent, env, _ = ppo_eval.load_policy(args, hold_last_sub_goal=rule == "standing")
+        out[rule] = ppo_eval.run_episodes(agent, env, args, 2, [])
+    standing, paper = out["standing"]["success"] > 0, out["paper"]["success"] > 0
+    assert standing.sum() >= 2, "test set-up: the policy should let some towers stand"
+    assert paper[standing].all() and standing.sum() < paper.sum()
+    assert (out["standing"]["length"][standing] > out["paper"]["length"][standing]).all()
+    assert (out["standing"]["top_speed"][standing] <= ppo_eval.SET_DOWN).all()
+    counted = ppo_eval.evaluate(ppo_cli.parse_args(base + ["--eval-rule", "standing"]))[2]
+    assert counted[0] == int(standing.sum()) and counted[4] == counted[0]
+    with pytest.raises(ValueError, match="--eval-rule standing: .* trained without a sub-goal rule"):
+        ppo_cli.parse_args(["--eval", str(COMMITTED_POLICY), "--eval-rule", "standing"])
 
 
 def test_stage2_probe_after_tower_releases_from_the_complete_tower_at_rest():
