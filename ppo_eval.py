@@ -34,7 +34,7 @@ def evaluate(args: Args, env_fn: EnvFn = P.make_env) -> dict[int, tuple[int, int
     torch.set_num_threads(P.ppo_io.cpu_share(args.torch_threads))
     if args.video is not None:
         os.environ.setdefault("MUJOCO_GL", "egl")  # offscreen rendering on a headless machine
-    agent, env, trained_stage = load_policy(args, env_fn, hold_last_sub_goal=args.eval_rule == "standing")
+    agent, env, trained_stage = load_policy(args, env_fn)
     stages = range(1, args.num_objects + 1) if args.curriculum in P.STAGED_CURRICULA else [args.num_objects]
     if args.eval_stages is not None:
         stages = sorted(set(args.eval_stages))
@@ -75,16 +75,14 @@ def evaluate(args: Args, env_fn: EnvFn = P.make_env) -> dict[int, tuple[int, int
     return results
 
 
-def load_policy(args: Args, env_fn: EnvFn = P.make_env, hold_last_sub_goal: bool = False
-                ) -> tuple[Agent, object, int]:
+def load_policy(args: Args, env_fn: EnvFn = P.make_env) -> tuple[Agent, object, int]:
     """The --eval checkpoint's deterministic policy, an environment per episode built from its settings, and the
-    stage it trained up to. Success counts by the paper's rule, or with hold_last_sub_goal (the tools' look at a
-    checkpoint with a sub-goal rule) by training's stricter --hold-last-sub-goal rule."""
+    stage it trained up to. Success counts by args.eval_rule: the paper's rule, or "standing", training's stricter
+    --hold-last-sub-goal rule."""
     ckpt = P.ppo_io.load_checkpoint(args.eval, "--eval")
-    # an evaluation: normal starts only, and success by the paper's rule (the step that completes the tower) unless
-    # hold_last_sub_goal
+    # an evaluation: normal starts only, and success by the rule asked for
     normal = dataclasses.replace(args, **dict.fromkeys(P.START_STATE_OPTIONS, 0.0),
-                                 hold_last_sub_goal=hold_last_sub_goal)
+                                 hold_last_sub_goal=args.eval_rule == "standing")
     env = env_fn(normal, num_envs=min(args.num_envs, args.episodes), seed=args.seed, device=P.ppo_io.resolve_device(args, 0),
                  nthread=P.ppo_io.cpu_share(args.env_threads))
     agent = P.make_agent(args, env).to(torch.device(env.device))

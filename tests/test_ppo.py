@@ -1499,7 +1499,7 @@ def test_eval_rule_standing_counts_only_towers_the_paper_s_rule_counts_and_each_
     out = {}
     for rule in ("paper", "standing"):
         args = ppo_cli.parse_args(base + ["--eval-rule", rule])
-        agent, env, _ = ppo_eval.load_policy(args, hold_last_sub_goal=rule == "standing")
+        agent, env, _ = ppo_eval.load_policy(args)
         out[rule] = ppo_eval.run_episodes(agent, env, args, 2, [])
     standing, paper = out["standing"]["success"] > 0, out["paper"]["success"] > 0
     assert standing.sum() >= 2, "test set-up: the policy should let some towers stand"

@@ -115,7 +115,7 @@ def main(c: Failures) -> dict:
         raise ValueError(f"--hold-last-sub-goal: CHECKPOINT {c.checkpoint} was trained without --sub-goal-speed or "
                          "--sub-goal-clear, so no sub-goal is held back; leave the flag out")
     torch.set_num_threads(P.ppo_io.cpu_share(args.torch_threads))
-    agent, env, _ = E.load_policy(args, hold_last_sub_goal=c.hold_last_sub_goal)
+    agent, env, _ = E.load_policy(dataclasses.replace(args, eval_rule="standing" if c.hold_last_sub_goal else "paper"))
     watch = Watch(env.num_envs, env.num_objects)
     r = E.run_episodes(agent, env, args, c.stage, frames=[], watch=watch)
     success = r["success"].bool()

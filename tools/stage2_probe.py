@@ -130,7 +130,7 @@ def main(p: Probe) -> dict[int, dict]:
     start = "tower complete, its second object at rest" if tower else "first object placed"
     out = {}
     for k in p.release_steps:
-        agent, env, _ = E.load_policy(args, hold_last_sub_goal=tower)
+        agent, env, _ = E.load_policy(dataclasses.replace(args, eval_rule="standing" if tower else "paper"))
         r = out[k] = rollout(agent, env, args, k, p.rise, p.after)
         print(f"release steps {k}: stage-2 success by {rule} {int(r['success'].sum())}/{p.episodes}, {start} in "
               f"{int(r['placed_first'].sum())}")
