@@ -1563,3 +1563,18 @@ def test_policy_failures_sorts_every_failed_stage2_episode_and_counts_the_evalua
             tool.main(tool.Failures(str(CHAIN), **bad))
     with pytest.raises(ValueError, match="--hold-last-sub-goal: CHECKPOINT .* no sub-goal is held back"):
         tool.main(tool.Failures(str(COMMITTED_POLICY), hold_last_sub_goal=True))
+
+
+def test_policy_failures_at_a_longer_episode_length_keeps_every_shorter_success_on_the_same_step():
+    """tools/policy_failures.py --episode-length: the same starts and the same deterministic actions, so an episode
+    that succeeds within 60 steps succeeds within 150 on the same step; the standing-tower policy (about 104 steps a
+    tower) succeeds more often given 150; no episode runs longer than asked; a length below 1 is refused before work."""
+    import policy_failures as tool  # tools/ is on the path (conftest.py)
+    short, full = (tool.main(tool.Failures(str(STANDING), episodes=8, seed=3, hold_last_sub_goal=True,
+                                           episode_length=length)) for length in (60, 150))
+    assert max(short["length"]) <= 60 and max(full["length"]) <= 150
+    for won, steps, won_full, steps_full in zip(short["success"], short["length"], full["success"], full["length"]):
+        assert not won or (won_full and steps == steps_full)
+    assert sum(short["success"]) < sum(full["success"])
+    with pytest.raises(ValueError, match="--episode-length 0: must be >= 1"):
+        tool.main(tool.Failures(str(STANDING), episode_length=0))

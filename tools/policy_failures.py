@@ -27,6 +27,7 @@ import dataclasses
 import math
 import sys
 from pathlib import Path
+from typing import Optional
 
 import torch
 import tyro
@@ -55,6 +56,9 @@ class Failures:
     hold_last_sub_goal: bool = False
     """roll out under training's --hold-last-sub-goal rule rather than the paper's (the checkpoint needs a sub-goal
     rule): success then waits until the tower's last object is set down, let go and the hand lifted clear"""
+    episode_length: Optional[int] = None
+    """roll out episodes of this many steps instead of the checkpoint's (e.g. 300 beside 150: is a failure at 150
+    steps one of pace or of skill?); the starts are the same"""
 
 
 class Watch:
@@ -109,11 +113,18 @@ def main(c: Failures) -> dict:
         raise ValueError(f"--episodes {c.episodes}: must be >= 1")
     if c.stage < 2:
         raise ValueError(f"--stage {c.stage}: must be 2 or more (the tower needs a second object)")
+    if c.episode_length is not None and c.episode_length < 1:
+        raise ValueError(f"--episode-length {c.episode_length}: must be >= 1 (or left out: the checkpoint's length)")
     args = ppo_cli.tool_eval_args(c.checkpoint, ["--episodes", str(c.episodes), "--seed", str(c.seed),
                                                  "--no-compile-env"], stage=c.stage)  # eager: no compile wait
     if c.hold_last_sub_goal and args.sub_goal_speed is None and args.sub_goal_clear is None:
         raise ValueError(f"--hold-last-sub-goal: CHECKPOINT {c.checkpoint} was trained without --sub-goal-speed or "
                          "--sub-goal-clear, so no sub-goal is held back; leave the flag out")
+    if c.episode_length is not None:
+        if P.episode_length_for(args, c.stage) != args.episode_length:
+            raise ValueError(f"--episode-length {c.episode_length}: CHECKPOINT {c.checkpoint} scales its episode "
+                             f"length with its --horizon-curriculum; leave the flag out")
+        args = dataclasses.replace(args, episode_length=c.episode_length)
     torch.set_num_threads(P.ppo_io.cpu_share(args.torch_threads))
     agent, env, _ = E.load_policy(dataclasses.replace(args, eval_rule="standing" if c.hold_last_sub_goal else "paper"))
     watch = Watch(env.num_envs, env.num_objects)
@@ -127,7 +138,8 @@ def main(c: Failures) -> dict:
     watch.in_slot, watch.sub_goal = watch.in_slot | success[:, None], watch.sub_goal | success[:, None]
     set_down = (watch.entry_speed <= E.SET_DOWN).sum(0)  # NaN (never in its slot) compares false
     rule = "training's --hold-last-sub-goal rule" if c.hold_last_sub_goal else "the paper's rule"
-    print(f"{c.checkpoint}, stage {c.stage}, {c.episodes} episodes (seed {c.seed}), success by {rule}:")
+    print(f"{c.checkpoint}, stage {c.stage}, {c.episodes} episodes of {args.episode_length} steps (seed {c.seed}), "
+          f"success by {rule}:")
     for k, name in enumerate(KINDS):
         count = int((kind == k).sum())
         print(f"  {name:15s} {count:4d}  ({count / c.episodes:.3f})")
@@ -154,6 +166,7 @@ def main(c: Failures) -> dict:
             rows.append((lo, hi, int(inside.sum()), rate))
             print(f"    {lo:.1f}-{hi:.1f} m  {int(inside.sum()):4d} episodes  success {rate:.2f}")
     return {"kinds": {name: int((kind == k).sum()) for k, name in enumerate(KINDS)}, "by_distance": rows,
+            "success": success.tolist(), "length": r["length"].tolist(),
             "pushed": {"failed": int((pushed & ~success).sum()), "success": int((pushed & success).sum())},
             "off_table": int(off.sum()),
             "in_slot": watch.in_slot[:, :c.stage].sum(0).tolist(), "sub_goal": watch.sub_goal[:, :c.stage].sum(0).tolist(),
