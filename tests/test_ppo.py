@@ -1567,7 +1567,7 @@ def test_policy_failures_sorts_every_failed_stage2_episode_and_counts_the_evalua
 
 def test_policy_failures_at_a_longer_episode_length_keeps_every_shorter_success_on_the_same_step():
     """tools/policy_failures.py --episode-length: the same starts and the same deterministic actions, so an episode
-    that succeeds within 60 steps succeeds within 150 on the same step; the standing-tower policy (about 104 steps a
+    that succeeds within 60 steps succeeds within 150 on the same step; the standing-tower policy (about 100 steps a
     tower) succeeds more often given 150; no episode runs longer than asked; a length below 1 is refused before work."""
     import policy_failures as tool  # tools/ is on the path (conftest.py)
     short, full = (tool.main(tool.Failures(str(STANDING), episodes=8, seed=3, hold_last_sub_goal=True,
