@@ -1474,7 +1474,7 @@ STANDING = COMMITTED_POLICY.parent / "stage2_standing_seed1_last.pt"
 def test_the_committed_standing_run_keeps_its_settings_and_stage_1_and_resumes(tmp_path):
     """The standing-tower run (README, Checkpoints; a full checkpoint, the join point of that chain): it loads with
     the settings it trained with (training's stricter rule, the released rule "above", the placed and let-go objects
-    paid as progress), still succeeds at stage 1 (495 of 500 at seed 7, so at least 6 of 8 here), and --resume from
+    paid as progress), still succeeds at stage 1 (496 of 500 at seed 7, so at least 6 of 8 here), and --resume from
     a copy in a folder of its run's name continues it from its step at stage 2."""
     base = ["--eval", str(STANDING), "--seed", "3", "--torch-threads", "1", "--env-threads", "1", "--no-compile-env"]
     args = ppo_cli.parse_args(base + ["--episodes", "8", "--eval-stages", "1"])
