@@ -123,6 +123,13 @@ def validate(args: Args) -> None:
             raise ValueError(f"--switch: {e}") from None
     if args.clip_observations is not None and not (math.isfinite(args.clip_observations) and args.clip_observations > 0):
         raise ValueError(f"--clip-observations {args.clip_observations}: must be finite and > 0, or None (no clip)")
+    if args.observe_slot_rise_max is not None:
+        if not (math.isfinite(args.observe_slot_rise_max) and 0 < args.observe_slot_rise_max <= 0.5):
+            raise ValueError(f"--observe-slot-rise-max {args.observe_slot_rise_max}: must be a height > 0 and <= 0.5 "
+                             "(m), or None (the slot's height read as it is)")
+        if args.observe_current != "state":
+            raise ValueError(f"--observe-slot-rise-max {args.observe_slot_rise_max} needs --observe-current state (it "
+                             "caps a value that option appends)")
     for name, zero in (("start_snapshots", "normal starts only"), ("start_placed", "normal starts only"),
                        ("start_near_goal", "every start drawn normally"),
                        ("review_stages", "every env at the current stage")):
@@ -273,7 +280,7 @@ HELP_GROUPS = {
     "evaluation": ("eval", "episodes", "eval_stages", "eval_rule", "video", "plot"),
     "environment": ("num_envs", "num_objects", "shapes", "random_orientation", "episode_length", "distance",
                     "start_noise", "joint_penalty", "air_goal_single", "table_threshold", "orientation_ref", "heights",
-                    "current_object", "observe_current", "clip_observations"),
+                    "current_object", "observe_current", "observe_slot_rise_max", "clip_observations"),
     "reward": ("grasp_scale", "touching_table_scale", "grip_scale", "action_penalty_scale", "box_to_goal_scale",
                "goal_achieved_scale", "reward_scales", "reward_multiplier", "dense_terms", "progress_terms",
                "sub_goal_speed", "sub_goal_clear", "let_go_held", "hold_last_sub_goal", "released_rule"),

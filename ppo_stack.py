@@ -180,6 +180,10 @@ class Args:
     observe_current: Literal["index", "state"] = "index"
     """beyond the paper: "state" appends the current object's position, orientation and velocities, its offset from
     the hand and its tower slot's offset from it to the observation (the release's names it by an index only)"""
+    observe_slot_rise_max: Optional[float] = None
+    """beyond the paper, with --observe-current state: for the objects placed on another (tower positions 2 and up)
+    the appended height of the slot over the object is read at most this (m); 0.065, about one cube, is the most a
+    stage-2 policy saw, so a third cube's slot (12-13 cm over it) reads as a second's until the cube is lifted"""
     clip_observations: Optional[float] = 5.0
     """clip the raw observation to +-this before normalising (the release's clipObservations 5; None: no clip)"""
     backend: Literal["cpu", "warp"] = "cpu"
@@ -611,7 +615,7 @@ def make_env(args: Args, num_envs: int, seed: int, device: str, nthread: int):
                     sub_goal_speed=args.sub_goal_speed, sub_goal_clear=args.sub_goal_clear, let_go_held=args.let_go_held,
                     start_near_goal=args.start_near_goal, hold_last_sub_goal=args.hold_last_sub_goal,
                     released_rule=args.released_rule, progress_terms=args.progress_terms,
-                    **CURRICULA[args.curriculum])
+                    slot_rise_max=args.observe_slot_rise_max, **CURRICULA[args.curriculum])
 
 
 def set_stage(env, args: Args, stage: int, review: bool = False) -> None:

@@ -427,7 +427,7 @@ class StackEnv:
                  observe_current: Literal["index", "state"] = "index", sub_goal_speed: float | None = None,
                  sub_goal_clear: float | None = None, let_go_held: bool = False, start_near_goal: float = 0.0,
                  hold_last_sub_goal: bool = False, released_rule: Literal["release", "above"] = "release",
-                 progress_terms: tuple[str, ...] = PROGRESS_TERMS):
+                 progress_terms: tuple[str, ...] = PROGRESS_TERMS, slot_rise_max: float | None = None):
         for name, value, least in (("num_envs", num_envs, 1), ("episode_length", episode_length, 1),
                                    ("substeps", substeps, 1), ("nthread", nthread, 0)):  # nthread 0: all cores
             if not isinstance(value, (int, np.integer)) or value < least:
@@ -463,6 +463,10 @@ class StackEnv:
                              "term is paid as progress); use dense_terms='progress'")
         if not (isinstance(gamma, (int, float)) and 0.0 < gamma <= 1.0):
             raise ValueError(f"gamma={gamma!r} is not allowed; use a discount > 0 and <= 1")
+        if slot_rise_max is not None and not (observe_current == "state" and isinstance(slot_rise_max, (int, float))
+                                              and 0 < slot_rise_max <= 0.5):
+            raise ValueError(f"slot_rise_max={slot_rise_max!r} is not allowed; use a height > 0 and <= 0.5 (m) with "
+                             "observe_current='state' (it caps a value that option appends), or None")
         if obs_clip is not None and not (math.isfinite(obs_clip) and obs_clip > 0):
             raise ValueError(f"obs_clip={obs_clip!r} is not allowed; use a finite value > 0, or None (no clip)")
         for name, kind in typing.get_type_hints(StackEnv.__init__).items():  # the choices, from the Literal types
@@ -482,6 +486,7 @@ class StackEnv:
         self.dense_terms, self.gamma = dense_terms, float(gamma)  # gamma: the progress form's discount (the trainer's)
         self.progress_terms = tuple(progress_terms)  # the terms dense_terms="progress" pays as progress
         self.observe_current = observe_current  # "state": the current object's values appended to the observation
+        self.slot_rise_max = slot_rise_max  # ... its slot's height over it read at most this (m) above the tower's base
         self.sub_goal_speed = sub_goal_speed  # a sub-goal counts only with the object this slow (m/s); None: any speed
         self.sub_goal_clear = sub_goal_clear  # ... and with the hand this high above it (m); None: at any height
         self.let_go_held = bool(let_go_held)  # let_go also pays on a placed current object whose sub-goal is held back
@@ -681,7 +686,12 @@ class StackEnv:
             rows = torch.arange(self.num_envs, device=self.device)
             block = objects[rows, current[:, 0]]
             slot = self._slots()[rows, position]
-            parts += [block, block[:, :3] - st["hand_pos"], slot - block[:, :3]]
+            to_slot = slot - block[:, :3]
+            if self.slot_rise_max is not None:  # beyond the paper: for an object of the tower above its base the slot's
+                # height over it read at most this, the rise a stage-2 policy saw (a higher slot is new to it)
+                rise = torch.where(position >= 1, to_slot[:, 2].clamp(max=self.slot_rise_max), to_slot[:, 2])
+                to_slot = torch.cat((to_slot[:, :2], rise[:, None]), -1)
+            parts += [block, block[:, :3] - st["hand_pos"], to_slot]
         obs = torch.cat(parts, -1)
         if self.obs_clip is None:
             return obs

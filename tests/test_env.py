@@ -1114,7 +1114,7 @@ def test_policy_failures_labels_each_kind_one_step_before_the_time_runs_out():
         first, second, third = env.order[i].tolist()
         base = GOAL if i in (1, 2) else (*PARK[2], TABLE_TOP + HALF)
         teleport(env, i, {first: base, second: (*PARK[1], TABLE_TOP + HALF), third: (*PARK[0], TABLE_TOP + HALF)})
-    watch = tool.Watch(4, 3)
+    watch = tool.Watch(4, 3, 2)
     done = torch.zeros(4, dtype=torch.bool)
     watch(env, done)  # the first call: start distances, no label yet
     np.testing.assert_allclose(watch.start_xy.numpy(), np.hypot(*np.subtract(PARK[1], GOAL[:2])), atol=1e-4)
@@ -1126,6 +1126,12 @@ def test_policy_failures_labels_each_kind_one_step_before_the_time_runs_out():
     teleport(env, 2, {second[2]: (PARK[1][0] - 0.20, PARK[1][1], TABLE_TOP + HALF)})
     teleport(env, 1, {second[1]: (PARK[1][0] + 0.08, PARK[1][1] + 0.3, HALF)})  # on the floor, below the table top
     watch(env, done)
+    # the last pick is read from the step the first sub-goal counted (the third call): envs 1-3, not env 0; the
+    # fingers' gap is the two finger joints' sum in MuJoCo's qpos
+    assert watch.counted_at.tolist() == [-1, 2, 2, 2] and watch.hand_xy[0].isnan().all()
+    gaps = [sum(env.physics.mjdata(i).qpos[int(env._q_adr[k])] for k in (7, 8)) for i in (1, 2, 3)]
+    np.testing.assert_allclose(watch.gap[1:, 0].numpy(), gaps, atol=1e-6)
+    assert torch.isfinite(watch.hand_xy[1:, 0]).all() and watch.hand_xy[1:, 1:].isnan().all()
     assert (watch.pushed > tool.PUSHED).tolist() == [False, True, False, False]
     np.testing.assert_allclose(watch.pushed[[1, 3]].numpy(), [0.08, 0.03], atol=1e-3)
     watch.rise[2, 1] = 0.08  # by tower position: the second object of the order

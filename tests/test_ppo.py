@@ -1174,6 +1174,8 @@ def test_default_minibatches_in_a_training_run(tmp_path):
     (dict(sub_goal_clear=0.09, curriculum="absolute"), "--sub-goal-clear 0.09 with --curriculum absolute"),
     (dict(sub_goal_speed=-1.0), r"--sub-goal-speed -1.0: must be a speed > 0 \(m/s\)"),
     (dict(open_snapshot_hand=1.5, start_snapshots=0.5), "--open-snapshot-hand 1.5: must be a fraction from 0 to 1"),
+    (dict(observe_slot_rise_max=0.065), "--observe-slot-rise-max 0.065 needs --observe-current state"),
+    (dict(observe_slot_rise_max=0.0, observe_current="state"), "--observe-slot-rise-max 0.0: must be a height > 0"),
 ])
 def test_eval_and_curriculum_flags_are_checked_before_work(fields, message):
     with pytest.raises(ValueError, match=message.replace(".", r"\.")):
@@ -1553,6 +1555,14 @@ def test_policy_failures_sorts_every_failed_stage2_episode_and_counts_the_evalua
     assert all(down <= placed for down, placed in zip(out["set_down"], out["in_slot"]))
     assert all(math.isfinite(m) and m >= 0 for m in out["entry_speed_median"])  # every position was reached
     assert out["complete_episodes"] == 0  # the paper's rule ends the episode on the step the tower stands complete
+    # the last pick, read from the step the first sub-goal counted: no more episodes than counted it, fewer as they
+    # end, and the hand nearer the second cube 20 steps on than on that step (this policy goes for it at once)
+    pick = out["next_pick"]
+    assert 1 <= pick["counted"] <= out["sub_goal"][0] and pick["episodes"][0] == pick["counted"]
+    assert all(a >= b for a, b in zip(pick["episodes"], pick["episodes"][1:]))
+    assert all(near <= seen for near, seen in zip(pick["near"], pick["episodes"]))
+    at = {after: i for i, after in enumerate(pick["after"])}
+    assert pick["hand_xy"][at[20]] < pick["hand_xy"][at[0]] - 0.05 and pick["near"][at[20]] > pick["near"][at[0]]
     # training's stricter rule: the same starts, the tower stands complete while its last cube is held, none succeeds
     # before that cube's sub-goal counts
     held = tool.main(tool.Failures(str(CHAIN), episodes=16, seed=3, hold_last_sub_goal=True))
@@ -1563,6 +1573,15 @@ def test_policy_failures_sorts_every_failed_stage2_episode_and_counts_the_evalua
             tool.main(tool.Failures(str(CHAIN), **bad))
     with pytest.raises(ValueError, match="--hold-last-sub-goal: CHECKPOINT .* no sub-goal is held back"):
         tool.main(tool.Failures(str(COMMITTED_POLICY), hold_last_sub_goal=True))
+    # --start-placed: nearly every episode begins with the first cube in its slot, its sub-goal counted on the first
+    # step read; a fraction outside [0, 1) is refused before work
+    placed = tool.main(tool.Failures(str(CHAIN), episodes=8, seed=3, start_placed=0.99))
+    assert placed["next_pick"]["counted"] >= 7 and placed["next_pick"]["episodes"][0] >= 7
+    for bad in (-0.1, 1.0):
+        with pytest.raises(ValueError, match=f"--start-placed {bad}: must be >= 0 and < 1"):
+            tool.main(tool.Failures(str(CHAIN), start_placed=bad))
+    with pytest.raises(ValueError, match="--observe-slot-rise-max 0.065 needs --observe-current state"):
+        tool.main(tool.Failures(str(COMMITTED_POLICY), observe_slot_rise_max=0.065))
 
 
 def test_policy_failures_at_a_longer_episode_length_keeps_every_shorter_success_on_the_same_step():

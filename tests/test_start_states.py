@@ -568,6 +568,28 @@ def test_observe_current_state_appends_the_current_object_s_values_and_its_slot(
         np.testing.assert_allclose(obs[i, 80:83], slot - d.qpos[a:a + 3], atol=1e-5)
 
 
+def test_observe_slot_rise_max_caps_only_the_slot_height_of_an_object_above_the_tower_s_base():
+    """slot_rise_max: with two objects placed (env 0, the current one the third of its order, on the table 12 cm
+    below its slot) the appended slot height reads the cap, every other value as without it; with none placed (env
+    1, the current one the tower's base) nothing changes; without observe_current="state" it is refused."""
+    kw = dict(seed=6, active_objects=3, episode_length=20, observe_current="state")
+    capped, plain = StackEnv(2, 3, slot_rise_max=0.065, **kw), StackEnv(2, 3, **kw)
+    for e in (capped, plain):
+        e.reset()
+        e.goal[0] = torch.tensor((0.45, -0.2, TABLE_TOP + HALF))
+        put(e, 0, {e.order[0, 0].item(): (0.45, -0.2, TABLE_TOP + HALF),
+                   e.order[0, 1].item(): (0.45, -0.2, TABLE_TOP + 3 * HALF)})
+    for e in (capped, plain):
+        e.step(torch.zeros(2, 9))
+    obs, ref = (e.step(torch.zeros(2, 9))[0].double().numpy() for e in (capped, plain))
+    assert capped.ever_placed[0, :2].all() and not capped.ever_placed[1].any()
+    assert ref[0, 82] > 0.1 and obs[0, 82] == pytest.approx(0.065)  # the third slot, 4 half-heights over the cube
+    np.testing.assert_allclose(obs[0, :82], ref[0, :82], atol=1e-6)
+    np.testing.assert_allclose(obs[1], ref[1], atol=1e-6)
+    with pytest.raises(ValueError, match="slot_rise_max=0.065 is not allowed.*observe_current='state'"):
+        StackEnv(1, 3, slot_rise_max=0.065)
+
+
 def test_sub_goal_speed_counts_a_sub_goal_only_for_an_object_set_down_in_its_slot():
     """sub_goal_speed=0.05: env 0's first object rests in its slot: its sub-goal is achieved (bonus paid, the next
     object current); env 1's sits in its slot sliding at 0.5 m/s (MuJoCo's velocity, set by hand): in place (paid as on

@@ -1,5 +1,6 @@
 """Why does a trained policy fail at a stage? Rolls a checkpoint out (deterministic actions, one episode per
-environment, the starts of `ppo_stack.py --eval`, the environment eager) and sorts each failed episode, from its state
+environment, the starts of `ppo_stack.py --eval` or, with --start-placed, some with the first objects already in
+their slots; the environment eager) and sorts each failed episode, from its state
 one step before it ran out of time, into:
 
   nothing placed  no sub-goal achieved
@@ -17,6 +18,9 @@ in how many episodes the tower stood complete in its slots on a step that did no
 steps (0 by the paper's rule, which ends the episode there; with --hold-last-sub-goal, training's rule, the
 episode goes on until the last object is let go and the hand lifted clear), and the success rate by how far (xy) the second object of the order started from the goal: the goal is
 drawn independently of the objects' cells (as in the release), so that object may start beside the tower's site.
+Last, where the last pick goes: from the step the sub-goal of the tower's next-to-last position counts (the first at
+stage 2, the second at stage 3), the hand's distance (xy) to the last object of the order and the fingers' gap, read
+0 to 40 steps later (the median over the episodes still running then, and how many have the hand within 5 cm).
 
     python tools/policy_failures.py checkpoints/stage2_tower_seed1_last.pt --episodes 500 --seed 7
 """
@@ -43,6 +47,8 @@ KINDS = ("success", "nothing placed", "base blocked", "tower fell", "pick missed
 LIFTED = 0.05  # m above the resting height: the next object was picked up
 PUSHED = 0.05  # m (xy) the second object moved from its start before the first sub-goal: knocked by the first carry
 BINS = (0.0, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.8)  # the second object's start distance from the goal (m, xy)
+AFTER = (0, 5, 10, 20, 40)  # steps after the sub-goal before the last pick at which the hand is read
+NEAR = 0.05  # m (xy): the hand at the next object
 
 
 @dataclasses.dataclass
@@ -56,6 +62,12 @@ class Failures:
     hold_last_sub_goal: bool = False
     """roll out under training's --hold-last-sub-goal rule rather than the paper's (the checkpoint needs a sub-goal
     rule): success then waits until the tower's last object is set down, let go and the hand lifted clear"""
+    start_placed: float = 0.0
+    """begin this fraction (0 to below 1) of the episodes with the first 1 to stage - 1 objects of the order resting in
+    their tower slots and the hand at its start pose (the trainer's --start-placed); 0: --eval's normal starts"""
+    observe_slot_rise_max: Optional[float] = None
+    """roll out with the trainer's --observe-slot-rise-max (a policy of --observe-current state): the slot height of an
+    object above the tower's base read at most this; None: the checkpoint's own setting"""
     episode_length: Optional[int] = None
     """roll out episodes of this many steps instead of the checkpoint's (e.g. 300 beside 150: is a failure at 150
     steps one of pace or of skill?); the starts are the same"""
@@ -65,7 +77,8 @@ class Watch:
     """Follows run_episodes' episodes: the second object's start distance from the goal, the highest each object rose,
     and each env's failure kind one step before its time ran out."""
 
-    def __init__(self, n: int, K: int):
+    def __init__(self, n: int, K: int, stage: int):
+        self.stage = stage  # active objects: the last pick is of tower position stage - 1 (0-based)
         self.start_xy = torch.zeros(n)  # read on the first call
         self.rise = torch.zeros(n, K)  # by tower position, the highest over its resting height
         self.kind = torch.zeros(n, dtype=torch.long)  # index into KINDS (0 until labelled)
@@ -75,6 +88,9 @@ class Watch:
         self.off_table = torch.zeros(n, dtype=torch.bool)  # below the table top one step before the end
         self.entry_speed = torch.full((n, K), float("nan"))  # by tower position: its speed when first in its slot
         self.complete = torch.zeros(n)  # steps at which the tower stood complete and the episode went on
+        self.counted_at = torch.full((n,), -1)  # the step the next-to-last position's sub-goal counted (-1: not yet)
+        self.hand_xy = torch.full((n, len(AFTER)), float("nan"))  # the hand to the last object (xy), AFTER steps on
+        self.gap = torch.full((n, len(AFTER)), float("nan"))  # the finger joints' gap (m) then
         self.t = 0
 
     def __call__(self, env, done: torch.Tensor) -> None:
@@ -96,6 +112,13 @@ class Watch:
         self.in_slot = self.in_slot | now
         self.complete += (live[:, 0] & (now | ~env._active_mask()).all(1)).float()
         self.sub_goal = self.sub_goal | (live & env.ever_placed)
+        counted = ~done & env.ever_placed[:, self.stage - 2] & (self.counted_at < 0)
+        self.counted_at = torch.where(counted, self.t, self.counted_at)
+        hand_xy = (st["ee"][:, :2] - ordered[:, self.stage - 1, :2]).norm(dim=1)
+        for i, after in enumerate(AFTER):
+            now = ~done & (self.counted_at >= 0) & (self.t - self.counted_at == after)
+            self.hand_xy[:, i] = torch.where(now, hand_xy, self.hand_xy[:, i])
+            self.gap[:, i] = torch.where(now, st["q"][:, 7] + st["q"][:, 8], self.gap[:, i])
         last = (env.t == env.episode_length - 1) & ~done
         if last.any():
             blocked, fell = blocked_and_fallen(env)
@@ -113,6 +136,8 @@ def main(c: Failures) -> dict:
         raise ValueError(f"--episodes {c.episodes}: must be >= 1")
     if c.stage < 2:
         raise ValueError(f"--stage {c.stage}: must be 2 or more (the tower needs a second object)")
+    if not 0 <= c.start_placed < 1:
+        raise ValueError(f"--start-placed {c.start_placed}: must be >= 0 and < 1 (a fraction of the episodes)")
     if c.episode_length is not None and c.episode_length < 1:
         raise ValueError(f"--episode-length {c.episode_length}: must be >= 1 (or left out: the checkpoint's length)")
     args = ppo_cli.tool_eval_args(c.checkpoint, ["--episodes", str(c.episodes), "--seed", str(c.seed),
@@ -125,9 +150,16 @@ def main(c: Failures) -> dict:
             raise ValueError(f"--episode-length {c.episode_length}: CHECKPOINT {c.checkpoint} scales its episode "
                              f"length with its --horizon-curriculum; leave the flag out")
         args = dataclasses.replace(args, episode_length=c.episode_length)
+    if c.observe_slot_rise_max is not None:
+        args = dataclasses.replace(args, observe_slot_rise_max=c.observe_slot_rise_max)
+        P.validate(args)  # the trainer's check: a height > 0 and <= 0.5, and a policy of --observe-current state
     torch.set_num_threads(P.ppo_io.cpu_share(args.torch_threads))
-    agent, env, _ = E.load_policy(dataclasses.replace(args, eval_rule="standing" if c.hold_last_sub_goal else "paper"))
-    watch = Watch(env.num_envs, env.num_objects)
+    def make_env(normal: P.Args, **kw):  # --eval's normal starts, or a fraction of them with objects pre-placed
+        return P.make_env(dataclasses.replace(normal, start_placed=c.start_placed), **kw)
+
+    agent, env, _ = E.load_policy(dataclasses.replace(args, eval_rule="standing" if c.hold_last_sub_goal else "paper"),
+                                  make_env)
+    watch = Watch(env.num_envs, env.num_objects, c.stage)
     r = E.run_episodes(agent, env, args, c.stage, frames=[], watch=watch)
     success = r["success"].bool()
     kind = torch.where(success, 0, watch.kind)
@@ -138,7 +170,8 @@ def main(c: Failures) -> dict:
     watch.in_slot, watch.sub_goal = watch.in_slot | success[:, None], watch.sub_goal | success[:, None]
     set_down = (watch.entry_speed <= E.SET_DOWN).sum(0)  # NaN (never in its slot) compares false
     rule = "training's --hold-last-sub-goal rule" if c.hold_last_sub_goal else "the paper's rule"
-    print(f"{c.checkpoint}, stage {c.stage}, {c.episodes} episodes of {args.episode_length} steps (seed {c.seed}), "
+    starts = f", {c.start_placed:.2f} of them with objects pre-placed" if c.start_placed else ""
+    print(f"{c.checkpoint}, stage {c.stage}, {c.episodes} episodes of {args.episode_length} steps (seed {c.seed}{starts}), "
           f"success by {rule}:")
     for k, name in enumerate(KINDS):
         count = int((kind == k).sum())
@@ -165,7 +198,20 @@ def main(c: Failures) -> dict:
             rate = float(success[inside].float().mean())
             rows.append((lo, hi, int(inside.sum()), rate))
             print(f"    {lo:.1f}-{hi:.1f} m  {int(inside.sum()):4d} episodes  success {rate:.2f}")
-    return {"kinds": {name: int((kind == k).sum()) for k, name in enumerate(KINDS)}, "by_distance": rows,
+    read = ~watch.hand_xy.isnan()
+    print(f"  the last pick: after the sub-goal of position {c.stage - 1} (counted in {int((watch.counted_at >= 0).sum())} "
+          f"episodes), the hand to the last object (xy, median) / the fingers' gap (median) / the hand within "
+          f"{NEAR * 100:.0f} cm, in the episodes still running:")
+    next_pick = {"after": list(AFTER), "counted": int((watch.counted_at >= 0).sum()), "episodes": [], "hand_xy": [],
+                 "gap": [], "near": []}
+    for i, after in enumerate(AFTER):
+        xy, gap = watch.hand_xy[read[:, i], i], watch.gap[read[:, i], i]
+        row = (int(read[:, i].sum()), float(xy.median()) if len(xy) else math.nan,
+               float(gap.median()) if len(gap) else math.nan, int((xy <= NEAR).sum()))
+        for key, value in zip(("episodes", "hand_xy", "gap", "near"), row):
+            next_pick[key].append(value)
+        print(f"    +{after:2d} steps  {row[0]:4d} episodes  {row[1]:.3f} m / {row[2]:.3f} m / {row[3]:4d}")
+    return {"next_pick": next_pick, "kinds": {name: int((kind == k).sum()) for k, name in enumerate(KINDS)}, "by_distance": rows,
             "success": success.tolist(), "length": r["length"].tolist(),
             "pushed": {"failed": int((pushed & ~success).sum()), "success": int((pushed & success).sum())},
             "off_table": int(off.sum()),
