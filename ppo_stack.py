@@ -182,8 +182,8 @@ class Args:
     the hand and its tower slot's offset from it to the observation (the release's names it by an index only)"""
     observe_slot_rise_max: Optional[float] = None
     """beyond the paper, with --observe-current state: for the objects placed on another (tower positions 2 and up)
-    the appended height of the slot over the object is read at most this (m); 0.065, about one cube, is the most a
-    stage-2 policy saw, so a third cube's slot (12-13 cm over it) reads as a second's until the cube is lifted"""
+    the appended height of the slot over the object is read at most this (m); at 0.065, about one cube (a second
+    cube's slot stands 6-7 cm over it), a third cube's slot (12-13 cm over it) reads as a second's until it is lifted"""
     clip_observations: Optional[float] = 5.0
     """clip the raw observation to +-this before normalising (the release's clipObservations 5; None: no clip)"""
     backend: Literal["cpu", "warp"] = "cpu"
