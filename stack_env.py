@@ -689,8 +689,7 @@ class StackEnv:
             to_slot = slot - block[:, :3]
             if self.slot_rise_max is not None:  # beyond the paper: for an object of the tower above its base the slot's
                 # height over it read at most this, e.g. a second cube's rise (a stage-2 policy saw no higher slot)
-                rise = torch.where(position >= 1, to_slot[:, 2].clamp(max=self.slot_rise_max), to_slot[:, 2])
-                to_slot = torch.cat((to_slot[:, :2], rise[:, None]), -1)
+                to_slot[:, 2] = torch.where(position >= 1, to_slot[:, 2].clamp(max=self.slot_rise_max), to_slot[:, 2])
             parts += [block, block[:, :3] - st["hand_pos"], to_slot]
         obs = torch.cat(parts, -1)
         if self.obs_clip is None:

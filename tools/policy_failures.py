@@ -198,12 +198,11 @@ def main(c: Failures) -> dict:
             rate = float(success[inside].float().mean())
             rows.append((lo, hi, int(inside.sum()), rate))
             print(f"    {lo:.1f}-{hi:.1f} m  {int(inside.sum()):4d} episodes  success {rate:.2f}")
-    read = ~watch.hand_xy.isnan()
-    print(f"  the last pick: after the sub-goal of position {c.stage - 1} (counted in {int((watch.counted_at >= 0).sum())} "
+    read, counted = ~watch.hand_xy.isnan(), int((watch.counted_at >= 0).sum())
+    print(f"  the last pick: after the sub-goal of position {c.stage - 1} (counted in {counted} "
           f"episodes), the hand to the last object (xy, median) / the fingers' gap (median) / the hand within "
           f"{NEAR * 100:.0f} cm, in the episodes still running:")
-    next_pick = {"after": list(AFTER), "counted": int((watch.counted_at >= 0).sum()), "episodes": [], "hand_xy": [],
-                 "gap": [], "near": []}
+    next_pick = {"after": list(AFTER), "counted": counted, "episodes": [], "hand_xy": [], "gap": [], "near": []}
     for i, after in enumerate(AFTER):
         xy, gap = watch.hand_xy[read[:, i], i], watch.gap[read[:, i], i]
         row = (int(read[:, i].sum()), float(xy.median()) if len(xy) else math.nan,
