@@ -1491,6 +1491,25 @@ def test_the_committed_standing_run_keeps_its_settings_and_stage_1_and_resumes(t
     assert tuple(after["args"]["progress_terms"]) == tuple(args.progress_terms)
 
 
+STAGE3 = COMMITTED_POLICY.parent / "stage3_tower_seed1_last.pt"
+
+
+def test_the_committed_stage3_run_reads_the_capped_slot_and_builds_three_cube_towers():
+    """The stage-3 run (README, Checkpoints; a full checkpoint, from the standing-tower run): it loads with the settings
+    it trained with (the slot height above the tower's base read capped at 0.065 m, the second cube's sub-goal by the
+    clear rule, the step that completes the tower by the paper's rule) and builds the 3-cube tower by the paper's rule:
+    178 and 169 of 500 at seeds 7 and 8, so at least 5 of 32 here (15 at this seed), where the standing-tower policy it started from
+    completes 3 of 200 (docs/cpu_learning.md, "The last cube by the paper's rule")."""
+    base = ["--eval", str(STAGE3), "--seed", "3", "--torch-threads", "1", "--env-threads", "1", "--no-compile-env",
+            "--episodes", "32", "--eval-stages", "3", "--num-envs", "32"]
+    args = ppo_cli.parse_args(base)
+    assert (args.observe_current, args.observe_slot_rise_max, args.hold_last_sub_goal) == ("state", 0.065, False)
+    assert (args.sub_goal_clear, args.sub_goal_speed, args.released_rule) == (0.09, 0.05, "above")
+    successes, episodes, length, _, _ = ppo_eval.evaluate(args)[3]
+    assert episodes == 32 and successes >= 5, successes
+    assert 1 <= length <= 150
+
+
 def test_eval_rule_standing_counts_only_towers_the_paper_s_rule_counts_and_each_set_down():
     """--eval-rule standing (training's --hold-last-sub-goal rule in --eval) against the paper's rule on the same
     starts (deterministic, stage 2): every standing success is a paper's success too (the tower was complete first),
